@@ -1,0 +1,29 @@
+"""Pure-numpy metrics: OOD detection, monocular depth, stereo disparity (no torch, no I/O)."""
+
+from dsdtool.metrics.depth import (
+    CROPS,
+    DEPTH_KEYS,
+    STEREO_SCALE_FACTOR,
+    DepthAccumulator,
+    crop_mask,
+    depth_metrics,
+)
+from dsdtool.metrics.ood import CONVENTIONS, OOD_KEYS, ood_metrics, threshold_at_tpr
+from dsdtool.metrics.stereo import STEREO_KEYS, StereoAccumulator, stereo_counts, stereo_metrics
+
+__all__ = [
+    "CONVENTIONS",
+    "CROPS",
+    "DEPTH_KEYS",
+    "OOD_KEYS",
+    "STEREO_KEYS",
+    "STEREO_SCALE_FACTOR",
+    "DepthAccumulator",
+    "StereoAccumulator",
+    "crop_mask",
+    "depth_metrics",
+    "ood_metrics",
+    "stereo_counts",
+    "stereo_metrics",
+    "threshold_at_tpr",
+]
