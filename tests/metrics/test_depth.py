@@ -7,7 +7,13 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from dsdtool.metrics import DEPTH_KEYS, STEREO_SCALE_FACTOR, DepthAccumulator, crop_mask, depth_metrics
+from dsdtool.metrics import (
+    DEPTH_KEYS,
+    STEREO_SCALE_FACTOR,
+    DepthAccumulator,
+    crop_mask,
+    depth_metrics,
+)
 
 
 def reference_compute_errors(gt, pred):
