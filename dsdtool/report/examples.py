@@ -1,0 +1,263 @@
+"""Example strips: image, MDE disparity, I2I disparity and uncertainty map of a few samples.
+
+Reads what ``dsdtool score --maps DIR`` writes (``dsdtool.scoring.MapWriter``): map sets
+``DIR/<group>/`` (``<group>`` = the I2I layer, e.g. ``X3``) holding ``index.csv`` (row, key,
+file; optionally ``pred``, a float16 .npy of the I2I disparity), one float16 ``<row>.npy``
+uncertainty map (H, W) per sample and ``colour_scale.json``. The image (X0) and the MDE
+disparity (X_N) come from the feature cache the maps were made from, found through
+``maps.json`` (key ``cache``) in the map set or the scores file's run log
+(``<scores>.runs.jsonl``, whose records name the cache and the ``--maps`` folder).
+
+Anything missing (no map set, no cache, keys that no longer match) skips that strip with a
+logged message; it never fails the plots command.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from dsdtool.errors import DsdError
+from dsdtool.report.figures import new_figure, save_png
+from dsdtool.report.tables import i2i_variant, ref_text, slug
+
+log = logging.getLogger(__name__)
+
+INDEX_FILE = "index.csv"
+MAPS_META_FILE = "maps.json"
+SCALE_FILE = "colour_scale.json"
+
+
+@dataclass(frozen=True)
+class MapSet:
+    """One folder of per-sample maps and where its images and disparities come from."""
+
+    folder: Path
+    group: str
+    index: pd.DataFrame
+    cache: Path
+    detector: str | None
+
+
+def find_map_sets(root: Path) -> list[Path]:
+    """Folders at or below ``root`` holding an ``index.csv`` of maps, sorted."""
+    root = Path(root)
+    if not root.is_dir():
+        return []
+    return sorted({p.parent for p in root.rglob(INDEX_FILE)})
+
+
+def _run_records(scores: Path | None) -> list[dict]:
+    if scores is None:
+        return []
+    log_path = Path(scores).with_name(Path(scores).name + ".runs.jsonl")
+    if not log_path.is_file():
+        return []
+    out = []
+    for line in log_path.read_text().splitlines():
+        try:
+            rec = json.loads(line)
+        except json.JSONDecodeError:
+            continue
+        if isinstance(rec, dict):
+            out.append(rec)
+    return out
+
+
+def _same(a, b: Path) -> bool:
+    try:
+        return a is not None and Path(a).resolve() == b.resolve()
+    except OSError:
+        return False
+
+
+def _locate_cache(folder: Path, records: list[dict]) -> tuple[Path | None, str | None]:
+    """The cache (and detector) the maps in ``folder`` were made from; (None, None) if unknown."""
+    meta = folder / MAPS_META_FILE
+    if meta.is_file():
+        try:
+            m = json.loads(meta.read_text())
+            if m.get("cache"):
+                return Path(m["cache"]), m.get("detector")
+        except (json.JSONDecodeError, AttributeError):
+            log.info("%s: not readable JSON; looking in the scores run log instead", meta)
+    # The latest run that wrote into this folder (or its parent, MapWriter.child) made the maps.
+    for rec in reversed(records):
+        cfg = rec.get("config") or {}
+        maps = cfg.get("maps")
+        if maps and (_same(maps, folder) or _same(maps, folder.parent)) and (rec.get("cache") or cfg.get("cache")):
+            return Path(rec.get("cache") or cfg["cache"]), rec.get("detector") or cfg.get("detector")
+    return None, None
+
+
+def load_map_sets(root: Path, scores: Path | None) -> list[MapSet]:
+    """Every readable map set under ``root`` whose cache is known; skips the rest with a log line."""
+    records = _run_records(scores)
+    out = []
+    for folder in find_map_sets(root):
+        try:
+            index = pd.read_csv(folder / INDEX_FILE)
+        except (pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError) as exc:
+            log.info("%s: unreadable (%s); example strip skipped", folder / INDEX_FILE, exc)
+            continue
+        if not {"row", "key", "file"} <= set(index.columns) or index.empty:
+            log.info("%s: expected columns row, key, file and at least one row; example strip skipped",
+                     folder / INDEX_FILE)
+            continue
+        cache, detector = _locate_cache(folder, records)
+        if cache is None:
+            log.info("%s: cannot tell which feature cache these maps come from (no %s, no matching run in "
+                     "the scores run log); example strip skipped", folder, MAPS_META_FILE)
+            continue
+        out.append(MapSet(folder, folder.name, index, cache, detector))
+    return out
+
+
+def _pick(index: pd.DataFrame, scores: pd.DataFrame | None, n: int) -> tuple[pd.DataFrame, np.ndarray | None]:
+    """``n`` index rows spread evenly over the score ranks (lowest .. highest), with their scores."""
+    if scores is not None and not scores.empty:
+        by_key = scores.drop_duplicates("key").set_index("key")["score"]
+        have = index[index["key"].isin(by_key.index)].copy()
+        if not have.empty:
+            have["score"] = by_key.loc[have["key"]].to_numpy()
+            have = have.sort_values(["score", "row"], kind="stable").reset_index(drop=True)
+            pos = np.unique(np.linspace(0, len(have) - 1, min(n, len(have))).round().astype(int))
+            sel = have.iloc[pos]
+            return sel, sel["score"].to_numpy()
+    sel = index.sort_values("row").head(n)
+    return sel, None
+
+
+def _strip_data(ms: MapSet, df: pd.DataFrame | None, id_ref, ood_refs, aggregate: str, n: int):
+    """Everything one strip draws, read up front; None (logged) when it cannot be drawn."""
+    from dsdtool.cache import FeatureCache
+
+    try:
+        cache = FeatureCache.open(ms.cache)
+    except (DsdError, OSError) as exc:
+        log.info("%s: its cache %s cannot be opened (%s); example strip skipped", ms.folder, ms.cache, exc)
+        return None
+    try:
+        ref = (str(cache.attrs.get("dataset", "")), str(cache.attrs.get("split", "")))
+        wanted = ([id_ref] if id_ref else []) + list(ood_refs)
+        if wanted and ref not in wanted:
+            log.info("%s: maps of %s, not one of the --id/--ood splits; example strip skipped", ms.folder, ref_text(ref))
+            return None
+        rows = ms.index["row"].to_numpy()
+        if rows.min() < 0 or rows.max() >= cache.n or any(cache.keys[int(r)] != k for r, k in zip(rows, ms.index["key"], strict=True)):
+            log.info("%s: its keys no longer match %s (a later run wrote other maps into the same --maps "
+                     "folder?); example strip skipped", ms.folder, ms.cache)
+            return None
+        sc = None
+        if df is not None and ms.detector:
+            sub = df[(df["dataset"] == ref[0]) & (df["split"] == ref[1]) & (df["detector"] == ms.detector)]
+            var = i2i_variant(int(ms.group[1:]), aggregate) if ms.group[:1] == "X" and ms.group[1:].isdigit() else None
+            if var is not None and (sub["variant"] == var).any():
+                sub = sub[sub["variant"] == var]
+            elif not sub.empty:
+                sub = sub[sub["variant"] == sorted(sub["variant"].unique())[0]]
+            sc = sub
+        picked, picked_scores = _pick(ms.index, sc, n)
+        samples = []
+        for r in picked.itertuples(index=False):
+            unc_path = ms.folder / str(r.file)
+            if not unc_path.is_file():
+                log.info("%s: missing; example strip of %s skipped", unc_path, ms.folder)
+                return None
+            unc = np.load(unc_path).astype(np.float32)
+            image = np.transpose(cache.read("X0", int(r.row)), (1, 2, 0)).clip(0, 1) if "X0" in cache.layers else None
+            disp = cache.read("disp", int(r.row))[0]
+            pred = None
+            pred_file = getattr(r, "pred", None)
+            if isinstance(pred_file, str) and (ms.folder / pred_file).is_file():
+                pred = np.load(ms.folder / pred_file).astype(np.float32)
+            samples.append({"key": str(r.key), "image": image, "disp": disp, "pred": pred, "unc": unc})
+    finally:
+        cache.close()
+    vmax = None
+    if (ms.folder / SCALE_FILE).is_file():
+        try:
+            vmax = float(json.loads((ms.folder / SCALE_FILE).read_text())["vmax"])
+        except (json.JSONDecodeError, KeyError, TypeError, ValueError):
+            vmax = None
+    if not vmax or vmax <= 0:
+        vmax = float(np.percentile(np.concatenate([s["unc"].ravel() for s in samples]), 99.0)) or 1.0
+    if samples[0]["image"] is None:
+        log.info("%s: the cache stores no X0, so the strip shows no input image", ms.cache)
+    if all(s["pred"] is None for s in samples):
+        log.info("%s: no I2I disparity files (index.csv column pred), so the strip shows X_N and the map only",
+                 ms.folder)
+    return {"ref": ref, "samples": samples, "scores": picked_scores, "vmax": vmax, "group": ms.group,
+            "detector": ms.detector or "?"}
+
+
+def draw_strip(path: Path, data: dict, *, dpi: int) -> Path:
+    """Rows of samples; columns image | MDE disparity | I2I disparity | uncertainty map."""
+    samples = data["samples"]
+    cols = []
+    if samples[0]["image"] is not None:
+        cols.append(("image (X0)", "image"))
+    cols.append(("MDE disparity X_N", "disp"))
+    if any(s["pred"] is not None for s in samples):
+        cols.append(("I2I disparity", "pred"))
+    cols.append((f"uncertainty |X_N - I2I| ({data['group']})", "unc"))
+    h, w = samples[0]["unc"].shape
+    panel_w = 2.8
+    panel_h = panel_w * h / w + 0.35
+    fig = new_figure(panel_w * len(cols) + 0.6, panel_h * len(samples) + 0.4, dpi)
+    axes = np.atleast_2d(fig.subplots(len(samples), len(cols), squeeze=False))
+    dmax = max(float(np.max(s["disp"])) for s in samples) or 1.0
+    im = None
+    for i, s in enumerate(samples):
+        for j, (title, name) in enumerate(cols):
+            ax = axes[i, j]
+            ax.set_axis_off()
+            v = s[name]
+            if v is None:
+                continue
+            if name == "image":
+                ax.imshow(v, interpolation="nearest")
+            elif name == "unc":
+                im = ax.imshow(v, cmap="inferno", vmin=0.0, vmax=data["vmax"], interpolation="nearest")
+            else:
+                ax.imshow(v, cmap="magma", vmin=0.0, vmax=dmax, interpolation="nearest")
+            if i == 0:
+                ax.set_title(title, fontsize=8)
+        label = s["key"] if data["scores"] is None else f"{s['key']}  score {data['scores'][i]:.4g}"
+        axes[i, 0].text(0.0, -0.04, label, transform=axes[i, 0].transAxes, fontsize=6, va="top")
+    if im is not None:
+        fig.colorbar(im, ax=axes[:, -1].tolist(), shrink=0.8, label="|X_N - I2I(X_i)|")
+    fig.suptitle(f"{ref_text(data['ref'])}: {data['detector']} {data['group']}", fontsize=9)
+    return save_png(fig, path)
+
+
+def plot_examples(root: Path, *, df: pd.DataFrame | None, scores: Path | None, id_ref, ood_refs,
+                  aggregate: str = "mean", n_examples: int = 4) -> list[tuple[str, Callable]]:
+    """[(file name, draw(path, dpi=...))] of the example strips under ``root``; [] if none."""
+    root = Path(root)
+    if not root.is_dir():
+        log.info("--examples %s: no such folder (write one with `dsdtool score --maps DIR`); "
+                 "example strips skipped", root)
+        return []
+    sets = load_map_sets(root, scores)
+    if not sets:
+        log.info("--examples %s: no map set with a known cache; example strips skipped", root)
+        return []
+    jobs, names = [], set()
+    for ms in sets:
+        data = _strip_data(ms, df, id_ref, ood_refs, aggregate, n_examples)
+        if data is None:
+            continue
+        name = f"examples__{slug(ref_text(data['ref']))}__{slug(data['detector'])}-{slug(ms.group)}.png"
+        if name in names:
+            log.info("%s: a second map set of %s %s; example strip skipped", ms.folder, ref_text(data["ref"]), ms.group)
+            continue
+        names.add(name)
+        jobs.append((name, lambda path, *, dpi, _d=data: draw_strip(path, _d, dpi=dpi)))
+    return jobs

@@ -1,0 +1,28 @@
+"""Figure plumbing shared by the plots: an Agg canvas per figure and deterministic PNGs."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+
+def new_figure(width_in: float, height_in: float, dpi: int):
+    """A matplotlib Figure on its own Agg canvas (no pyplot, no global backend state)."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(width_in, height_in), dpi=dpi, layout="constrained")
+    FigureCanvasAgg(fig)
+    return fig
+
+
+def save_png(fig, path: Path) -> Path:
+    """Write ``fig`` as PNG without Software/date metadata, so the same input gives the same bytes."""
+    fig.savefig(path, format="png", metadata={"Software": None})
+    return path
+
+
+def colour(i: int):
+    """The i-th colour of the tab10 cycle."""
+    from matplotlib import colormaps
+
+    return colormaps["tab10"](i % 10)

@@ -1,0 +1,654 @@
+"""Report tables: per-layer (Table S1) and per-method (Table S2) OOD tables, metric-CSV tables.
+
+This module owns the table column names and their order. The table functions return
+fractions (as the metrics API does); the files written by :func:`write_tables` hold
+percentages for the OOD and fraction columns, as the seeds print them (docs/report.md).
+
+Rows of the per-layer table are the I2I variants ``X{i}-{aggregate}`` (i = 0..4) of detector
+``i2i``; rows of the per-method table are ``ts, lr, ssd, vae, i2i`` (the Table S2 order), then
+any other detector found in the scores, alphabetically.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import math
+import re
+import zlib
+from collections import defaultdict
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from dsdtool.config import ReportTablesConfig, write_config
+from dsdtool.errors import ScoresError
+from dsdtool.evaluate import ood_table
+from dsdtool.metrics.depth import DEPTH_KEYS
+from dsdtool.metrics.ood import OOD_KEYS
+from dsdtool.metrics.stereo import STEREO_KEYS
+from dsdtool.progress import track
+from dsdtool.report.bootstrap import bootstrap_ood_metrics
+from dsdtool.report.staging import StagedFolder
+from dsdtool.scores import read_scores, select
+
+log = logging.getLogger(__name__)
+
+# --- column names and order -----------------------------------------------------------------
+
+OOD_COLUMNS = ("FPR", "DTERR", "AUROC", "AUIN", "AUOUT")  # Table S1 / S2 headers
+METRIC_KEY = dict(zip(OOD_COLUMNS, OOD_KEYS, strict=True))  # FPR -> FPR95, DTERR -> DERR
+LOWER_IS_BETTER = frozenset({"FPR", "DTERR"})
+ROW_COLUMNS = ("id", "ood", "row", "detector", "variant", "n_id", "n_ood")
+LAYERS = tuple(f"X{i}" for i in range(5))
+METHOD_ORDER = ("ts", "lr", "ssd", "vae", "i2i")  # Table S2: [29], [35], [32], [33], ours
+I2I = "i2i"
+# The variant a per-method row shows when a detector writes several (override with --variant).
+DEFAULT_VARIANTS = {"ssd": "contrastive"}  # SSD's own method; "pooled" is an ablation
+
+
+def ci_columns(col: str) -> tuple[str, str]:
+    """Names of the lower / upper bootstrap-interval columns of metric ``col``."""
+    return f"{col}_lo", f"{col}_hi"
+
+
+def std_column(col: str) -> str:
+    """Name of the std-over-runs column of metric ``col``."""
+    return f"{col}_std"
+
+
+def i2i_variant(layer: int, aggregate: str) -> str:
+    """The I2I variant name of layer ``layer`` aggregated by ``aggregate`` (e.g. X3-mean)."""
+    return f"X{layer}-{aggregate}"
+
+
+def ref_text(ref: tuple[str, str]) -> str:
+    """``DATASET:SPLIT`` of a split reference."""
+    return f"{ref[0]}:{ref[1]}"
+
+
+def slug(text: str) -> str:
+    """A file-name-safe form of ``text`` (``:`` and other odd characters become ``-``)."""
+    return re.sub(r"[^A-Za-z0-9._-]+", "-", text).strip("-") or "x"
+
+
+def pair_name(id_ref: tuple[str, str], ood_ref: tuple[str, str]) -> str:
+    """The file-name stem of an (ID, OOD) pair, e.g. ``kitti-test__ddad-val``."""
+    return f"{slug(ref_text(id_ref))}__{slug(ref_text(ood_ref))}"
+
+
+# --- which rows ------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class RowSpec:
+    """One table row: its label and the (detector, variant) whose scores it evaluates."""
+
+    label: str
+    detector: str
+    variant: str
+
+
+def pair_counts(df: pd.DataFrame, id_ref, ood_ref, source) -> tuple[pd.DataFrame, pd.DataFrame, dict]:
+    """ID rows, OOD rows and {(detector, variant): (n_id, n_ood)} over both splits."""
+    id_rows = select(df, *id_ref, path=source)
+    ood_rows = select(df, *ood_ref, path=source)
+    n_id = id_rows.groupby(["detector", "variant"]).size()
+    n_ood = ood_rows.groupby(["detector", "variant"]).size()
+    keys = sorted(set(n_id.index) | set(n_ood.index))
+    counts = {k: (int(n_id.get(k, 0)), int(n_ood.get(k, 0))) for k in keys}
+    return id_rows, ood_rows, counts
+
+
+def check_both_classes(rows: list[RowSpec], counts: dict, id_ref, ood_ref, source) -> None:
+    for r in rows:
+        n_id, n_ood = counts.get((r.detector, r.variant), (0, 0))
+        if n_id == 0 or n_ood == 0:
+            have, miss = (ood_ref, id_ref) if n_id == 0 else (id_ref, ood_ref)
+            raise ScoresError(
+                f"{source or 'scores'}: detector {r.detector}/{r.variant} has {max(n_id, n_ood)} scores "
+                f"on {ref_text(have)} but none on {ref_text(miss)}, so it has only one class of samples; "
+                f"score {ref_text(miss)} with that detector too, or drop its rows"
+            )
+
+
+def layer_rows(counts: dict, aggregate: str, *, pair: str = "", source=None) -> list[RowSpec]:
+    """Rows X0..X4 of the per-layer table (the I2I variants present); [] when no i2i scores."""
+    have = sorted(v for d, v in counts if d == I2I)
+    if not have:
+        return []
+    rows = [RowSpec(f"X{i}", I2I, i2i_variant(i, aggregate)) for i in range(len(LAYERS))
+            if i2i_variant(i, aggregate) in have]
+    if not rows:
+        raise ScoresError(
+            f"{source or 'scores'}: detector i2i has no variant X0-{aggregate}..X4-{aggregate} on {pair}; "
+            f"it has {', '.join(have)}; pick --aggregate from those suffixes"
+        )
+    return rows
+
+
+def method_rows(counts: dict, layer: int, aggregate: str, variants: dict[str, str] | None = None,
+                *, pair: str = "", source=None) -> list[RowSpec]:
+    """Rows of the per-method table, one per detector (or per variant where no default applies).
+
+    The variant of a detector: ``variants[detector]`` if given; for ``i2i`` X{layer}-{aggregate};
+    the only variant where there is one; its DEFAULT_VARIANTS entry; else X{layer}-{aggregate}
+    or ``aggregate`` if present;
+    else every variant gets its own row, labelled ``detector (variant)``.
+    """
+    variants = dict(variants or {})
+    by_det: dict[str, list[str]] = defaultdict(list)
+    for det, var in counts:
+        by_det[det].append(var)
+    for det in variants:
+        if det not in by_det:
+            raise ScoresError(
+                f"--variant {det}={variants[det]}: detector {det!r} has no scores on {pair}; "
+                f"the detectors there are {', '.join(sorted(by_det))}"
+            )
+    order = [d for d in METHOD_ORDER if d in by_det] + sorted(d for d in by_det if d not in METHOD_ORDER)
+    rows: list[RowSpec] = []
+    for det in order:
+        have = sorted(by_det[det])
+        want = i2i_variant(layer, aggregate)
+        if det in variants or det == I2I:
+            choice = variants.get(det, want)
+            if choice not in have:
+                fix = "pick one with --variant" if det in variants else "pick --layer/--aggregate or --variant i2i=..."
+                raise ScoresError(
+                    f"{source or 'scores'}: detector {det} has no variant {choice!r} on {pair}; "
+                    f"it has {', '.join(have)}; {fix}"
+                )
+            rows.append(RowSpec(det, det, choice))
+        elif len(have) == 1:
+            rows.append(RowSpec(det, det, have[0]))
+        elif DEFAULT_VARIANTS.get(det) in have:
+            rows.append(RowSpec(det, det, DEFAULT_VARIANTS[det]))
+        elif want in have or aggregate in have:
+            rows.append(RowSpec(det, det, want if want in have else aggregate))
+        else:
+            rows.extend(RowSpec(f"{det} ({v})", det, v) for v in have)
+    return rows
+
+
+# --- OOD tables ------------------------------------------------------------------------------
+
+
+def _cell_seed(seed: int, id_ref, ood_ref, spec: RowSpec) -> int:
+    # Seeded per cell by name, so adding a detector never changes another cell's interval.
+    tag = zlib.crc32(f"{ref_text(id_ref)}|{ref_text(ood_ref)}|{spec.detector}|{spec.variant}".encode())
+    return int(np.random.SeedSequence([int(seed), tag]).generate_state(1)[0])
+
+
+def _ood_rows_table(id_ref, ood_ref, rows: list[RowSpec], id_rows, ood_rows, counts, *,
+                    convention: str, bootstrap: int, ci: float, seed: int, source) -> pd.DataFrame:
+    """The table of ``rows`` for one pair: ROW_COLUMNS, OOD_COLUMNS (fractions), spreads."""
+    check_both_classes(rows, counts, id_ref, ood_ref, source)
+    wanted = pd.MultiIndex.from_tuples([(r.detector, r.variant) for r in rows])
+    sub = pd.concat([id_rows, ood_rows], ignore_index=True)
+    sub = sub[pd.MultiIndex.from_frame(sub[["detector", "variant"]]).isin(wanted)]
+    point = ood_table(sub, id_ref, [ood_ref], convention=convention, source=source)
+    point = point.set_index(["detector", "variant"])
+    out = []
+    for r in rows:
+        p = point.loc[(r.detector, r.variant)]
+        rec = {"id": ref_text(id_ref), "ood": ref_text(ood_ref), "row": r.label,
+               "detector": r.detector, "variant": r.variant,
+               "n_id": int(p["n_id"]), "n_ood": int(p["n_ood"])}
+        rec.update({c: float(p[METRIC_KEY[c]]) for c in OOD_COLUMNS})
+        if bootstrap:
+            sel_id = id_rows[(id_rows["detector"] == r.detector) & (id_rows["variant"] == r.variant)]
+            sel_ood = ood_rows[(ood_rows["detector"] == r.detector) & (ood_rows["variant"] == r.variant)]
+            boot = bootstrap_ood_metrics(sel_id["score"].to_numpy(), sel_ood["score"].to_numpy(),
+                                         n_boot=bootstrap, seed=_cell_seed(seed, id_ref, ood_ref, r),
+                                         convention=convention)
+            lo, hi = np.percentile(boot, [50 * (1 - ci), 50 * (1 + ci)], axis=0)
+            for j, c in enumerate(OOD_COLUMNS):
+                rec[ci_columns(c)[0]], rec[ci_columns(c)[1]] = float(lo[j]), float(hi[j])
+        out.append(rec)
+    table = pd.DataFrame(out)
+    if bootstrap:
+        table["n_boot"] = int(bootstrap)
+        table["ci"] = float(ci)
+    table["convention"] = convention
+    return table
+
+
+def layer_table(df: pd.DataFrame, id_ref, ood_ref, *, aggregate: str = "mean",
+                convention: str = "dsdtool", bootstrap: int = 0, ci: float = 0.95, seed: int = 0,
+                source=None) -> pd.DataFrame | None:
+    """Table S1 for one (ID, OOD) pair: rows X0..X4 of detector i2i; None if no i2i scores.
+
+    Args:
+        df: scores rows (``read_scores``); id_ref / ood_ref: (dataset, split).
+        bootstrap: resamples for percentile intervals (0 = none), at coverage ``ci``.
+
+    Returns:
+        ROW_COLUMNS + OOD_COLUMNS as fractions (+ ``*_lo``/``*_hi``, ``n_boot``, ``ci``), convention.
+    """
+    id_rows, ood_rows, counts = pair_counts(df, id_ref, ood_ref, source)
+    pair = f"{ref_text(id_ref)} vs {ref_text(ood_ref)}"
+    rows = layer_rows(counts, aggregate, pair=pair, source=source)
+    if not rows:
+        return None
+    return _ood_rows_table(id_ref, ood_ref, rows, id_rows, ood_rows, counts, convention=convention,
+                           bootstrap=bootstrap, ci=ci, seed=seed, source=source)
+
+
+def method_table(df: pd.DataFrame, id_ref, ood_ref, *, layer: int = 3, aggregate: str = "mean",
+                 variants: dict[str, str] | None = None, convention: str = "dsdtool",
+                 bootstrap: int = 0, ci: float = 0.95, seed: int = 0, source=None) -> pd.DataFrame:
+    """Table S2 for one (ID, OOD) pair: ts, lr, ssd, vae, i2i at ``layer``, then other detectors.
+
+    Returns the same columns as :func:`layer_table` (fractions).
+    """
+    id_rows, ood_rows, counts = pair_counts(df, id_ref, ood_ref, source)
+    pair = f"{ref_text(id_ref)} vs {ref_text(ood_ref)}"
+    rows = method_rows(counts, layer, aggregate, variants, pair=pair, source=source)
+    return _ood_rows_table(id_ref, ood_ref, rows, id_rows, ood_rows, counts, convention=convention,
+                           bootstrap=bootstrap, ci=ci, seed=seed, source=source)
+
+
+def runs_table(tables: list[pd.DataFrame], sources: list) -> pd.DataFrame:
+    """Mean ± sample std (ddof=1) over runs of the same table computed on each run's scores.
+
+    Args:
+        tables: one table per run (as :func:`layer_table` returns), rows in the same order.
+        sources: the run files, for error messages.
+
+    Returns:
+        ROW_COLUMNS + OOD_COLUMNS (means) + ``*_std`` + ``n_runs`` + convention.
+    """
+    key = ["id", "ood", "row", "detector", "variant"]
+    first = tables[0]
+    ref = set(map(tuple, first[key].to_numpy()))
+    for t, src in zip(tables[1:], sources[1:], strict=True):
+        got = set(map(tuple, t[key].to_numpy()))
+        if got != ref:
+            diff = sorted(ref ^ got)[0]
+            where = src if diff in ref else sources[0]
+            raise ScoresError(
+                f"{where}: run lacks table row {diff[2]} ({diff[3]}/{diff[4]}) for {diff[0]} vs {diff[1]} "
+                "that another run has; every run must score the same detectors on the same splits"
+            )
+    stacked = pd.concat(tables, ignore_index=True)
+    grouped = stacked.groupby(key, sort=False)
+    mean = grouped[list(OOD_COLUMNS)].mean()
+    std = grouped[list(OOD_COLUMNS)].std(ddof=1)
+    out = first[key + ["n_id", "n_ood"]].copy()
+    idx = pd.MultiIndex.from_frame(out[key])
+    for c in OOD_COLUMNS:
+        out[c] = mean.loc[idx, c].to_numpy()
+    for c in OOD_COLUMNS:
+        out[std_column(c)] = std.loc[idx, c].to_numpy()
+    out["n_runs"] = len(tables)
+    out["convention"] = first["convention"].iloc[0]
+    return out.reset_index(drop=True)
+
+
+# --- metric CSV tables (depth, stereo, scale) --------------------------------------------------
+
+# name -> (kind, lower_is_better); "fraction" columns are shown as %, the others as is.
+METRIC_FORMATS: dict[str, tuple[str, bool]] = {
+    **{k: ("error", True) for k in ("abs_rel", "sq_rel", "rmse", "rmse_log", "log10", "silog")},
+    **{k: ("fraction", False) for k in ("a1", "a2", "a3")},
+    "EPE": ("error", True),
+    **{k: ("fraction", True) for k in ("D1", "D1_bg", "D1_fg", "Thres1", "Thres2", "Thres3")},
+    "density": ("fraction", False),  # stereo: valid predictions / ground-truth pixels
+    "scale_err_median": ("error", True),  # uav: median |scale / GT-median scale - 1|
+}
+KIND_METRICS: dict[str, tuple[str, ...]] = {
+    "depth": (*DEPTH_KEYS, "log10", "silog"),
+    "stereo": (*STEREO_KEYS, "D1_bg", "D1_fg", "density"),
+    "scale": (*DEPTH_KEYS, "scale_err_median"),
+}
+# Timing columns count as metrics of every kind: *_ms (t_match_ms, mean_ms, p90_ms) and
+# seconds named runtime_s / time_s / t_<stage>_s.
+TIME_MS_PATTERN = re.compile(r"^\w+_ms$")
+TIME_S_PATTERN = re.compile(r"^(?:runtime|time|t_\w+|\w+_time)_s$")
+KIND_SOURCES = {
+    "depth": "`dsdtool eval depth --out` (depth_metrics.csv)",
+    "stereo": "`dsdtool eval stereo --out` (stereo_metrics.csv)",
+    "scale": "`dsdtool uav eval --out` (metrics.csv, timing.csv)",
+}
+# Best / second best are marked within the groups of these columns (those present).
+MARK_GROUP_COLUMNS = ("dataset", "split", "sequence", "stage")
+DECIMALS = {"fraction": 2, "error": 4, "time_ms": 1, "time_s": 4}
+
+
+def metric_format(column: str, kind: str) -> tuple[str, bool] | None:
+    """(format kind, lower is better) of a metric column of a ``kind`` table; None if not one."""
+    if column in KIND_METRICS[kind]:
+        return METRIC_FORMATS[column]
+    if TIME_MS_PATTERN.match(str(column)):
+        return ("time_ms", True)
+    if TIME_S_PATTERN.match(str(column)):
+        return ("time_s", True)
+    return None
+
+
+def summary_rows(df: pd.DataFrame) -> pd.DataFrame:
+    """The summary rows of a metrics CSV that also lists every image.
+
+    stereo_metrics.csv: rows whose ``row`` is not ``image`` (per_image_mean, pooled);
+    depth_metrics.csv: the rows whose ``key`` is ``mean``. Other files are kept whole.
+    """
+    if "row" in df.columns:
+        per_image = df["row"].astype(str) == "image"
+        if per_image.any() and not per_image.all():
+            return df[~per_image].reset_index(drop=True)
+    if "key" in df.columns:
+        mean = df["key"].astype(str) == "mean"
+        if mean.any() and not mean.all():
+            return df[mean].reset_index(drop=True)
+    return df
+
+
+def _read_metric_csv(path: Path, kind: str) -> pd.DataFrame:
+    path = Path(path)
+    expected = ", ".join(KIND_METRICS[kind])
+    if not path.is_file():
+        raise ScoresError(f"{path}: {kind} metrics CSV not found; write it with {KIND_SOURCES[kind]}")
+    try:
+        df = pd.read_csv(path)
+    except (pd.errors.ParserError, UnicodeDecodeError, pd.errors.EmptyDataError) as exc:
+        raise ScoresError(f"{path}: not a readable CSV ({exc}); expected a header row with {expected}") from None
+    if df.empty:
+        raise ScoresError(f"{path}: has a header but no rows; expected one row per evaluated setting")
+    if any(str(c).startswith("Unnamed:") for c in df.columns):
+        raise ScoresError(f"{path}: a header cell is empty; every column needs a name (metrics {expected})")
+    if df.columns.duplicated().any():
+        raise ScoresError(f"{path}: column names repeat ({', '.join(map(str, df.columns))}); each must be unique")
+    metrics = [c for c in df.columns if metric_format(c, kind) is not None]
+    if not metrics:
+        raise ScoresError(
+            f"{path}: no {kind} metric column; found {', '.join(map(str, df.columns))}, expected at "
+            f"least one of {expected} or a timing column such as mean_ms (as {KIND_SOURCES[kind]} writes; see docs/report.md)"
+        )
+    for c in metrics:
+        vals = pd.to_numeric(df[c], errors="coerce")
+        bad = vals.isna() & df[c].notna()
+        if bad.any():
+            row = int(np.flatnonzero(bad.to_numpy())[0])
+            raise ScoresError(
+                f"{path}: line {row + 2}: column {c} holds {df[c].iloc[row]!r}, expected a number "
+                "(an empty cell is allowed for a missing value)"
+            )
+        df[c] = vals.astype(float)
+    out = summary_rows(df)
+    if len(out) > 200:
+        log.warning("%s: %d rows in the %s table; a per-image or per-frame file? the summary CSV reads better",
+                    path, len(out), kind)
+    return out
+
+
+def metric_csv_table(paths, kind: str) -> pd.DataFrame:
+    """The rows of one or more metric CSVs of ``kind`` (depth, stereo, scale), values as in the files.
+
+    With several files a leading ``source`` column (the file name) tells their rows apart.
+    Fractions stay fractions here; :func:`write_tables` shows them as %.
+    """
+    if kind not in KIND_METRICS:
+        raise ValueError(f"unknown metric table kind {kind!r}; one of {', '.join(KIND_METRICS)}")
+    paths = [Path(p) for p in paths]
+    frames = [_read_metric_csv(p, kind) for p in paths]
+    if len(frames) == 1:
+        return frames[0]
+    names = [p.name for p in paths]
+    if len(set(names)) < len(names):
+        names = [str(p) for p in paths]
+    for f, n in zip(frames, names, strict=True):
+        f.insert(0, "source", n)
+    return pd.concat(frames, ignore_index=True, sort=False)
+
+
+def metric_tables(paths, kind: str) -> list[tuple[str, pd.DataFrame]]:
+    """[(file stem, table)]: files with the same columns share one table, other shapes get their own.
+
+    One shape gives the stem ``kind`` (e.g. ``depth``); several give ``kind__<first file stem>``
+    (e.g. ``scale__metrics`` and ``scale__timing`` from uav eval's metrics.csv and timing.csv).
+    """
+    paths = [Path(p) for p in paths]
+    shapes: dict[tuple, list[Path]] = {}
+    for p in paths:
+        shapes.setdefault(tuple(_read_metric_csv(p, kind).columns), []).append(p)
+    if len(shapes) == 1:
+        return [(kind, metric_csv_table(paths, kind))]
+    out, stems = [], set()
+    for group in shapes.values():
+        stem = f"{kind}__{slug(group[0].stem)}"
+        while stem in stems:
+            stem += "_"
+        stems.add(stem)
+        out.append((stem, metric_csv_table(group, kind)))
+    return out
+
+
+# --- formatting ------------------------------------------------------------------------------
+
+
+def _marks(values: np.ndarray, lower_better: bool) -> list[str | None]:
+    """'best' / 'second' per value (ties share a mark); best needs 2 rows, second needs 3."""
+    ok = np.isfinite(values)
+    out: list[str | None] = [None] * len(values)
+    if ok.sum() < 2:
+        return out
+    distinct = np.unique(values[ok])
+    if not lower_better:
+        distinct = distinct[::-1]
+    for i, v in enumerate(values):
+        if ok[i] and v == distinct[0]:
+            out[i] = "best"
+        elif ok[i] and ok.sum() >= 3 and len(distinct) > 1 and v == distinct[1]:
+            out[i] = "second"
+    return out
+
+
+def _wrap(text: str, mark: str | None) -> str:
+    if mark == "best":
+        return f"**{text}**"
+    if mark == "second":
+        return f"<ins>{text}</ins>"
+    return text
+
+
+def _md_escape(text: str) -> str:
+    return str(text).replace("|", "\\|")
+
+
+def markdown_grid(headers: list[str], rows: list[list[str]], align: list[str]) -> str:
+    """A pipe table; ``align`` holds 'l' or 'r' per column."""
+    rule = ["---:" if a == "r" else "---" for a in align]
+    lines = ["| " + " | ".join(map(_md_escape, headers)) + " |", "| " + " | ".join(rule) + " |"]
+    lines += ["| " + " | ".join(map(_md_escape, r)) + " |" for r in rows]
+    return "\n".join(lines)
+
+
+def _pct(v: float) -> float:
+    return round(100.0 * v, 2)
+
+
+def ood_markdown(table: pd.DataFrame, *, title: str, label_header: str, show_variant: bool) -> str:
+    """Markdown of one pair's OOD table: %, 2 decimals, best **bold**, second <ins>underlined</ins>."""
+    arrows = {c: ("↓" if c in LOWER_IS_BETTER else "↑") for c in OOD_COLUMNS}
+    headers = [label_header] + (["variant"] if show_variant else []) + [c + arrows[c] for c in OOD_COLUMNS]
+    shown = {c: np.array([_pct(v) for v in table[c]]) for c in OOD_COLUMNS}
+    marks = {c: _marks(shown[c], c in LOWER_IS_BETTER) for c in OOD_COLUMNS}
+    boot = ci_columns("FPR")[0] in table.columns
+    runs = std_column("FPR") in table.columns
+    body = []
+    for i, r in enumerate(table.itertuples(index=False)):
+        cells = [r.row] + ([r.variant] if show_variant else [])
+        for c in OOD_COLUMNS:
+            text = _wrap(f"{shown[c][i]:.2f}", marks[c][i])
+            if boot:
+                lo, hi = table[ci_columns(c)[0]].iloc[i], table[ci_columns(c)[1]].iloc[i]
+                text += f" [{100 * lo:.2f}, {100 * hi:.2f}]"
+            if runs:
+                sd = table[std_column(c)].iloc[i]
+                text += f" ± {100 * sd:.2f}"
+            cells.append(text)
+        body.append(cells)
+    grid = markdown_grid(headers, body, ["l"] * (len(headers) - len(OOD_COLUMNS)) + ["r"] * len(OOD_COLUMNS))
+    n_id = sorted(set(table["n_id"]))
+    n_ood = sorted(set(table["n_ood"]))
+    notes = [f"Values in %. FPR = FPR at 95 % TPR, DTERR = detection error (convention "
+             f"{table['convention'].iloc[0]}). Best **bold**, second best <ins>underlined</ins> "
+             "(↓ lower is better, ↑ higher)."]
+    notes.append(f"n_id = {', '.join(map(str, n_id))}; n_ood = {', '.join(map(str, n_ood))}.")
+    if boot:
+        notes.append(f"[lo, hi]: {100 * table['ci'].iloc[0]:.0f} % percentile bootstrap interval, "
+                     f"{int(table['n_boot'].iloc[0])} resamples of ID and OOD scores apart.")
+    if runs:
+        notes.append(f"Mean ± sample std over {int(table['n_runs'].iloc[0])} runs.")
+    return f"### {title}\n\n{grid}\n\n" + " ".join(notes) + "\n"
+
+
+def _fmt_plain(v) -> str:
+    """A non-metric cell: integers as integers, other numbers with 4 significant digits."""
+    if v is None:
+        return "–"
+    if isinstance(v, float | np.floating):
+        if not math.isfinite(v):
+            return "–"
+        return str(int(v)) if float(v).is_integer() and abs(v) < 1e15 else f"{v:.4g}"
+    return str(v)
+
+
+def metric_markdown(table: pd.DataFrame, kind: str, *, title: str) -> str:
+    """Markdown of a metric-CSV table: fractions in %, errors with 3 decimals, best marked."""
+    fmt = {c: metric_format(c, kind) for c in table.columns}
+    known = [c for c in table.columns if fmt[c] is not None]
+    groups = [c for c in MARK_GROUP_COLUMNS if c in table.columns]
+    marks: dict[str, list[str | None]] = {c: [None] * len(table) for c in known}
+    shown: dict[str, np.ndarray] = {}
+    decimals = DECIMALS
+    for c in known:
+        vals = table[c].to_numpy(dtype=float)
+        shown[c] = np.round(100 * vals if fmt[c][0] == "fraction" else vals, decimals[fmt[c][0]])
+    # Missing group cells (a column only some files have) form their own group.
+    keys = pd.Series(["|".join("" if pd.isna(v) else str(v) for v in row)
+                      for row in table[groups].itertuples(index=False, name=None)] if groups else [""] * len(table))
+    for g in keys.unique():
+        idx = np.flatnonzero((keys == g).to_numpy())
+        for c in known:
+            for i, m in zip(idx, _marks(shown[c][idx], fmt[c][1]), strict=True):
+                marks[c][i] = m
+    headers, align = [], []
+    for c in table.columns:
+        if c in known:
+            k, lower = fmt[c]
+            headers.append(f"{c}{' %' if k == 'fraction' else ''}{'↓' if lower else '↑'}")
+            align.append("r")
+        else:
+            headers.append(str(c))
+            align.append("r" if pd.api.types.is_numeric_dtype(table[c]) else "l")
+    body = []
+    for i in range(len(table)):
+        cells = []
+        for c in table.columns:
+            v = table[c].iloc[i]
+            if c in known:
+                s = shown[c][i]
+                text = f"{s:.{decimals[fmt[c][0]]}f}" if np.isfinite(s) else "–"
+                cells.append(_wrap(text, marks[c][i]))
+            elif str(c).endswith("sha256") and isinstance(v, str) and len(v) > 12:
+                cells.append(v[:12] + "…")  # a checksum: its head identifies it, the CSV keeps it whole
+            else:
+                cells.append(_fmt_plain(v))
+        body.append(cells)
+    note = "Fractions (a1..a3, D1, ThresK, density) in %; errors as computed (rmse in m, EPE in px); "
+    note += "*_ms in ms, *_s in s. "
+    note += "Best **bold**, second best <ins>underlined</ins>"
+    note += f" within each {'/'.join(groups)}." if groups else "."
+    return f"### {title}\n\n{markdown_grid(headers, body, align)}\n\n{note}\n"
+
+
+def to_percent(table: pd.DataFrame, kind: str = "ood") -> pd.DataFrame:
+    """A copy with the fraction columns multiplied by 100 (what the CSV files hold)."""
+    out = table.copy()
+    if kind == "ood":
+        cols = [c for c in out.columns if c in OOD_COLUMNS or c.rsplit("_", 1)[0] in OOD_COLUMNS]
+    else:
+        cols = [c for c in out.columns if (metric_format(c, kind) or ("",))[0] == "fraction"]
+    for c in cols:
+        out[c] = 100.0 * out[c]
+    return out
+
+
+# --- the command ------------------------------------------------------------------------------
+
+
+def _ood_tables(cfg: ReportTablesConfig, quiet: bool) -> list[tuple[str, pd.DataFrame | None, pd.DataFrame]]:
+    """[(pair name, layer table or None, method table)] per OOD split, fractions."""
+    sources = [cfg.scores] if cfg.scores is not None else list(cfg.runs)
+    variants = dict(cfg.variants)
+    per_run = []
+    for src in sources:
+        df = read_scores(src)
+        pairs = []
+        for ood_ref in track(cfg.ood_refs, description=f"tables {Path(src).name}", quiet=quiet):
+            kw = dict(convention=cfg.convention, bootstrap=cfg.bootstrap, ci=cfg.ci, seed=cfg.seed, source=src)
+            lt = layer_table(df, cfg.id_ref, ood_ref, aggregate=cfg.aggregate, **kw)
+            mt = method_table(df, cfg.id_ref, ood_ref, layer=cfg.layer, aggregate=cfg.aggregate,
+                              variants=variants, **kw)
+            pairs.append((pair_name(cfg.id_ref, ood_ref), lt, mt))
+        per_run.append(pairs)
+    if len(per_run) == 1:
+        return per_run[0]
+    out = []
+    for j, (name, lt, _) in enumerate(per_run[0]):
+        lts = [run[j][1] for run in per_run]
+        if any((t is None) != (lt is None) for t in lts):
+            bad = sources[[t is None for t in lts].index(lt is not None)]
+            raise ScoresError(f"{bad}: i2i scores are missing in this run but present in another; "
+                              "every run must score the same detectors")
+        out.append((name, None if lt is None else runs_table(lts, sources),
+                    runs_table([run[j][2] for run in per_run], sources)))
+    return out
+
+
+def write_tables(cfg: ReportTablesConfig, *, quiet: bool = False) -> dict[str, Path]:
+    """Run ``report tables``: compute every table, then write CSV + Markdown into ``cfg.out``.
+
+    Everything is computed before anything is written, and files are staged beside ``cfg.out``
+    and moved in one by one, so a bad input leaves ``cfg.out`` untouched.
+
+    Returns:
+        {file name: path} of the written files (config.json included).
+    """
+    sections: list[tuple[str, str, pd.DataFrame, str]] = []  # (file stem, md, csv frame, kind)
+    if cfg.scores is not None or cfg.runs:
+        if len({pair_name(cfg.id_ref, o) for o in cfg.ood_refs}) < len(cfg.ood_refs):
+            raise ScoresError("--ood: the same OOD split is listed twice; list each once")
+        if cfg.bootstrap:
+            # Check every input with the fast point estimates first, so a bad input fails with
+            # its one-line error before a progress bar has started; only resampling shows a bar.
+            _ood_tables(dataclasses.replace(cfg, bootstrap=0), True)
+        for name, lt, mt in _ood_tables(cfg, quiet or not cfg.bootstrap):
+            id_txt, ood_txt = mt["id"].iloc[0], mt["ood"].iloc[0]
+            if lt is not None:
+                md = ood_markdown(lt, label_header="layer", show_variant=False,
+                                  title=f"Per layer (i2i, {cfg.aggregate}): ID {id_txt} · OOD {ood_txt}")
+                sections.append((f"ood_layers__{name}", md, lt, "ood"))
+            else:
+                log.info("no i2i scores for %s vs %s: per-layer table skipped", id_txt, ood_txt)
+            md = ood_markdown(mt, label_header="method", show_variant=True,
+                              title=f"Per method (i2i at X{cfg.layer}): ID {id_txt} · OOD {ood_txt}")
+            sections.append((f"ood_methods__{name}", md, mt, "ood"))
+    for kind, paths in (("depth", cfg.depth), ("stereo", cfg.stereo), ("scale", cfg.scale)):
+        for stem, t in metric_tables(paths, kind) if paths else ():
+            title = f"{kind.capitalize()} metrics" + (f" ({stem.split('__', 1)[1]})" if "__" in stem else "")
+            sections.append((stem, metric_markdown(t, kind, title=title), t, kind))
+
+    with StagedFolder(cfg.out) as staged:
+        for stem, md, frame, kind in sections:
+            to_percent(frame, kind).to_csv(staged.path(f"{stem}.csv"), index=False, float_format="%.4f")
+            staged.path(f"{stem}.md").write_text(md)
+        doc = "# dsdtool report tables\n\n" + "\n".join(md for _, md, _, _ in sections)
+        staged.path("tables.md").write_text(doc)
+        write_config(cfg, staged.tmp)
+        staged.path("config.json")
+        return staged.commit()
