@@ -1,19 +1,28 @@
-"""The Sample record, the Dataset protocol and the DATASETS registry.
+"""The Sample record, the Dataset protocol, the DATASETS registry and what loaders share.
 
 Every format module registers one class here with :func:`register`; :func:`open_dataset`
-is the one entry point (``dsdtool.data.open_dataset``).
+is the one entry point (``dsdtool.data.open_dataset``). The format loaders derive from
+:class:`IndexedDataset`, which owns ``keys``/``len``/indexing, the ``skip_missing`` rule
+(a missing frame is an error naming the split file and line unless the caller asked to skip,
+and then the skip is counted and logged, never silent) and the ``describe()`` facts that
+``dsdtool datasets inspect`` prints.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable
+import inspect
+import logging
+import os
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import ClassVar, Protocol, runtime_checkable
 
 import numpy as np
 
-from dsdtool.errors import DatasetError
+from dsdtool.errors import ConfigError, DatasetError
+
+log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
@@ -64,6 +73,8 @@ class Dataset(Protocol):
 
 DATASETS: dict[str, Callable[..., Dataset]] = {}
 
+FORMAT_MODULES = ("kitti", "kitti2015", "cityscapes", "ddad", "midair", "folder")
+
 
 def register(cls):
     """Class decorator: add a dataset class to DATASETS under ``cls.name``."""
@@ -75,7 +86,7 @@ def _load_registry() -> None:
     # Importing the format modules registers them; done lazily, not at package import.
     import importlib
 
-    for mod in ("kitti", "kitti2015", "cityscapes", "ddad", "midair", "folder"):
+    for mod in FORMAT_MODULES:
         try:
             importlib.import_module(f"dsdtool.data.{mod}")
         except ModuleNotFoundError as exc:
@@ -83,12 +94,243 @@ def _load_registry() -> None:
                 raise
 
 
-def open_dataset(name: str, root, split: str | None = None, **options) -> Dataset:
-    """Open dataset ``name`` at ``root`` with an optional split (bundled name or split-file path)."""
+def dataset_options(name: str) -> dict[str, inspect.Parameter]:
+    """The keyword options dataset ``name`` accepts (name -> Parameter, with defaults)."""
     _load_registry()
     if name not in DATASETS:
         raise DatasetError(f"unknown dataset {name!r}; choose one of {', '.join(sorted(DATASETS))}")
+    params = inspect.signature(DATASETS[name]).parameters
+    return {
+        k: p
+        for k, p in params.items()
+        if k not in ("root", "split") and p.kind in (p.KEYWORD_ONLY, p.POSITIONAL_OR_KEYWORD)
+    }
+
+
+def _takes_any_option(name: str) -> bool:
+    params = inspect.signature(DATASETS[name]).parameters.values()
+    return any(p.kind is p.VAR_KEYWORD for p in params)
+
+
+def open_dataset(name: str, root, split: str | None = None, **options) -> Dataset:
+    """Open dataset ``name`` at ``root`` with an optional split (bundled name or split-file path)."""
+    accepted = dataset_options(name)
+    unknown = sorted(set(options) - set(accepted))
+    if unknown and not _takes_any_option(name):
+        raise ConfigError(
+            f"{name}: unknown option(s) {', '.join(unknown)}; "
+            f"valid options: {', '.join(sorted(accepted)) or 'none'}"
+        )
     root = Path(root)
+    if isinstance(split, os.PathLike):
+        split = os.fspath(split)
     if not root.exists():
         raise DatasetError(f"{root}: dataset root not found; pass the folder that holds the {name} data (see datasets/README.md)")
+    if not root.is_dir():
+        raise DatasetError(f"{root}: dataset root must be a folder, found a file")
     return DATASETS[name](root, split=split, **options)
+
+
+def _coerce(name: str, key: str, text: str, param: inspect.Parameter):
+    default = param.default
+    ann = str(param.annotation)
+    low = text.strip().lower()
+    if low in ("none", "null") and (default is None or "None" in ann):
+        return None
+    try:
+        if isinstance(default, bool) or ann.startswith("bool"):
+            if low in ("1", "true", "yes", "on"):
+                return True
+            if low in ("0", "false", "no", "off"):
+                return False
+            raise ValueError(text)
+        if isinstance(default, int) or ann.startswith("int"):
+            return int(text)
+        if isinstance(default, float) or ann.startswith("float"):
+            return float(text)
+        if isinstance(default, tuple) or ann.startswith("tuple"):
+            return tuple(float(x) for x in text.replace(",", " ").split())
+        if "Path" in ann:
+            return Path(text)
+    except ValueError:
+        raise ConfigError(f"{name}: option {key}={text!r} is not a valid {ann or type(default).__name__}") from None
+    return text
+
+
+def coerce_options(name: str, raw: dict[str, str]) -> dict:
+    """Turn ``KEY=VALUE`` strings from the command line into typed options for dataset ``name``."""
+    accepted = dataset_options(name)
+    out = {}
+    for key, text in raw.items():
+        key = key.strip().replace("-", "_")
+        if key not in accepted:
+            raise ConfigError(
+                f"{name}: unknown option {key!r}; valid options: {', '.join(sorted(accepted)) or 'none'}"
+            )
+        out[key] = _coerce(name, key, text, accepted[key])
+    return out
+
+
+def parse_option_pairs(pairs: list[str] | tuple[str, ...]) -> dict[str, str]:
+    """``["gt=annotated", "vel_depth=false"]`` -> ``{"gt": "annotated", "vel_depth": "false"}``."""
+    out = {}
+    for p in pairs:
+        if "=" not in p:
+            raise ConfigError(f"--option {p!r}: expected KEY=VALUE (e.g. gt=annotated)")
+        k, v = p.split("=", 1)
+        out[k.strip()] = v.strip()
+    return out
+
+
+# --- split files --------------------------------------------------------------------------
+
+
+def bundled_splits_dir() -> Path:
+    """The folder of split files shipped with the project (``datasets/splits``)."""
+    here = Path(__file__).resolve()
+    for cand in (here.parents[2] / "datasets" / "splits", here.parents[1] / "resources" / "splits"):
+        if cand.is_dir():
+            return cand
+    return here.parents[2] / "datasets" / "splits"
+
+
+def read_split_file(path: Path) -> list[tuple[int, str]]:
+    """The non-blank, non-comment (``#``) lines of a split file as (1-based line number, text)."""
+    path = Path(path)
+    if not path.exists():
+        raise DatasetError(f"{path}: split file not found; pass a bundled split name or an existing split file")
+    if path.is_dir():
+        raise DatasetError(f"{path}: expected a split file, found a folder")
+    try:
+        text = path.read_text(encoding="utf-8")
+    except UnicodeDecodeError:
+        raise DatasetError(f"{path}: split file is not UTF-8 text") from None
+    lines = []
+    for n, line in enumerate(text.splitlines(), start=1):
+        s = line.strip()
+        if s and not s.startswith("#"):
+            lines.append((n, s))
+    if not lines:
+        raise DatasetError(f"{path}: split file holds no entries")
+    return lines
+
+
+# --- the common base --------------------------------------------------------------------
+
+
+class IndexedDataset:
+    """A dataset as a list of records; subclasses fill ``_records``/``_keys`` and write ``_load``.
+
+    ``skipped`` lists a one-line description of every entry left out under ``skip_missing``.
+    """
+
+    name: ClassVar[str] = ""
+
+    def __init__(self, root: Path, split: str | None, *, skip_missing: bool = False):
+        self.root = Path(root)
+        self.split = split
+        self.skip_missing = bool(skip_missing)
+        self.skipped: list[str] = []
+        self._records: list = []
+        self._keys: list[str] = []
+
+    # the Dataset protocol
+    @property
+    def keys(self) -> list[str]:
+        return list(self._keys)
+
+    def __len__(self) -> int:
+        return len(self._records)
+
+    def __getitem__(self, i: int) -> Sample:
+        if isinstance(i, np.integer):
+            i = int(i)
+        if not isinstance(i, int):
+            raise TypeError(f"{type(self).__name__} indices must be integers, not {type(i).__name__}")
+        n = len(self._records)
+        if i < 0:
+            i += n
+        if not 0 <= i < n:
+            raise IndexError(f"{self.name}: index {i} out of range for {n} samples")
+        return self._load(i)
+
+    def __iter__(self) -> Iterator[Sample]:
+        for i in range(len(self)):
+            yield self._load(i)
+
+    def index_of(self, key: str) -> int:
+        """The index of sample ``key``; DatasetError if the dataset has no such key."""
+        if not hasattr(self, "_key_index"):
+            self._key_index = {k: i for i, k in enumerate(self._keys)}
+        try:
+            return self._key_index[key]
+        except KeyError:
+            raise DatasetError(f"{self.name}: no sample with key {key!r} in {self.root}") from None
+
+    def _load(self, i: int) -> Sample:  # pragma: no cover - every subclass defines it
+        raise TypeError(f"{type(self).__name__} does not define _load")
+
+    def describe(self) -> dict:
+        """Facts about this dataset for ``datasets inspect`` (strings; format modules add theirs)."""
+        return {"dataset": self.name, "root": str(self.root), "split": str(self.split)}
+
+    # helpers for subclasses
+    def _add(self, key: str, record) -> None:
+        self._keys.append(key)
+        self._records.append(record)
+
+    def _finish(self, problems: list[str], fix: str) -> None:
+        """Apply the skip_missing rule to ``problems`` found while indexing; then require samples."""
+        if problems:
+            if not self.skip_missing:
+                more = f" (and {len(problems) - 1} more)" if len(problems) > 1 else ""
+                raise DatasetError(f"{problems[0]}{more}; {fix}, or pass skip_missing=True (--skip-missing) to leave them out")
+            self.skipped.extend(problems)
+            log.warning("%s: skipped %d missing entr%s (first: %s)", self.name, len(problems),
+                        "y" if len(problems) == 1 else "ies", problems[0])
+        dup = len(self._keys) - len(set(self._keys))
+        if dup:
+            log.warning("%s: %d duplicate key(s) in the split; they are kept in split order", self.name, dup)
+        if not self._records:
+            where = f"split {self.split!r}" if self.split is not None else "the root"
+            first = f" (all {len(problems)} entries missing; first: {problems[0]})" if problems else ""
+            raise DatasetError(f"{self.root}: no {self.name} samples found for {where}{first}; {fix}")
+
+
+class FileIndex:
+    """``exists(path)`` answered from one cached ``os.listdir`` per folder.
+
+    Indexing a split of tens of thousands of frames then costs one listing per folder
+    instead of one ``stat`` per file.
+    """
+
+    def __init__(self):
+        self._names: dict[Path, frozenset[str]] = {}
+
+    def names(self, folder: Path) -> frozenset[str]:
+        folder = Path(folder)
+        if folder not in self._names:
+            try:
+                self._names[folder] = frozenset(os.listdir(folder))
+            except OSError:
+                self._names[folder] = frozenset()
+        return self._names[folder]
+
+    def exists(self, path: Path) -> bool:
+        path = Path(path)
+        return path.name in self.names(path.parent)
+
+
+def first_existing(cands) -> Path | None:
+    """The first path in ``cands`` that exists, or None."""
+    for c in cands:
+        if c is not None and Path(c).exists():
+            return Path(c)
+    return None
+
+
+def choice(name: str, option: str, value, allowed) -> str:
+    """Validate an option against its allowed values (ConfigError naming both)."""
+    if value not in allowed:
+        raise ConfigError(f"{name}: option {option}={value!r} is not one of {', '.join(map(repr, allowed))}")
+    return value
