@@ -1,0 +1,214 @@
+"""`dsdtool stereo`: one rectified pair -> disparity, depth, PLY cloud, voxel grid, density.
+
+Stages (each timed into ``timing.json``): read the pair and the calibration, match
+(SGBM or MSNet2D), reproject with Q (depth and cloud), write the disparity (KITTI PNG + npy),
+depth (npy) and the cloud (PLY), voxelise (PLY), and the CloudCompare density statistics
+(CSV, histogram PNG, density-coloured PLY). ``summary.json`` holds the calibration (Q), the
+matcher's resolved parameters, point and voxel counts, the density statistics and, when the
+pair comes from a dataset with ground truth, EPE/D1 of this pair.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import time
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from dsdtool.config import StereoConfig, write_config
+from dsdtool.errors import DatasetError
+from dsdtool.progress import bar
+from dsdtool.stereo.calib import StereoCalibration, calib_from_intrinsics, load_calibration
+from dsdtool.stereo.density import (
+    density_colors,
+    plot_density_histograms,
+    point_density,
+    write_density_csv,
+)
+from dsdtool.stereo.disparity import check_pair, make_matcher
+from dsdtool.stereo.ply import write_ply
+from dsdtool.stereo.reproject import (
+    disparity_to_cloud,
+    disparity_to_depth,
+    reproject,
+    write_disparity_png,
+)
+from dsdtool.stereo.voxel import voxelize, write_voxel_ply, write_voxel_ply_open3d
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class StereoResult:
+    """What `dsdtool stereo` wrote and measured."""
+
+    out: Path
+    files: dict[str, Path] = field(default_factory=dict)
+    timing_s: dict[str, float] = field(default_factory=dict)
+    summary: dict = field(default_factory=dict)
+
+
+class _Timer:
+    """Times named stages and advances a progress bar (one step per stage)."""
+
+    def __init__(self, progress=None):
+        self.times: dict[str, float] = {}
+        self.progress = progress
+
+    @contextmanager
+    def stage(self, name: str):
+        if self.progress is not None:
+            self.progress.set_info(name)
+        t0 = time.perf_counter()
+        yield
+        self.times[name] = time.perf_counter() - t0
+        if self.progress is not None:
+            self.progress.advance(1)
+
+
+def matcher_options(cfg) -> dict:
+    """Keyword options for :func:`make_matcher` from a stereo config."""
+    if cfg.matcher == "sgbm":
+        return {"preset": cfg.preset, "lr_check": cfg.lr_check or None, "fill": cfg.fill}
+    return {"weights": cfg.weights, "device": cfg.device}
+
+
+def _read_pair(cfg: StereoConfig):
+    """(left, right, calibration, ground truth sample or None, description of the input)."""
+    from dsdtool.data.io import read_rgb
+
+    if cfg.dataset is not None:
+        from dsdtool.data import open_dataset
+
+        ds = open_dataset(cfg.dataset, cfg.root, cfg.split)
+        if cfg.index >= len(ds):
+            raise DatasetError(f"--index {cfg.index}: {cfg.dataset} at {cfg.root} has {len(ds)} samples (0..{len(ds) - 1})")
+        s = ds[cfg.index]
+        if s.right is None:
+            raise DatasetError(f"{cfg.dataset} sample {s.key}: no right image; this dataset/loader gives no stereo pair")
+        if s.baseline_m is None or not np.isfinite(s.K).all():
+            raise DatasetError(f"{cfg.dataset} sample {s.key}: no calibration (K or baseline missing); "
+                               "unpack the dataset's calibration files next to the images")
+        K = s.K
+        calib = calib_from_intrinsics(float(K[0, 0]), float(K[0, 2]), float(K[1, 2]), float(s.baseline_m),
+                                      fy_px=float(K[1, 1]), source=f"{cfg.dataset} sample {s.key}")
+        return s.image, s.right, calib, s, {"dataset": cfg.dataset, "root": str(cfg.root), "key": s.key}
+    left, right = read_rgb(cfg.left), read_rgb(cfg.right)
+    if left.shape != right.shape:
+        raise DatasetError(f"{cfg.right}: right image is {right.shape[1]}x{right.shape[0]} but the left image {cfg.left} "
+                           f"is {left.shape[1]}x{left.shape[0]}; a rectified pair has equal sizes")
+    if cfg.calib is not None:
+        calib = load_calibration(cfg.calib, cfg.calib_format, cameras=cfg.cameras)
+    else:
+        calib = calib_from_intrinsics(cfg.fx, cfg.cx, cfg.cy, cfg.baseline_m, fy_px=cfg.fy, source="--fx/--cx/--cy/--baseline")
+    calib.check_image_size(left.shape[1], left.shape[0], str(cfg.left))
+    return left, right, calib, None, {"left": str(cfg.left), "right": str(cfg.right)}
+
+
+def run_stereo(cfg: StereoConfig) -> StereoResult:
+    """Run the whole single-pair pipeline of ``cfg`` and write everything into ``cfg.out``."""
+    out = Path(cfg.out)
+    out.mkdir(parents=True, exist_ok=True)
+    write_config(cfg, out)
+    n_stages = 6 + 2 * (cfg.voxel_size_m > 0) + 2 * cfg.density
+    with bar("stereo", total=n_stages, quiet=cfg.quiet) as progress:
+        return _run(cfg, out, _Timer(progress))
+
+
+def _run(cfg: StereoConfig, out: Path, tm: _Timer) -> StereoResult:
+    res = StereoResult(out=out)
+    with tm.stage("read"):
+        left, right, calib, sample, source = _read_pair(cfg)
+        check_pair(left, right)
+    with tm.stage("load_matcher"):
+        matcher = make_matcher(cfg.matcher, cfg.max_disp, **matcher_options(cfg))
+    with tm.stage("disparity"):
+        disp = matcher(left, right)
+    n_valid = int((disp > 0).sum())
+    if n_valid == 0:
+        raise DatasetError(
+            f"{source.get('left', source.get('key'))}: no valid disparity in the whole image; check the pair is "
+            "rectified and not swapped (left first), and that --max-disp covers the scene"
+        )
+    with tm.stage("reproject"):
+        pts_hw = reproject(disp, calib.Q)
+        points, colors, _ = disparity_to_cloud(disp, calib.Q, left, max_depth_m=cfg.max_depth_m,
+                                               convention=cfg.convention, points_hw=pts_hw)
+        depth = disparity_to_depth(disp, calib.Q, points_hw=pts_hw)
+    if len(points) == 0:
+        raise DatasetError(f"no point within --max-depth {cfg.max_depth_m} m ({n_valid} valid disparities); "
+                           "raise --max-depth or check the calibration baseline/focal units")
+    with tm.stage("write_maps"):
+        res.files["disparity_png"] = write_disparity_png(out / "disparity.png", disp)
+        np.save(out / "disparity.npy", disp)
+        res.files["disparity_npy"] = out / "disparity.npy"
+        np.save(out / "depth.npy", depth)
+        res.files["depth_npy"] = out / "depth.npy"
+    with tm.stage("write_ply"):
+        res.files["cloud_ply"] = write_ply(out / "cloud.ply", points, colors, binary=not cfg.ply_ascii,
+                                           comments=[f"dsdtool stereo, {cfg.convention} axes, metres",
+                                                     f"max_depth_m {cfg.max_depth_m}"])
+    summary: dict = {
+        "source": source, "calibration": calib.to_dict(), "matcher": matcher.describe(),
+        "image_size": [int(left.shape[1]), int(left.shape[0])],
+        "valid_disparity_fraction": n_valid / disp.size, "points": int(len(points)),
+        "convention": cfg.convention, "max_depth_m": cfg.max_depth_m,
+    }
+    if cfg.voxel_size_m > 0:
+        with tm.stage("voxelize"):
+            grid = voxelize(points, colors, cfg.voxel_size_m)
+        with tm.stage("write_voxels"):
+            if cfg.voxel_format in ("centers", "both"):
+                res.files["voxels_ply"] = write_voxel_ply(out / "voxels.ply", grid, binary=not cfg.ply_ascii)
+            if cfg.voxel_format in ("open3d", "both"):
+                res.files["voxels_open3d_ply"] = write_voxel_ply_open3d(out / "voxels_open3d.ply", grid)
+        summary["voxels"] = {"voxel_size_m": cfg.voxel_size_m, "count": len(grid), "origin": grid.origin.tolist()}
+    if cfg.density:
+        with tm.stage("density"):
+            dens = point_density(points, cfg.density_radius_m)
+        with tm.stage("write_density"):
+            res.files["density_csv"] = write_density_csv(out / "density.csv", dens)
+            res.files["density_png"] = plot_density_histograms(out / "density.png", dens)
+            res.files["density_ply"] = write_ply(out / "density_map.ply", points, density_colors(dens),
+                                                 binary=not cfg.ply_ascii,
+                                                 comments=[f"colour = neighbours within R = {dens.radius_m:.6g} m (viridis)"])
+        summary["density"] = {"radius_m": dens.radius_m,
+                              "radius_source": "given" if cfg.density_radius_m else "CloudCompare default (knn 12)",
+                              "counts_include_the_point": True, **dens.stats()}
+    if sample is not None and sample.disp_px is not None:
+        from dsdtool.metrics import stereo_metrics
+
+        gt = sample.disp_px
+        m = stereo_metrics(gt, disp, fg_mask=sample.fg_mask)
+        m["density"] = float(((disp > 0) & (gt > 0)).sum() / max(int((gt > 0).sum()), 1))
+        m["holes"] = "scored as 0 px (use --fill background for the devkit's interpolation)" if cfg.fill == "none" else cfg.fill
+        summary["metrics_vs_ground_truth"] = m
+    res.timing_s = {k: round(v, 6) for k, v in tm.times.items()}
+    res.timing_s["total"] = round(sum(tm.times.values()), 6)
+    (out / "timing.json").write_text(json.dumps(res.timing_s, indent=2) + "\n")
+    res.files["timing_json"] = out / "timing.json"
+    res.summary = summary
+    (out / "summary.json").write_text(json.dumps(_jsonable(summary), indent=2) + "\n")
+    res.files["summary_json"] = out / "summary.json"
+    return res
+
+
+def _jsonable(v):
+    if isinstance(v, dict):
+        return {k: _jsonable(x) for k, x in v.items()}
+    if isinstance(v, list | tuple):
+        return [_jsonable(x) for x in v]
+    if isinstance(v, np.generic):
+        return v.item()
+    if isinstance(v, float) and not np.isfinite(v):
+        return None
+    if isinstance(v, Path):
+        return str(v)
+    return v
+
+
+__all__ = ["StereoCalibration", "StereoResult", "matcher_options", "run_stereo"]
