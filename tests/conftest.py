@@ -18,3 +18,49 @@ def pytest_addoption(parser):
 @pytest.fixture
 def device(request) -> str:
     return request.config.getoption("--device")
+
+
+# --- synthetic datasets in the real formats (dsdtool.data.synth) ---------------------------
+# Session-scoped and tiny: each is written once per test session into a temporary folder and
+# returned as the writer's manifest: {"root": Path, "splits": {name: split file}, "frames":
+# {name: count}, "format", "world", "height", "width", ...}. Splits: train, val, test_clear,
+# test_fog, test_night (paired with test_clear: same scenes, only the shift differs).
+
+_SYNTH_SMALL = dict(frames=4, val_frames=3, test_frames=2, seq_frames=4, conditions=("clear", "fog", "night"), seed=0)
+
+
+def _synth(tmp_path_factory, name, **kw):
+    from dsdtool.data.synth import write_synthetic
+
+    return write_synthetic(tmp_path_factory.mktemp(name), **{**_SYNTH_SMALL, **kw})
+
+
+@pytest.fixture(scope="session")
+def synth_kitti(tmp_path_factory) -> dict:
+    """KITTI raw drives (64x208, stereo, Velodyne, OXTS, proj_depth) of the driving world."""
+    return _synth(tmp_path_factory, "synth_kitti", fmt="kitti", height=64, width=208)
+
+
+@pytest.fixture(scope="session")
+def synth_kitti2015(tmp_path_factory) -> dict:
+    """KITTI 2015 training/ scenes (64x208): image_2/3 (_10, _11), disp_occ_0, disp_noc_0, obj_map, calib."""
+    return _synth(tmp_path_factory, "synth_kitti2015", fmt="kitti2015", height=64, width=208)
+
+
+@pytest.fixture(scope="session")
+def synth_cityscapes(tmp_path_factory) -> dict:
+    """Cityscapes left/right images, disparity and camera JSON (64x128)."""
+    return _synth(tmp_path_factory, "synth_cityscapes", fmt="cityscapes", height=64, width=128)
+
+
+@pytest.fixture(scope="session")
+def synth_ddad(tmp_path_factory) -> dict:
+    """DDAD / DGP scenes of CAMERA_01 + LIDAR (64x102)."""
+    return _synth(tmp_path_factory, "synth_ddad", fmt="ddad", height=64, width=102)
+
+
+@pytest.fixture(scope="session")
+def synth_midair(tmp_path_factory) -> dict:
+    """Mid-Air climates (drone world, 64x64, 8-frame flights): sunny, foggy, night."""
+    return _synth(tmp_path_factory, "synth_midair", world="drone", fmt="midair", height=64, width=64,
+                  frames=8, val_frames=8, test_frames=8, seq_frames=8, stereo=False)
