@@ -5,6 +5,7 @@ a one-line message (the traceback only under ``--debug``). No logic lives here.
 
 from __future__ import annotations
 
+import enum
 import functools
 import logging
 import sys
@@ -116,12 +117,43 @@ def root(
 @datasets_app.command("synth")
 @handled
 def datasets_synth(
-    out: Annotated[Path, typer.Option("--out", help="Output folder.")] = Path("synth_data"),
+    out: Annotated[Path, typer.Option("--out", help="Output folder (new, empty, or a previous synth output).")] = Path("synth_data"),
+    world: Annotated[str, typer.Option("--world", help="driving or drone.")] = "driving",
+    fmt: Annotated[str, typer.Option("--format", help="kitti, kitti2015, cityscapes, ddad or midair.")] = "kitti",
+    frames: Annotated[int, typer.Option("--frames", help="Training frames to render.")] = 200,
+    val_frames: Annotated[int | None, typer.Option("--val-frames", help="Validation frames (default frames/10).")] = None,
+    test_frames: Annotated[int | None, typer.Option("--test-frames", help="Test frames per condition (default frames/5).")] = None,
+    seq_frames: Annotated[int, typer.Option("--seq-frames", help="Frames per drive / snippet / flight.")] = 50,
+    height: Annotated[int | None, typer.Option("--height", help="Image height (default: the format's).")] = None,
+    width: Annotated[int | None, typer.Option("--width", help="Image width (default: the format's).")] = None,
+    conditions: Annotated[str, typer.Option("--conditions", help="Test conditions: clear,fog,rain,night,dusk,noise,blur,domain; NAME:SEVERITY or fog_bBETA.")] = "clear,fog,night,rain,domain",
+    fog_betas: Annotated[str, typer.Option("--fog-betas", help="Extra fog splits, comma-separated betas in 1/m (e.g. 0.01,0.02,0.05).")] = "",
+    rig: Annotated[str | None, typer.Option("--rig", help="Camera rig: kitti, cityscapes, ddad, domain (default: the format's).")] = None,
+    stereo: Annotated[bool, typer.Option("--stereo/--no-stereo", help="Render the right view too.")] = True,
+    lidar: Annotated[bool, typer.Option("--lidar/--no-lidar", help="Write LiDAR scans (kitti, ddad).")] = True,
     seed: Seed = 0,
+    workers: Annotated[int, typer.Option("--workers", help="Rendering processes.")] = 1,
     quiet: Quiet = False,
 ):
     """Write the built-in synthetic datasets (driving, drone; clear and shifted) in real formats."""
-    not_available("datasets synth")
+    from dsdtool.config import SynthConfig
+    from dsdtool.data.synth.build import synthesize
+    from dsdtool.errors import ConfigError
+
+    try:
+        betas = tuple(float(b) for b in fog_betas.split(",") if b.strip())
+    except ValueError:
+        raise ConfigError(f"--fog-betas: expected comma-separated numbers (1/m), got {fog_betas!r}") from None
+    cfg = SynthConfig(
+        out=out, world=world, fmt=fmt, frames=frames, val_frames=val_frames, test_frames=test_frames,
+        seq_frames=seq_frames, height=height, width=width,
+        conditions=tuple(c.strip() for c in conditions.split(",") if c.strip()), fog_betas=betas, rig=rig,
+        stereo=stereo, lidar=lidar, seed=seed, workers=workers, quiet=_quiet(quiet),
+    )
+    manifest = synthesize(cfg)
+    typer.echo(f"{manifest['world']} world as {manifest['format']} ({manifest['width']}x{manifest['height']}) in {manifest['root']}")
+    for name, path in manifest["splits"].items():
+        typer.echo(f"  {name:<20} {manifest['frames'].get(name, 0):>6} frames  {path}")
 
 
 @datasets_app.command("inspect")
@@ -153,6 +185,41 @@ def datasets_inspect(
         raise DatasetError(f"{root}: {len(rep.problems)} sample(s) could not be read; first: {first}")
 
 
+@datasets_app.command("corrupt")
+@handled
+def datasets_corrupt(
+    name: Annotated[str, typer.Argument(help="Dataset format name (kitti, kitti2015, cityscapes, ddad, midair, folder).")],
+    root: Annotated[Path, typer.Argument(help="Dataset root folder (never modified).")],
+    corruption: Annotated[str, typer.Option("--corruption", help="Corruption name, comma list, or all (see docs/corruptions.md).")],
+    severity: Annotated[str, typer.Option("--severity", help="1..5, a comma list, a range like 2-4, or all.")],
+    out: Annotated[Path, typer.Option("--out", help="Output folder; several corruptions/severities go to OUT/<corruption>/s<k>/.")],
+    split: Annotated[str | None, typer.Option("--split", help="Split name or split file (default: every sample).")] = None,
+    option: Annotated[list[str] | None, typer.Option("--option", "-o", help="Loader option KEY=VALUE (repeatable), e.g. -o gt=velodyne.")] = None,
+    fog_model: Annotated[str, typer.Option("--fog-model", help="auto (depth fog where GT exists), depth, or image (plasma fog, as KITTI-C).")] = "auto",
+    link: Annotated[str, typer.Option("--link", help="Mirror the tree with hard links (copies across file systems), symlink, or copy.")] = "hard",
+    jpeg_quality: Annotated[int, typer.Option("--jpeg-quality", help="Quality for datasets stored as JPEG.")] = 95,
+    seed: Seed = 0,
+    workers: Workers = 0,
+    quiet: Quiet = False,
+):
+    """Write corrupted copies of a dataset (ImageNet-C / KITTI-C families, severities 1..5) in its own format."""
+    from dsdtool.config import DatasetsCorruptConfig
+    from dsdtool.data.base import coerce_options, parse_option_pairs
+    from dsdtool.data.corrupt import corrupt_dataset, parse_corruptions, parse_severities
+
+    cfg = DatasetsCorruptConfig(
+        name=name, root=root, out=out, corruptions=parse_corruptions(corruption), severities=parse_severities(severity),
+        split=split, seed=seed, options=coerce_options(name, parse_option_pairs(option or [])),
+        fog_model=fog_model, link=link, jpeg_quality=jpeg_quality, workers=workers,
+    )
+    res = corrupt_dataset(
+        cfg.name, cfg.root, cfg.split, cfg.corruptions, cfg.severities, cfg.out, seed=cfg.seed, quiet=_quiet(quiet),
+        options=cfg.options, fog_model=cfg.fog_model, link=cfg.link, jpeg_quality=cfg.jpeg_quality, workers=cfg.workers,
+    )
+    for line in res.lines():
+        typer.echo(line)
+
+
 # --- depth network and cache ---------------------------------------------------------------
 
 
@@ -173,6 +240,7 @@ def train_mde(
     num_layers: Annotated[int, typer.Option("--num-layers", help="ResNet depth: 18, 34 or 50.")] = 18,
     max_samples: Annotated[int | None, typer.Option("--max-samples", help="Train on a random subset of this size.")] = None,
     augment: Annotated[bool, typer.Option("--augment/--no-augment", help="Flip + colour jitter (Monodepth2's).")] = True,
+    option: Annotated[list[str] | None, typer.Option("--option", "-o", help="Loader option KEY=VALUE (repeatable), e.g. -o gt=velodyne.")] = None,
     out: Annotated[Path, typer.Option("--out", help="Checkpoint folder.")] = Path("mde"),
     device: Device = "cpu",
     seed: Seed = 0,
@@ -182,9 +250,11 @@ def train_mde(
 ):
     """Train the Monodepth2-architecture depth network (ResNet-18 encoder)."""
     from dsdtool.config import TrainMDEConfig
+    from dsdtool.data.base import coerce_options, parse_option_pairs
     from dsdtool.models.train_mde import train_mde as run
 
-    cfg = TrainMDEConfig(dataset=dataset, root=root, out=out, split=split, val_split=val_split,
+    options = coerce_options(dataset, parse_option_pairs(option)) if option else {}
+    cfg = TrainMDEConfig(dataset_options=tuple(sorted(options.items())), dataset=dataset, root=root, out=out, split=split, val_split=val_split,
                          supervision=supervision, depth_loss=depth_loss, epochs=epochs, lr=lr,
                          schedule=schedule, height=height, width=width, batch_size=batch_size,
                          num_layers=num_layers, augment=augment, max_samples=max_samples,
@@ -210,6 +280,7 @@ def extract(
     shard: Annotated[str | None, typer.Option("--shard", help="K/N: process shard K of N (merged when all are done).")] = None,
     merge: Annotated[bool, typer.Option("--merge", help="Join finished --shard files into the one cache.")] = False,
     overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace an existing cache made with other settings.")] = False,
+    option: Annotated[list[str] | None, typer.Option("--option", "-o", help="Loader option KEY=VALUE (repeatable), e.g. -o gt=velodyne.")] = None,
     out: Annotated[Path, typer.Option("--out", help="Cache folder (writes OUT/DATASET/SPLIT.h5).")] = Path("cache"),
     device: Device = "cpu",
     batch_size: BatchSize = 8,
@@ -218,9 +289,11 @@ def extract(
 ):
     """Run the depth network over a split and cache X0..X4 and the disparity to HDF5."""
     from dsdtool.config import ExtractConfig, parse_extract_layers, parse_shard
+    from dsdtool.data.base import coerce_options, parse_option_pairs
     from dsdtool.extract import extract as run
 
-    cfg = ExtractConfig(dataset=dataset, root=root, mde=mde, out=out, split=split,
+    options = coerce_options(dataset, parse_option_pairs(option)) if option else {}
+    cfg = ExtractConfig(dataset_options=tuple(sorted(options.items())), dataset=dataset, root=root, mde=mde, out=out, split=split,
                         layers=parse_extract_layers(layers), dtype=dtype, batch_size=batch_size,
                         workers=workers, device=device, shard=parse_shard(shard), merge=merge,
                         overwrite=overwrite)
@@ -230,53 +303,210 @@ def extract(
 # --- detectors -----------------------------------------------------------------------------
 
 
+# Detector names for the CLI choices, generated from the registry (no torch imported here).
+from dsdtool.detectors.base import BASELINES as _BASELINES  # noqa: E402
+from dsdtool.detectors.base import DETECTORS as _DETECTORS  # noqa: E402
+
+DetectorName = enum.Enum("DetectorName", {n: n for n in _DETECTORS}, type=str)
+BaselineName = enum.Enum("BaselineName", {n: n for n in _BASELINES}, type=str)
+
+Opt = Annotated[list[str] | None, typer.Option("--opt", help="Any config field as KEY=VALUE (repeatable), e.g. --opt ngf=32.")]
+Restart = Annotated[bool, typer.Option("--restart", help="Ignore a finished fit or a resume checkpoint in --out and fit again.")]
+ValCache = Annotated[Path | None, typer.Option("--val-cache", help="ID validation cache: scored after fitting; its 95 %-TPR thresholds go to thresholds.json.")]
+Tpr = Annotated[float, typer.Option("--tpr", help="ID true-positive rate of the operating point (thresholds).")]
+
+
+def _set(options: dict, **values) -> dict:
+    """Merge explicitly given CLI options (not None) over --opt pairs."""
+    out = dict(options)
+    out.update({k: v for k, v in values.items() if v is not None})
+    return out
+
+
+def _parse_hw(text: str | None, field: str):
+    from dsdtool.config import ConfigError
+
+    if text is None:
+        return None, None
+    parts = text.lower().split("x")
+    if len(parts) != 2 or not all(p.isdigit() for p in parts):
+        raise ConfigError(f"{field}: expected HEIGHTxWIDTH such as 80x160, got {text!r}")
+    return int(parts[0]), int(parts[1])
+
+
+def _score_options(**values) -> dict:
+    return {k: v for k, v in values.items() if v is not None}
+
+
+def _echo_score(summary: dict) -> None:
+    variants = ", ".join(f"{v} {m:.4g}" for v, m in summary["variants"].items())
+    typer.echo(f"scored {summary['n']} samples with {summary['detector']} in {summary['seconds']:.2f} s "
+               f"({summary['images_per_s']} images/s); mean score: {variants}; appended to {summary['out']}")
+    for v, f in summary.get("flagged", {}).items():
+        typer.echo(f"  {v}: {100 * f:.1f} % flagged OOD at the validation threshold")
+
+
 @app.command("train-i2i")
 @handled
 def train_i2i(
-    out: Annotated[Path, typer.Option("--out", help="Model folder.")] = Path("i2i"),
+    cache: Annotated[Path, typer.Option("--cache", help="ID training cache (HDF5 from `dsdtool extract`).")],
+    layer: Annotated[str, typer.Option("--layer", help="I2I input: 0..4, X0..X4, a comma list, or all.")] = "3",
+    out: Annotated[Path, typer.Option("--out", help="Model folder (one sub-folder per layer).")] = Path("i2i"),
+    epochs: Annotated[int | None, typer.Option("--epochs", help="Total epochs (default 200, as the seed).")] = None,
+    decay_epochs: Annotated[int | None, typer.Option("--decay-epochs", help="Last epochs with linear LR decay (default 100).")] = None,
+    batch_size: Annotated[int | None, typer.Option("--batch-size", help="Samples per batch (default 8).")] = None,
+    lr: Annotated[float | None, typer.Option("--lr", help="Adam learning rate (default 2e-4).")] = None,
+    lambda_l1: Annotated[float | None, typer.Option("--lambda-l1", help="Weight of the L1 term (default 100).")] = None,
+    num_downs: Annotated[int | None, typer.Option("--num-downs", help="U-Net downsamplings (default auto from the size; 8 = unet_256).")] = None,
+    init_from: Annotated[Path | None, typer.Option("--init-from", help="Start from a published pix2pix latest_net_G.pth (--layer 0 only).")] = None,
+    val_cache: ValCache = None,
+    tpr: Tpr = 0.95,
+    opt: Opt = None,
+    restart: Restart = False,
     device: Device = "cpu",
     seed: Seed = 0,
-    batch_size: BatchSize = 8,
     quiet: Quiet = False,
 ):
     """Fit one pix2pix image-to-image translator per chosen layer from a cache."""
-    not_available("train-i2i")
+    from dsdtool.config import (
+        I2IConfig,
+        TrainI2IConfig,
+        apply_options,
+        parse_layers,
+        parse_opt_pairs,
+    )
+    from dsdtool.detectors.fitting import train_i2i as run
+
+    options = _set(parse_opt_pairs(opt), epochs=epochs, decay_epochs=decay_epochs, batch_size=batch_size,
+                   lr=lr, lambda_l1=lambda_l1, num_downs=num_downs)
+    if epochs is not None and decay_epochs is None and "decay_epochs" not in options:
+        options["decay_epochs"] = epochs // 2  # pix2pix: half constant, half decay
+    i2i = apply_options(I2IConfig(), options)
+    cfg = TrainI2IConfig(cache=cache, out=out, layers=parse_layers(layer), i2i=i2i, val_cache=val_cache,
+                         init_from=init_from, tpr=tpr, device=device, seed=seed, restart=restart)
+    for r in run(cfg, quiet=_quiet(quiet)):
+        last = r.get("last_epoch", {})
+        extra = f"; thresholds {r['thresholds']}" if "thresholds" in r else ""
+        typer.echo(f"{r['layer']}: {r['folder']} (L1_disp {last.get('L1_disp', float('nan')):.4f} in the last epoch){extra}")
 
 
 @baselines_app.command("fit")
 @handled
 def baselines_fit(
-    name: Annotated[str, typer.Argument(help="vae, lr, ssd or ts.")],
+    name: Annotated[BaselineName, typer.Argument(help="The baseline to fit.")],
+    cache: Annotated[Path, typer.Option("--cache", help="ID training cache (HDF5 from `dsdtool extract`).")],
     out: Annotated[Path, typer.Option("--out", help="Model folder.")] = Path("baseline"),
+    epochs: Annotated[int | None, typer.Option("--epochs", help="Training epochs (default: the reference's, see docs/detectors.md).")] = None,
+    batch_size: Annotated[int | None, typer.Option("--batch-size", help="Samples per batch.")] = None,
+    lr: Annotated[float | None, typer.Option("--lr", help="Learning rate.")] = None,
+    image_size: Annotated[str | None, typer.Option("--image-size", help="vae, lr, ssd: network input HEIGHTxWIDTH.")] = None,
+    kl_weight: Annotated[float | None, typer.Option("--kl-weight", help="vae: weight of the KL term (default 0 = the reference, no KL).")] = None,
+    latent_dim: Annotated[int | None, typer.Option("--latent-dim", help="vae: latent size (default 2).")] = None,
+    clusters: Annotated[int | None, typer.Option("--clusters", help="ssd: k-means clusters (default 1).")] = None,
+    covariance: Annotated[str | None, typer.Option("--covariance", help="ssd: ledoit_wolf (default) or empirical (the reference's pinv).")] = None,
+    variants: Annotated[str | None, typer.Option("--variants", help="ssd: contrastive,pooled (default both).")] = None,
+    backbone: Annotated[str | None, typer.Option("--backbone", help="ssd: resnet18 (default) or convnet.")] = None,
+    val_cache: ValCache = None,
+    tpr: Tpr = 0.95,
+    opt: Opt = None,
+    restart: Restart = False,
     device: Device = "cpu",
     seed: Seed = 0,
     quiet: Quiet = False,
 ):
     """Fit a baseline detector on an ID training cache."""
-    not_available("baselines fit")
+    from dsdtool.config import BaselineFitConfig, apply_options, parse_opt_pairs
+    from dsdtool.detectors.base import get_detector
+    from dsdtool.detectors.fitting import fit_baseline
+
+    h, w = _parse_hw(image_size, "--image-size")
+    specific = {"kl_weight": ("--kl-weight", kl_weight), "latent_dim": ("--latent-dim", latent_dim),
+                "clusters": ("--clusters", clusters), "covariance": ("--covariance", covariance),
+                "variants": ("--variants", variants), "backbone": ("--backbone", backbone),
+                "image_height": ("--image-size", h), "image_width": ("--image-size", w)}
+    cls = get_detector(name.value)
+    import dataclasses
+
+    fields = {f.name for f in dataclasses.fields(cls.config_cls)}
+    for key, (flag, value) in specific.items():
+        if value is not None and key not in fields:
+            raise DsdError_(f"{flag}: does not apply to {name.value} (it applies to "
+                            + ", ".join(n for n in _BASELINES if key in {f.name for f in dataclasses.fields(get_detector(n).config_cls)})
+                            + ")")
+    options = _set(parse_opt_pairs(opt), epochs=epochs, batch_size=batch_size, lr=lr,
+                   **{k: v for k, (_, v) in specific.items()})
+    det_cfg = apply_options(cls.config_cls(), options)
+    cfg = BaselineFitConfig(name=name.value, cache=cache, out=out, detector=det_cfg, val_cache=val_cache,
+                            tpr=tpr, device=device, seed=seed, restart=restart)
+    r = fit_baseline(cfg, quiet=_quiet(quiet))
+    extra = f"; thresholds {r['thresholds']}" if "thresholds" in r else ""
+    typer.echo(f"{name.value}: fitted into {r['folder']} in {r['fit_seconds']} s{extra}")
 
 
 @baselines_app.command("score")
 @handled
 def baselines_score(
-    name: Annotated[str, typer.Argument(help="vae, lr, ssd or ts.")],
+    name: Annotated[BaselineName, typer.Argument(help="The baseline to score with.")],
+    model: Annotated[Path, typer.Option("--model", help="Folder of the fitted baseline.")],
+    cache: Annotated[Path, typer.Option("--cache", help="Cache to score.")],
     out: Annotated[Path, typer.Option("--out", help="scores.csv to append to.")] = Path("scores.csv"),
+    steps: Annotated[int | None, typer.Option("--steps", help="lr: encoder optimisation steps per image (default 100).")] = None,
+    step_lr: Annotated[float | None, typer.Option("--step-lr", help="lr: Adam learning rate of those steps (default 2e-4).")] = None,
+    importance_samples: Annotated[int | None, typer.Option("--importance-samples", help="lr: IWAE samples per NLL (default 1000).")] = None,
+    maps: Annotated[Path | None, typer.Option("--maps", help="Folder for per-pixel maps (ts).")] = None,
+    threshold_from: Annotated[Path | None, typer.Option("--threshold-from", help="ID validation scores.csv or thresholds.json: flag OOD at its 95 %-TPR threshold.")] = None,
+    threshold_split: Annotated[str | None, typer.Option("--threshold-split", help="DATASET:SPLIT of the validation rows when the file holds several.")] = None,
+    tpr: Tpr = 0.95,
+    opt: Opt = None,
     device: Device = "cpu",
+    batch_size: BatchSize = 16,
+    seed: Seed = 0,
     quiet: Quiet = False,
 ):
     """Score a cache with a fitted baseline detector (appends to scores.csv)."""
-    not_available("baselines score")
+    from dsdtool.config import ScoreConfig, parse_opt_pairs, parse_split_ref
+    from dsdtool.scoring import run_score
+
+    options = _set(parse_opt_pairs(opt), **_score_options(steps=steps, step_lr=step_lr, importance_samples=importance_samples))
+    if options and name.value != "lr" and any(k in options for k in ("steps", "step_lr", "importance_samples")):
+        raise DsdError_("--steps/--step-lr/--importance-samples: apply to the lr baseline only")
+    cfg = ScoreConfig(cache=cache, detector=name.value, model=model, out=out, maps=maps,
+                      threshold_from=threshold_from, tpr=tpr,
+                      threshold_split=parse_split_ref(threshold_split, "--threshold-split") if threshold_split else None,
+                      options=options, device=device, batch_size=batch_size, seed=seed)
+    _echo_score(run_score(cfg, quiet=_quiet(quiet)))
 
 
 @app.command("score")
 @handled
 def score(
+    cache: Annotated[Path, typer.Option("--cache", help="Cache to score (HDF5 from `dsdtool extract`).")],
+    model: Annotated[Path, typer.Option("--model", help="Fitted detector folder (for i2i: the train-i2i --out, one layer's folder, or a pix2pix latest_net_G.pth).")],
+    detector: Annotated[DetectorName, typer.Option("--detector", help="Which detector the model is.")] = DetectorName("i2i"),
     out: Annotated[Path, typer.Option("--out", help="scores.csv to append to.")] = Path("scores.csv"),
+    maps: Annotated[Path | None, typer.Option("--maps", help="Folder for per-pixel uncertainty maps (float16 .npy per sample + PNGs).")] = None,
+    maps_png: Annotated[int, typer.Option("--maps-png", help="Colour PNGs for the first N samples.")] = 8,
+    maps_vmax: Annotated[float, typer.Option("--maps-vmax", help="Top of the PNG colour scale (0 = 99th percentile of those maps).")] = 0.0,
+    test_mode: Annotated[str | None, typer.Option("--test-mode", help="i2i: eval (default: running BN stats, no dropout) or pix2pix (batch stats, seeded dropout, batch 1).")] = None,
+    threshold_from: Annotated[Path | None, typer.Option("--threshold-from", help="ID validation scores.csv or thresholds.json: flag OOD at its 95 %-TPR threshold.")] = None,
+    threshold_split: Annotated[str | None, typer.Option("--threshold-split", help="DATASET:SPLIT of the validation rows when the file holds several.")] = None,
+    tpr: Tpr = 0.95,
+    opt: Opt = None,
     device: Device = "cpu",
+    batch_size: BatchSize = 16,
+    seed: Seed = 0,
     quiet: Quiet = False,
 ):
     """Per-image OOD scores (and optional uncertainty maps) for a cache."""
-    not_available("score")
+    from dsdtool.config import ScoreConfig, parse_opt_pairs, parse_split_ref
+    from dsdtool.scoring import run_score
+
+    options = _set(parse_opt_pairs(opt), test_mode=test_mode)
+    cfg = ScoreConfig(cache=cache, detector=detector.value, model=model, out=out, maps=maps, maps_png=maps_png,
+                      maps_vmax=maps_vmax, threshold_from=threshold_from, tpr=tpr,
+                      threshold_split=parse_split_ref(threshold_split, "--threshold-split") if threshold_split else None,
+                      options=options, device=device, batch_size=batch_size, seed=seed)
+    _echo_score(run_score(cfg, quiet=_quiet(quiet)))
 
 
 # --- evaluation ----------------------------------------------------------------------------
@@ -326,6 +556,7 @@ def eval_depth(
     max_depth: Annotated[float, typer.Option("--max-depth", help="Valid ground truth below this (m); prediction clamp.")] = 80.0,
     gt: Annotated[str, typer.Option("--gt", help="cache (model resolution) or native (re-read from --gt-root).")] = "cache",
     gt_root: Annotated[Path | None, typer.Option("--gt-root", help="Dataset root for --gt native.")] = None,
+    option: Annotated[list[str] | None, typer.Option("--option", "-o", help="Loader option KEY=VALUE for --gt native (default: those the cache was made with).")] = None,
     out: Annotated[Path | None, typer.Option("--out", help="CSV file (or folder) for per-image rows + the mean row.")] = None,
 ):
     """Depth metrics of a cached prediction against the cached ground truth."""
@@ -339,8 +570,11 @@ def eval_depth(
         except ValueError:
             raise DsdError_(f"--scaling: expected median, none, stereo or a positive number, got {scaling!r}") from None
         scaling = "factor"
+    from dsdtool.data.base import parse_option_pairs
+
     cfg = EvalDepthConfig(cache=cache, out=out, scaling=scaling, factor=factor, crop=crop,
-                          min_depth=min_depth, max_depth=max_depth, gt=gt, gt_root=gt_root)
+                          min_depth=min_depth, max_depth=max_depth, gt=gt, gt_root=gt_root,
+                          dataset_options=tuple(sorted(parse_option_pairs(option or []).items())))
     table = run(cfg)
     mean = table[table["key"] == "mean"].iloc[0]
     n = len(table) - 1
@@ -650,13 +884,29 @@ def report_plots(
 @app.command("demo")
 @handled
 def demo(
-    out: Annotated[Path, typer.Option("--out", help="Output folder.")] = Path("demo_out"),
+    out: Annotated[Path, typer.Option("--out", help="Output folder (everything lands here).")] = Path("demo_out"),
+    world: Annotated[str, typer.Option("--world", help="driving (KITTI-format data) or drone (Mid-Air format).")] = "driving",
+    size: Annotated[str, typer.Option("--size", help="small (CPU, <= 10 min), paper (640x192, seed epochs, GPU) or tiny.")] = "small",
+    detectors: Annotated[str, typer.Option("--detectors", help="Comma list of detectors (i2i plus baselines).")] = "i2i,vae,lr,ssd,ts",
+    layer: Annotated[int, typer.Option("--layer", help="I2I layer shown in the per-method table.")] = 3,
     device: Device = "cpu",
     seed: Seed = 0,
+    workers: Annotated[int, typer.Option("--workers", help="Processes for rendering the synthetic data.")] = 2,
     quiet: Quiet = False,
 ):
-    """The whole DSD evaluation on the built-in synthetic data, one command."""
-    not_available("demo")
+    """The whole DSD evaluation on the built-in synthetic data, one command (resumes on rerun)."""
+    from dsdtool.config import DemoConfig
+    from dsdtool.demo import run_demo
+
+    cfg = DemoConfig(out=out, world=world, size=size, detectors=tuple(d.strip() for d in detectors.split(",") if d.strip()),
+                     table_layer=layer, device=device, seed=seed, workers=workers)
+    summary = run_demo(cfg, quiet=_quiet(quiet))
+    md = summary["tables"]
+    for name in sorted(md):
+        if name.endswith(".md") and name != "tables.md" and ("layers" in name or "methods" in name):
+            typer.echo(Path(md[name]).read_text())
+    typer.echo(f"stage seconds: {summary['stage_seconds']}")
+    typer.echo(f"all outputs under {summary['out']} (tables/, plots/, scores.csv, models/, config.json)")
 
 
 def main() -> None:

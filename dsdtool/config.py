@@ -705,6 +705,7 @@ class TrainMDEConfig:
     min_depth: float = 0.1
     max_depth: float = 100.0
     max_samples: int | None = None
+    dataset_options: tuple[tuple[str, object], ...] = ()  # loader options (-o KEY=VALUE), typed
     device: str = "cpu"
     seed: int = 0
     workers: int = 0
@@ -752,6 +753,7 @@ class ExtractConfig:
     shard: tuple[int, int] | None = None
     merge: bool = False
     overwrite: bool = False
+    dataset_options: tuple[tuple[str, object], ...] = ()  # loader options (-o KEY=VALUE), typed
 
     def __post_init__(self):
         bad = [x for x in self.layers if x not in EXTRACT_LAYERS]
@@ -788,6 +790,7 @@ class EvalDepthConfig:
     max_depth: float = 80.0
     gt: str = "cache"
     gt_root: Path | None = None
+    dataset_options: tuple[tuple[str, object], ...] = ()  # with gt native: overrides the cached ones
 
     def __post_init__(self):
         if self.scaling not in (*DEPTH_SCALINGS, "factor"):
@@ -964,3 +967,278 @@ class EvalStereoConfig:
             raise ConfigError(f"--max-gt-disp: expected a positive number of px, got {self.max_gt_disp}")
         if self.limit is not None and self.limit < 1:
             raise ConfigError(f"--limit: expected >= 1, got {self.limit}")
+
+
+# --- datasets synth -------------------------------------------------------------------------
+
+SYNTH_WORLDS = ("driving", "drone")
+SYNTH_FORMATS = ("kitti", "kitti2015", "cityscapes", "ddad", "midair")
+
+
+@dataclass(frozen=True)
+class SynthConfig:
+    """`dsdtool datasets synth`: the synthetic world written in a real dataset format.
+
+    frames: rendered training frames (val_frames / test_frames default to frames // 10 and
+    frames // 5, at least 1); every test frame is rendered once per condition (paired splits).
+    seq_frames: frames per drive / snippet / flight. height, width: None = the format's default
+    (kitti, kitti2015 96x320; cityscapes 128x256; ddad 128x204; midair 128x128).
+    conditions: test conditions besides clear (clear, fog, rain, night, dusk, noise, blur,
+    domain; NAME:SEVERITY, fog_bBETA); fog_betas adds one fog split per beta (1/m).
+    rig: camera rig (kitti, cityscapes, ddad, domain); None = the format's own.
+    stereo: also render the right view; lidar: write LiDAR scans (kitti, ddad).
+    """
+
+    out: Path
+    world: str = "driving"
+    fmt: str = "kitti"
+    frames: int = 200
+    val_frames: int | None = None
+    test_frames: int | None = None
+    seq_frames: int = 50
+    height: int | None = None
+    width: int | None = None
+    conditions: tuple[str, ...] = ("clear", "fog", "night", "rain", "domain")
+    fog_betas: tuple[float, ...] = ()
+    rig: str | None = None
+    stereo: bool = True
+    lidar: bool = True
+    seed: int = 0
+    workers: int = 1
+    quiet: bool = False
+
+    def __post_init__(self):
+        if self.world not in SYNTH_WORLDS:
+            raise ConfigError(f"--world: expected one of {', '.join(SYNTH_WORLDS)}, got {self.world!r}")
+        if self.fmt not in SYNTH_FORMATS:
+            raise ConfigError(f"--format: expected one of {', '.join(SYNTH_FORMATS)}, got {self.fmt!r}")
+        if self.frames < 0:
+            raise ConfigError(f"--frames: expected >= 0, got {self.frames}")
+        if self.seq_frames < 1:
+            raise ConfigError(f"--seq-frames: expected >= 1, got {self.seq_frames}")
+        if self.workers < 1:
+            raise ConfigError(f"--workers: expected >= 1, got {self.workers}")
+
+
+# --- datasets corrupt ---------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class DatasetsCorruptConfig:
+    """`dsdtool datasets corrupt`: corrupted copies of a dataset (ImageNet-C / KITTI-C families).
+
+    corruptions / severities: resolved names and levels (1..5); one pair writes ``out`` itself,
+    several write ``out/<corruption>/s<k>/``. options: typed loader options. fog_model: auto
+    (depth fog where ground truth exists), depth, or image (plasma fog). link: how the dataset
+    tree is mirrored (hard links falling back to copies, symlinks, or copies). workers: 0 =
+    corrupt in this process.
+    """
+
+    name: str
+    root: Path
+    out: Path
+    corruptions: tuple[str, ...]
+    severities: tuple[int, ...]
+    split: str | None = None
+    seed: int = 0
+    options: dict = dataclasses.field(default_factory=dict)
+    fog_model: str = "auto"
+    link: str = "hard"
+    jpeg_quality: int = 95
+    workers: int = 0
+
+    def __post_init__(self):
+        from dsdtool.data.corrupt import FOG_MODELS, LINK_MODES, check_corruption, check_severity
+
+        if not self.corruptions:
+            raise ConfigError("--corruption: expected at least one corruption (or all)")
+        for c in self.corruptions:
+            check_corruption(c)
+        if not self.severities:
+            raise ConfigError("--severity: expected at least one of 1..5 (or all)")
+        for s in self.severities:
+            check_severity(s)
+        if self.fog_model not in FOG_MODELS:
+            raise ConfigError(f"--fog-model: expected one of {', '.join(FOG_MODELS)}, got {self.fog_model!r}")
+        if self.link not in LINK_MODES:
+            raise ConfigError(f"--link: expected one of {', '.join(LINK_MODES)}, got {self.link!r}")
+        if not 1 <= self.jpeg_quality <= 100:
+            raise ConfigError(f"--jpeg-quality: expected 1..100, got {self.jpeg_quality}")
+        if self.workers < 0:
+            raise ConfigError(f"--workers: expected >= 0 (0 = in this process), got {self.workers}")
+        if self.seed < 0:
+            raise ConfigError(f"--seed: expected >= 0, got {self.seed}")
+
+
+# --- wider benchmark detectors: imgdec, post, drop, log -------------------------------------
+
+WIDER_AGGREGATIONS = ("mean", "minmax-mean")
+STEM_SOURCES = ("auto", "cache", "image")
+DECODER_INITS = ("random", "mde")
+LOG_TARGETS = ("disp", "gt_depth")
+
+
+def _check_decoder_common(cfg) -> None:
+    """Checks shared by the decoders trained on frozen encoder features (imgdec, drop, log)."""
+    _positive(cfg, "epochs", "batch_size", "lr", "step_epochs", "gamma")
+    if not cfg.scales or any(s not in (0, 1, 2, 3) for s in cfg.scales) or len(set(cfg.scales)) != len(cfg.scales):
+        raise ConfigError(f"scales: expected distinct values of 0, 1, 2, 3, got {list(cfg.scales)}")
+    if 0 not in cfg.scales:
+        raise ConfigError(f"scales: must include 0 (the full-resolution output is what is scored), got {list(cfg.scales)}")
+    if cfg.stem not in STEM_SOURCES:
+        raise ConfigError(f"stem: expected one of {', '.join(STEM_SOURCES)}, got {cfg.stem!r}")
+    _check_aggregations(cfg)
+
+
+def _check_aggregations(cfg) -> None:
+    bad = [a for a in cfg.aggregations if a not in WIDER_AGGREGATIONS]
+    if bad or not cfg.aggregations:
+        raise ConfigError(f"aggregations: expected some of {', '.join(WIDER_AGGREGATIONS)}, got {list(cfg.aggregations)}")
+
+
+@dataclass(frozen=True)
+class ImgDecConfig:
+    """Image decoder (Hornauer et al., ICCV 2023): reconstruct the input from frozen features.
+
+    A Monodepth2-shaped decoder with a 3-channel sigmoid head per scale, fed the frozen
+    encoder's stem and X1..X4, trained with the L1 to X0 (each scale upsampled to full size, as
+    Monodepth2 does its losses). Optimiser as Monodepth2 (the paper's weights_19 = 20 epochs):
+    Adam 1e-4, batch 12, step x0.1 after 15. Score: per pixel max over RGB of |I - I^|;
+    ``mean`` over the image, ``minmax-mean`` = mean after min-max normalising each map (the
+    reference). ``stem``: the H/2 skip from the cache (``cache``), recomputed from X0 with
+    the MDE's conv1/bn1 (``image``; needs ``mde`` or the cache's model path), or ``auto``.
+    """
+
+    epochs: int = 20
+    batch_size: int = 12
+    lr: float = 1e-4
+    step_epochs: int = 15
+    gamma: float = 0.1
+    scales: tuple[int, ...] = (0, 1, 2, 3)
+    stem: str = "auto"
+    mde: str = ""
+    aggregations: tuple[str, ...] = WIDER_AGGREGATIONS
+
+    def __post_init__(self):
+        _check_decoder_common(self)
+
+
+@dataclass(frozen=True)
+class PostConfig:
+    """Post-processing disagreement (Godard et al. 2017): |d(x) - flip(d(flip(x)))| per pixel.
+
+    Needs the MDE that made the caches: ``mde`` (a Monodepth2 weights folder) or, empty, the
+    path the cache records in its ``model`` attribute. Sigmoid-disparity units; aggregated by
+    ``mean`` (the reference) and optionally ``minmax-mean``.
+    """
+
+    mde: str = ""
+    aggregations: tuple[str, ...] = ("mean",)
+
+    def __post_init__(self):
+        _check_aggregations(self)
+
+
+@dataclass(frozen=True)
+class DropConfig:
+    """MC dropout (Gal & Ghahramani 2016) on a Monodepth2 decoder over frozen encoder features.
+
+    A DepthDecoder with Dropout2d(p) after every upconv (mono-uncertainty's Drop, p = 0.2),
+    trained with the L1 to the cached disparity at each scale in ``scales`` (upsampled); score =
+    per-pixel variance (unbiased) of the scale-0 disparity over ``passes`` stochastic passes
+    (reference 8), aggregated by ``mean`` and ``minmax-mean`` (the reference normalises each
+    map). ``init``: ``random`` or ``mde`` (start from the MDE's own depth.pth).
+    """
+
+    epochs: int = 20
+    batch_size: int = 12
+    lr: float = 1e-4
+    step_epochs: int = 15
+    gamma: float = 0.1
+    scales: tuple[int, ...] = (0, 1, 2, 3)
+    p: float = 0.2
+    passes: int = 8
+    init: str = "random"
+    stem: str = "auto"
+    mde: str = ""
+    aggregations: tuple[str, ...] = WIDER_AGGREGATIONS
+
+    def __post_init__(self):
+        _check_decoder_common(self)
+        if not 0.0 < self.p < 1.0:
+            raise ConfigError(f"p: expected a dropout probability in (0, 1), got {self.p}")
+        if self.passes < 2:
+            raise ConfigError(f"passes: a variance needs at least 2 stochastic passes, got {self.passes}")
+        if self.init not in DECODER_INITS:
+            raise ConfigError(f"init: expected one of {', '.join(DECODER_INITS)}, got {self.init!r}")
+
+
+@dataclass(frozen=True)
+class LogConfig:
+    """Log-likelihood uncertainty (Poggi et al. 2020 'Log', Kendall & Gal 2017).
+
+    A Monodepth2 decoder over the frozen encoder features with two heads per scale, mu
+    (sigmoid disparity) and log b; loss |mu - target| / b + log b (Laplacian NLL) at each scale
+    in ``scales`` (upsampled). ``target``: ``disp`` (the cached MDE disparity, the self-teaching
+    signal; default) or ``gt_depth`` (ground truth converted to sigmoid disparity with the MDE's
+    depth range, valid pixels only). Score: b = exp(log b) at scale 0, ``mean`` and
+    ``minmax-mean`` (the reference).
+    """
+
+    epochs: int = 20
+    batch_size: int = 12
+    lr: float = 1e-4
+    step_epochs: int = 15
+    gamma: float = 0.1
+    scales: tuple[int, ...] = (0, 1, 2, 3)
+    target: str = "disp"
+    init: str = "random"
+    stem: str = "auto"
+    mde: str = ""
+    aggregations: tuple[str, ...] = WIDER_AGGREGATIONS
+
+    def __post_init__(self):
+        _check_decoder_common(self)
+        if self.target not in LOG_TARGETS:
+            raise ConfigError(f"target: expected one of {', '.join(LOG_TARGETS)}, got {self.target!r}")
+        if self.init not in DECODER_INITS:
+            raise ConfigError(f"init: expected one of {', '.join(DECODER_INITS)}, got {self.init!r}")
+
+
+# --- demo ----------------------------------------------------------------------------------
+
+DEMO_WORLDS = ("driving", "drone")
+DEMO_SIZES = ("tiny", "small", "paper")
+
+
+@dataclass(frozen=True)
+class DemoConfig:
+    """`dsdtool demo`: the whole DSD evaluation on the built-in synthetic data.
+
+    size: ``small`` (default; 320x96 driving / 128x128 drone, CPU budget <= 10 min on 2 cores),
+    ``paper`` (640x192 and the seed's epochs, for a machine with a GPU), ``tiny`` (seconds; the
+    test suite's smoke run). The per-size numbers live in ``dsdtool.demo.PRESETS``.
+    detectors: which detectors to run (i2i plus baselines); layers: the I2I inputs.
+    """
+
+    out: Path = Path("demo_out")
+    world: str = "driving"
+    size: str = "small"
+    detectors: tuple[str, ...] = ("i2i", "vae", "lr", "ssd", "ts")
+    layers: tuple[str, ...] = ("X0", "X1", "X2", "X3", "X4")
+    table_layer: int = 3
+    device: str = "cpu"
+    seed: int = 0
+    workers: int = 2
+
+    def __post_init__(self):
+        if self.world not in DEMO_WORLDS:
+            raise ConfigError(f"--world: expected one of {', '.join(DEMO_WORLDS)}, got {self.world!r}")
+        if self.size not in DEMO_SIZES:
+            raise ConfigError(f"--size: expected one of {', '.join(DEMO_SIZES)}, got {self.size!r}")
+        if not self.detectors:
+            raise ConfigError("--detectors: give at least one detector")
+        if not 0 <= self.table_layer <= 4:
+            raise ConfigError(f"--layer: expected 0..4, got {self.table_layer}")
+        if self.workers < 1:
+            raise ConfigError(f"--workers: expected >= 1, got {self.workers}")

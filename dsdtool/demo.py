@@ -1,0 +1,272 @@
+"""`dsdtool demo`: the whole seed-000 evaluation on the built-in synthetic data, one command.
+
+Stages (each resumable; a rerun with the same options reuses what is finished):
+
+1. ``data``      render the synthetic world in a real format (driving: KITTI raw; drone: Mid-Air)
+                 with an ID training/validation set and paired test splits per condition;
+2. ``mde``       train the Monodepth2-architecture depth network on the ID training split;
+3. ``extract``   cache X0..X4 and the disparity of every split to HDF5;
+4. ``depth``     depth metrics of every test split (the MDE degrades under the shifts);
+5. ``i2i``       one pix2pix I2I per layer (the seed method);
+6. ``baselines`` fit the baselines (vae, lr, ssd, ts, and any other registered detector asked for);
+7. ``score``     score every test split with every detector into ``scores.csv``;
+8. ``report``    tables (Table S1 per layer, Table S2 per method, depth) and plots.
+
+Everything lands under ``cfg.out``. The sizes of each preset are in :data:`PRESETS`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import logging
+import time
+from pathlib import Path
+
+from dsdtool.config import DemoConfig, to_dict, write_config
+
+log = logging.getLogger(__name__)
+
+# Per size and world: how much data, what resolution, how long each model trains.
+# ``small`` is sized for <= 10 minutes on a 2-core CPU; ``paper`` uses 640x192 and the seed's
+# epochs (pix2pix: 100 + 100) for a machine with a GPU; ``tiny`` is the test suite's smoke run.
+PRESETS: dict[str, dict] = {
+    "tiny": {
+        "frames": 24, "val_frames": 8, "test_frames": 8, "seq_frames": 8,
+        "driving_hw": (64, 96), "drone_hw": (64, 64),
+        "mde_epochs": 1, "mde_batch": 8, "mde_lr": 3e-4,
+        "i2i": {"epochs": 1, "decay_epochs": 0, "ngf": 8, "ndf": 8, "adapter_channels": 8, "batch_size": 8},
+        "vae": {"epochs": 1, "image_height": 16, "image_width": 32, "hidden": 32},
+        "lr": {"epochs": 1, "image_height": 16, "image_width": 16, "nz": 8, "ngf": 8, "steps": 2,
+               "importance_samples": 8, "sample_chunk": 8, "batch_size": 16},
+        "ssd": {"epochs": 1, "image_height": 32, "image_width": 64, "width": 8, "batch_size": 16},
+        "ts": {"epochs": 1, "step_epochs": 1, "batch_size": 8},
+        "fog_betas": (0.02, 0.08),
+    },
+    "small": {
+        "frames": 1000, "val_frames": 100, "test_frames": 150, "seq_frames": 50,
+        "driving_hw": (96, 320), "drone_hw": (128, 128),
+        "mde_epochs": 6, "mde_batch": 12, "mde_lr": 3e-4,
+        "i2i": {"epochs": 6, "decay_epochs": 3, "ngf": 16, "ndf": 16, "adapter_channels": 16, "batch_size": 8},
+        "vae": {"epochs": 10},
+        "lr": {"epochs": 10, "steps": 10, "importance_samples": 50, "sample_chunk": 50},
+        "ssd": {"epochs": 8, "image_height": 48, "image_width": 160, "width": 16},
+        "ts": {"epochs": 4, "step_epochs": 3, "batch_size": 12},
+        "fog_betas": (0.01, 0.02, 0.04, 0.08, 0.16),
+    },
+    "paper": {
+        "frames": 4000, "val_frames": 400, "test_frames": 500, "seq_frames": 100,
+        "driving_hw": (192, 640), "drone_hw": (384, 384),
+        "mde_epochs": 20, "mde_batch": 12, "mde_lr": 1e-4,
+        "i2i": {"epochs": 200, "decay_epochs": 100},
+        "vae": {},
+        "lr": {"epochs": 100},
+        "ssd": {"epochs": 100},
+        "ts": {},
+        "fog_betas": (0.01, 0.02, 0.04, 0.08, 0.16),
+    },
+}
+
+CONDITIONS = {
+    # The synthetic analogues of the seed's shifts (DDAD / Cityscapes: other cameras, other
+    # places; plus weather and light).
+    "driving": ("clear", "fog", "night", "rain", "domain"),
+    # Mid-Air's climates: sunny (ID) vs foggy and sunset; plus an other-camera domain.
+    "drone": ("clear", "fog", "dusk", "domain"),
+}
+FORMAT = {"driving": "kitti", "drone": "midair"}
+
+
+def _fingerprint(payload: dict) -> str:
+    return hashlib.sha256(json.dumps(payload, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
+class _Stages:
+    """Markers under ``out/stages/`` so a rerun skips finished stages (same options only)."""
+
+    def __init__(self, out: Path, cfg: DemoConfig):
+        self.dir = out / "stages"
+        self.dir.mkdir(parents=True, exist_ok=True)
+        self.base = to_dict(cfg)
+        self.timings: dict[str, float] = {}
+
+    def run(self, name: str, fn, *, index: int, total: int, **key):
+        fp = _fingerprint({"demo": self.base, "stage": name, **key})
+        marker = self.dir / f"{name}.json"
+        if marker.is_file():
+            rec = json.loads(marker.read_text())
+            if rec.get("fingerprint") == fp:
+                log.info("demo stage %d/%d %s: done before, reused", index, total, name)
+                self.timings[name] = 0.0
+                return rec.get("result")
+        log.info("demo stage %d/%d %s ...", index, total, name)
+        t0 = time.perf_counter()
+        result = fn()
+        dt = time.perf_counter() - t0
+        self.timings[name] = dt
+        tmp = marker.with_suffix(".tmp")
+        tmp.write_text(json.dumps({"fingerprint": fp, "seconds": round(dt, 2), "result": result},
+                                  indent=2, default=str) + "\n")
+        tmp.replace(marker)
+        log.info("demo stage %d/%d %s: %.1f s", index, total, name, dt)
+        return result
+
+
+def _detector_config(name: str, overrides: dict):
+    """The detector's config dataclass with the preset's overrides applied."""
+    from dsdtool.detectors.base import get_detector
+
+    cls = get_detector(name)
+    base = cls().cfg
+    fields = {f.name for f in dataclasses.fields(base)}
+    return dataclasses.replace(base, **{k: v for k, v in overrides.items() if k in fields})
+
+
+def run_demo(cfg: DemoConfig, *, quiet: bool = False) -> dict:
+    """Run the demo into ``cfg.out``; returns a summary with the table paths and Markdown."""
+    from dsdtool.cache import FeatureCache
+    from dsdtool.config import (
+        EvalDepthConfig,
+        ExtractConfig,
+        I2IConfig,
+        ReportPlotsConfig,
+        ReportTablesConfig,
+        ScoreConfig,
+        SynthConfig,
+        TrainI2IConfig,
+        TrainMDEConfig,
+        BaselineFitConfig,
+    )
+    from dsdtool.data.synth.build import synthesize
+    from dsdtool.detectors.fitting import fit_baseline, train_i2i
+    from dsdtool.evaluate import eval_depth
+    from dsdtool.extract import extract
+    from dsdtool.models.train_mde import train_mde
+    from dsdtool.report.plots import write_plots
+    from dsdtool.report.tables import write_tables
+    from dsdtool.scoring import run_score
+
+    p = PRESETS[cfg.size]
+    out = Path(cfg.out)
+    out.mkdir(parents=True, exist_ok=True)
+    write_config(cfg, out)
+    stages = _Stages(out, cfg)
+    total = 8
+    fmt = FORMAT[cfg.world]
+    height, width = p[f"{cfg.world}_hw"]
+    data_root = out / "data" / f"{cfg.world}_{fmt}"
+    conditions = CONDITIONS[cfg.world]
+
+    def stage_data():
+        m = synthesize(SynthConfig(
+            out=data_root, world=cfg.world, fmt=fmt, frames=p["frames"], val_frames=p["val_frames"],
+            test_frames=p["test_frames"], seq_frames=p["seq_frames"], height=height, width=width,
+            conditions=conditions, fog_betas=tuple(p["fog_betas"]), stereo=False, seed=cfg.seed,
+            workers=cfg.workers, quiet=quiet))
+        return {"root": str(m["root"]), "splits": {k: str(v) for k, v in m["splits"].items()},
+                "frames": m.get("frames", {})}
+
+    data = stages.run("data", stage_data, index=1, total=total)
+    splits = data["splits"]
+    test_splits = [s for s in splits if s.startswith("test_")]
+
+    mde_dir = out / "mde"
+
+    def stage_mde():
+        res = train_mde(TrainMDEConfig(
+            dataset=fmt, root=data_root, out=mde_dir, split=splits["train"], val_split=splits["val"],
+            epochs=p["mde_epochs"], lr=p["mde_lr"], height=height, width=width, batch_size=p["mde_batch"],
+            device=cfg.device, seed=cfg.seed, workers=0), quiet=quiet)
+        return json.loads(json.dumps(res, default=str))
+
+    stages.run("mde", stage_mde, index=2, total=total)
+
+    cache_dir = out / "cache"
+    caches: dict[str, Path] = {}
+
+    def stage_extract():
+        done = {}
+        for name in ("train", "val", *test_splits):
+            path = extract(ExtractConfig(
+                dataset=fmt, root=data_root, out=cache_dir, mde=mde_dir, split=splits[name],
+                layers=tuple(cfg.layers), batch_size=16, device=cfg.device), quiet=quiet)
+            done[name] = str(path)
+        return done
+
+    caches = {k: Path(v) for k, v in stages.run("extract", stage_extract, index=3, total=total).items()}
+    ds_name = str(FeatureCache.open(caches["train"]).attrs.get("dataset", fmt))
+
+    def stage_depth():
+        written = []
+        depth_dir = out / "depth"
+        for name in test_splits:
+            path = depth_dir / f"{name}.csv"
+            eval_depth(EvalDepthConfig(cache=caches[name], out=path, scaling="none"))
+            written.append(str(path))
+        return written
+
+    depth_csvs = [Path(x) for x in stages.run("depth", stage_depth, index=4, total=total)]
+
+    models = out / "models"
+    detectors = [d for d in cfg.detectors]
+    if "i2i" in detectors:
+        def stage_i2i():
+            i2i_cfg = dataclasses.replace(I2IConfig(), **p["i2i"])
+            res = train_i2i(TrainI2IConfig(
+                cache=caches["train"], out=models / "i2i", layers=tuple(cfg.layers), i2i=i2i_cfg,
+                val_cache=caches["val"], device=cfg.device, seed=cfg.seed), quiet=quiet)
+            return json.loads(json.dumps(res, default=str))
+
+        stages.run("i2i", stage_i2i, index=5, total=total)
+
+    baselines = [d for d in detectors if d != "i2i"]
+
+    def stage_baselines():
+        res = {}
+        for name in baselines:
+            det_cfg = _detector_config(name, p.get(name, {}))
+            res[name] = fit_baseline(BaselineFitConfig(
+                name=name, cache=caches["train"], out=models / name, detector=det_cfg,
+                val_cache=caches["val"], device=cfg.device, seed=cfg.seed), quiet=quiet)
+        return json.loads(json.dumps(res, default=str))
+
+    if baselines:
+        stages.run("baselines", stage_baselines, index=6, total=total)
+
+    scores = out / "scores.csv"
+
+    def stage_score():
+        timing = {}
+        for det in detectors:
+            for name in ("val", *test_splits):
+                maps = out / "maps" / name if det == "i2i" and name in ("test_clear", "test_fog") else None
+                res = run_score(ScoreConfig(
+                    cache=caches[name], detector=det, model=models / det, out=scores, maps=maps,
+                    device=cfg.device, seed=cfg.seed), quiet=quiet)
+                timing[f"{det}/{name}"] = res.get("images_per_s")
+        return timing
+
+    stages.run("score", stage_score, index=7, total=total)
+
+    id_ref = (ds_name, "test_clear")
+    ood_refs = tuple((ds_name, s) for s in test_splits if s != "test_clear")
+    main_ood = tuple(r for r in ood_refs if not r[1].startswith("test_fog_b"))
+
+    def stage_report():
+        tables = write_tables(ReportTablesConfig(
+            out=out / "tables", scores=scores, id_ref=id_ref, ood_refs=main_ood,
+            layer=cfg.table_layer, depth=tuple(depth_csvs)), quiet=quiet)
+        plots = write_plots(ReportPlotsConfig(
+            out=out / "plots", scores=scores, id_ref=id_ref, ood_refs=ood_refs, layer=cfg.table_layer,
+            examples=out / "maps" if "i2i" in detectors else None), quiet=quiet)
+        return {"tables": {k: str(v) for k, v in tables.items()}, "plots": [str(x) for x in plots]}
+
+    report = stages.run("report", stage_report, index=8, total=total)
+    summary = {
+        "out": str(out), "world": cfg.world, "size": cfg.size, "id": f"{id_ref[0]}:{id_ref[1]}",
+        "ood": [f"{d}:{s}" for d, s in main_ood], "tables": report["tables"], "plots": report["plots"],
+        "stage_seconds": {k: round(v, 1) for k, v in stages.timings.items()},
+    }
+    (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    return summary
