@@ -16,7 +16,7 @@ from typing import Annotated
 import typer
 
 from dsdtool import __version__
-from dsdtool.errors import DsdError, NotAvailableError
+from dsdtool.errors import DsdError
 
 app = typer.Typer(
     help="Distribution-shift detection for monocular depth estimation.",
@@ -86,10 +86,6 @@ def handled(fn):
             raise typer.Exit(1) from None
 
     return wrapper
-
-
-def not_available(command: str, doc: str = "docs/roadmap.md"):
-    raise NotAvailableError(f"`dsdtool {command}` is not available yet: see {doc}")
 
 
 @app.callback(invoke_without_command=True)

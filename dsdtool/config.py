@@ -401,7 +401,7 @@ def apply_options(cfg, options: dict, *, allowed: tuple[str, ...] | None = None,
     for key, value in options.items():
         name = key.replace("-", "_")
         if name not in fields or name not in valid:
-            raise ConfigError(f"{what} {key}: not an option of {type(cfg).__name__}; valid: {', '.join(valid)}")
+            raise ConfigError(f"{what} {key}: not an option of {type(cfg).__name__}; valid: {', '.join(valid) or 'none'}")
         default = getattr(cfg, name)
         changes[name] = _parse_value(value, default, name) if isinstance(value, str) else value
     return dataclasses.replace(cfg, **changes) if changes else cfg

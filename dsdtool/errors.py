@@ -32,7 +32,3 @@ class CheckpointError(DsdError):
 
 class ScoresError(DsdError):
     """A scores file is missing columns, holds NaN, or lacks a requested split."""
-
-
-class NotAvailableError(DsdError):
-    """A command or option exists in the product but is not built yet."""

@@ -1,0 +1,10 @@
+"""OOD detectors on feature caches: the seed's I2I (``i2i``) and four baselines.
+
+``DETECTORS`` maps registry names to classes (imported lazily: ``get_detector(name)``);
+every detector has ``fit(train_cache, cfg)``, ``score(cache) -> {variant: (n,)}`` (higher =
+more OOD), ``save(folder)`` and ``load(folder)``.
+"""
+
+from dsdtool.detectors.base import BASELINES, DETECTORS, Detector, DetectorProtocol, get_detector
+
+__all__ = ["BASELINES", "DETECTORS", "Detector", "DetectorProtocol", "get_detector"]

@@ -1,0 +1,113 @@
+"""Fit runners behind ``dsdtool train-i2i`` and ``dsdtool baselines fit``.
+
+Both go through :func:`fit_detector`: fit (resumable from the per-epoch checkpoint in the
+model folder), save, drop the checkpoint, and with a validation cache score it and write the
+95 %-TPR operating point (``thresholds.json``) picked on that ID validation split only. A
+rerun of a finished fit with the same options loads it instead of refitting; other options
+in the same folder are refused (pass ``restart`` to refit).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+from pathlib import Path
+
+import pandas as pd
+
+from dsdtool.config import BaselineFitConfig, TrainI2IConfig, to_dict, write_config
+from dsdtool.detectors.base import BASELINES, DETECTOR_FILE, get_detector, read_detector_meta
+from dsdtool.detectors.training import fingerprint, remove_checkpoint
+from dsdtool.errors import CheckpointError, ConfigError
+
+log = logging.getLogger(__name__)
+
+
+def _score_frame(cache, det, scores: dict) -> pd.DataFrame:
+    return pd.concat([pd.DataFrame({
+        "dataset": str(cache.attrs.get("dataset", "")), "split": str(cache.attrs.get("split", "")),
+        "key": cache.keys, "detector": det.name, "variant": v, "score": s}) for v, s in scores.items()],
+        ignore_index=True)
+
+
+def fit_detector(det, train, folder: Path, *, val=None, tpr: float = 0.95, device: str = "cpu",
+                 seed: int = 0, quiet: bool = True, restart: bool = False, extra_fp: dict | None = None) -> dict:
+    """Fit ``det`` on cache ``train`` into ``folder`` (resumable); returns a summary dict."""
+    from dsdtool.scoring import thresholds_from_scores
+
+    folder = Path(folder)
+    fp = fingerprint({"detector": det.name, "config": to_dict(det.cfg), "seed": seed,
+                      "train": train.attrs.get("fingerprint") or str(train.path), **(extra_fp or {})})
+    done = (folder / DETECTOR_FILE).is_file()
+    if done and not restart:
+        meta = read_detector_meta(folder)
+        if meta.get("fit", {}).get("fit_fingerprint") != fp:
+            raise CheckpointError(
+                f"{folder}: holds a {meta['detector']} detector fit with other options or data; pass "
+                "--restart to refit it there, or another --out"
+            )
+        log.info("%s: already fitted with these options; loading it (pass --restart to refit)", folder)
+        det = type(det).load(folder)
+    else:
+        if done:
+            (folder / DETECTOR_FILE).unlink()
+        det.fit(train, device=device, seed=seed, quiet=quiet, work_dir=folder, restart=restart)
+        det.fit_info["fit_fingerprint"] = fp
+        det.save(folder)
+        remove_checkpoint(folder)
+    summary = {"folder": str(folder), "detector": det.name, "fit_seconds": det.fit_info.get("fit_seconds"),
+               "last_epoch": det.history[-1] if det.history else {}}
+    if val is not None:
+        scores = det.score(val, device=device, quiet=quiet, seed=seed)
+        df = _score_frame(val, det, scores)
+        vpath = folder / "val_scores.csv"
+        tmp = vpath.with_name(vpath.name + ".tmp")
+        df.to_csv(tmp, index=False, float_format="%.9g")
+        tmp.replace(vpath)
+        th = thresholds_from_scores(df, tpr=tpr, source=vpath)
+        (folder / "thresholds.json").write_text(json.dumps(th, indent=2) + "\n")
+        summary["thresholds"] = {t["variant"]: t["threshold"] for t in th["thresholds"]}
+    return summary
+
+
+def _open(path: Path):
+    from dsdtool.cache import FeatureCache
+
+    return FeatureCache.open(path)
+
+
+def train_i2i(cfg: TrainI2IConfig, *, quiet: bool = False) -> list[dict]:
+    """Fit one pix2pix I2I per layer of ``cfg.layers`` into ``cfg.out/<layer>``; summaries per layer."""
+    from dsdtool.detectors.i2i import I2IDetector
+
+    train = _open(cfg.cache)
+    val = _open(cfg.val_cache) if cfg.val_cache is not None else None
+    if val is not None:
+        train.check_compatible(val, layers=cfg.layers)
+    for layer in cfg.layers:
+        train.shape(layer)  # fail before any training if a layer is missing
+    write_config(cfg, cfg.out)
+    out = []
+    for layer in cfg.layers:
+        det = I2IDetector(dataclasses.replace(cfg.i2i, layer=layer), init_from=cfg.init_from)
+        out.append({"layer": layer, **fit_detector(
+            det, train, Path(cfg.out) / layer, val=val, tpr=cfg.tpr, device=cfg.device, seed=cfg.seed,
+            quiet=quiet, restart=cfg.restart, extra_fp={"init_from": str(cfg.init_from or "")})})
+    return out
+
+
+def fit_baseline(cfg: BaselineFitConfig, *, quiet: bool = False) -> dict:
+    """Fit baseline ``cfg.name`` on ``cfg.cache`` into ``cfg.out``; returns its summary."""
+    if cfg.name not in BASELINES:
+        raise ConfigError(f"NAME: {cfg.name!r} is not a baseline; choose one of {', '.join(BASELINES)} "
+                          "(the I2I is fit with `dsdtool train-i2i`)")
+    cls = get_detector(cfg.name)
+    det = cls(cfg.detector) if cfg.detector is not None else cls()
+    train = _open(cfg.cache)
+    val = _open(cfg.val_cache) if cfg.val_cache is not None else None
+    if val is not None:
+        train.check_compatible(val, layers=det.inputs())
+    write_config(cfg, cfg.out)
+    return fit_detector(det, train, cfg.out, val=val, tpr=cfg.tpr, device=cfg.device, seed=cfg.seed,
+                        quiet=quiet, restart=cfg.restart)

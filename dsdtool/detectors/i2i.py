@@ -1,0 +1,284 @@
+"""The seed method (000): a pix2pix I2I maps MDE tensor X_i to the MDE's own disparity X_N.
+
+Training (pix2pix, Isola et al. 2017, as the seed uses it): conditional GAN on pairs
+(A = X_i, B = X_N) from an ID cache; G = :class:`~dsdtool.models.pix2pix.I2IGenerator`
+(U-Net), D = PatchGAN on concat(A, B); loss_G = BCE(D(A, G(A)), real) + lambda * |G(A) - B|_1,
+loss_D = 0.5 [BCE(D(A, B), real) + BCE(D(A, G(A)), fake)]; Adam 2e-4 (0.5, 0.999); LR
+constant for ``epochs - decay_epochs`` epochs, then linear decay to 0 (pix2pix's 'linear'
+policy). B is the disparity mapped to [-1, 1] (2d - 1), as pix2pix normalises targets; X0 is
+mapped to [-1, 1] too; X1..X4 go through the generator's 1x1 conv + BN adapter unscaled.
+
+Scoring (Eq. 7 of the seed): U = |X_N - (G(X_i) + 1) / 2| per pixel, in disparity units
+[0, 1], aggregated per image by mean (the seed's choice), median and 95th percentile:
+variants ``X3-mean``, ``X3-median``, ``X3-p95``.
+
+Test mode: pix2pix's test.py keeps BatchNorm on batch statistics and dropout active unless
+``--eval`` is given; that makes an image's score depend on the other images of its batch and
+on the random draw. dsdtool scores in ``eval`` mode by default (running statistics, no
+dropout: deterministic, batch-independent). ``test_mode="pix2pix"`` reproduces the released
+behaviour with batch size 1 and dropout seeded per sample (deterministic too).
+"""
+
+from __future__ import annotations
+
+import copy
+import logging
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from dsdtool.config import I2IConfig
+from dsdtool.detectors.base import Detector
+from dsdtool.detectors.training import CacheBatches, TrainTask, fingerprint, run_training
+from dsdtool.errors import CheckpointError
+from dsdtool.models.pix2pix import (
+    ConditionalDiscriminator,
+    I2IGenerator,
+    init_weights,
+    load_unet_state,
+    read_pix2pix_generator,
+)
+from dsdtool.progress import bar
+
+log = logging.getLogger(__name__)
+
+
+def linear_decay(epochs: int, decay_epochs: int):
+    """pix2pix's ``lr_policy='linear'`` as a LambdaLR factor of the 0-based epoch.
+
+    factor = 1 - max(0, epoch + 1 - n_const) / (decay_epochs + 1), n_const = epochs - decay_epochs.
+    """
+    n_const = epochs - decay_epochs
+
+    def factor(epoch: int) -> float:
+        return 1.0 - max(0, epoch + 1 - n_const) / float(decay_epochs + 1)
+
+    return factor
+
+
+def aggregate(err: np.ndarray, aggregations) -> dict[str, np.ndarray]:
+    """Per-image aggregates of per-pixel errors ``err`` (b, P): mean, median, p95 -> (b,)."""
+    out = {}
+    for a in aggregations:
+        if a == "mean":
+            out[a] = err.mean(axis=1, dtype=np.float64)
+        elif a == "median":
+            out[a] = np.median(err, axis=1)
+        elif a == "p95":
+            out[a] = np.percentile(err, 95.0, axis=1)
+        else:
+            raise ValueError(f"unknown aggregation {a!r}")
+    return out
+
+
+class I2IDetector(Detector):
+    """pix2pix I2I on one layer (``cfg.layer``); score = aggregated |X_N - I2I(X_i)|."""
+
+    name = "i2i"
+    config_cls = I2IConfig
+    has_maps = True
+    mde_bound = True
+    score_options = ("test_mode", "aggregations")
+
+    def __init__(self, cfg: I2IConfig | None = None, init_from: Path | None = None):
+        super().__init__(cfg)
+        self.init_from = init_from
+        self.generator: I2IGenerator | None = None
+
+    def inputs(self) -> tuple[str, ...]:
+        return (self.cfg.layer, "disp")
+
+    # --- model -----------------------------------------------------------------------------
+
+    def _prep(self, x: torch.Tensor) -> torch.Tensor:
+        # pix2pix feeds images as Normalize(0.5, 0.5) -> [-1, 1]; features go through the adapter's BN
+        return x * 2.0 - 1.0 if self.cfg.layer == "X0" else x
+
+    def _build_generator(self, arch: dict) -> I2IGenerator:
+        return I2IGenerator(arch["in_channels"], tuple(arch["in_size"]), tuple(arch["out_size"]),
+                            output_nc=arch["output_nc"], num_downs=arch["num_downs"], ngf=arch["ngf"],
+                            adapter_channels=arch["adapter_channels"], use_dropout=arch["dropout"])
+
+    def _arch(self, in_shape, out_size, init: dict | None) -> dict:
+        cfg = self.cfg
+        from dsdtool.models.pix2pix import auto_num_downs
+
+        arch = {"in_channels": int(in_shape[0]), "in_size": [int(in_shape[1]), int(in_shape[2])],
+                "out_size": [int(out_size[0]), int(out_size[1])], "output_nc": 1,
+                "num_downs": cfg.num_downs or auto_num_downs(*out_size), "ngf": cfg.ngf,
+                "adapter_channels": cfg.adapter_channels, "dropout": cfg.dropout}
+        if init is not None:
+            if arch["in_channels"] != init["input_nc"]:
+                raise CheckpointError(f"{self.init_from}: generator takes {init['input_nc']} channels, {cfg.layer} has {arch['in_channels']}")
+            if (init["num_downs"], init["ngf"]) != (arch["num_downs"], arch["ngf"]):
+                log.info("--init-from: using the file's U-Net depth %d and ngf %d", init["num_downs"], init["ngf"])
+            arch.update(num_downs=init["num_downs"], ngf=init["ngf"])
+        return arch
+
+    # --- fit -------------------------------------------------------------------------------
+
+    def _fit(self, train, *, device, seed, quiet, work_dir, restart) -> None:
+        cfg = self.cfg
+        layer = cfg.layer
+        init = None
+        if self.init_from is not None:
+            init_sd, init = read_pix2pix_generator(self.init_from)
+        arch = self._arch(train.shape(layer), (train.height, train.width), init)
+        torch.manual_seed(seed)
+        G = self._build_generator(arch)
+        D = ConditionalDiscriminator(arch["in_channels"], tuple(arch["in_size"]), tuple(arch["out_size"]),
+                                     ndf=cfg.ndf, n_layers=cfg.n_layers_d, adapter_channels=cfg.adapter_channels)
+        init_weights(G)
+        init_weights(D)
+        if init is not None:
+            if init["output_nc"] != 1:
+                # a 3-channel (RGB) target: average the outermost up conv over its output channels,
+                # which makes the generator emit the grey value of what it learnt
+                init_sd = dict(init_sd)
+                init_sd["model.model.3.weight"] = init_sd["model.model.3.weight"].mean(dim=1, keepdim=True)
+                init_sd["model.model.3.bias"] = init_sd["model.model.3.bias"].mean().reshape(1)
+            load_unet_state(G.unet, init_sd, self.init_from)
+        G.to(device)
+        D.to(device)
+        opt_g = torch.optim.Adam(G.parameters(), lr=cfg.lr, betas=(cfg.beta1, 0.999))
+        opt_d = torch.optim.Adam(D.parameters(), lr=cfg.lr, betas=(cfg.beta1, 0.999))
+        rule = linear_decay(cfg.epochs, cfg.decay_epochs)
+        scheds = {"G": torch.optim.lr_scheduler.LambdaLR(opt_g, rule),
+                  "D": torch.optim.lr_scheduler.LambdaLR(opt_d, rule)}
+        bce = torch.nn.BCEWithLogitsLoss()
+        prep, lam = self._prep, float(cfg.lambda_l1)
+
+        def step(batch):
+            a = prep(batch[layer])
+            b = batch["disp"] * 2.0 - 1.0
+            fake = G(a)
+            # D: real pairs -> 1, fake pairs -> 0 (fake detached: no gradient into G)
+            for p in D.parameters():
+                p.requires_grad_(True)
+            opt_d.zero_grad(set_to_none=True)
+            pred_fake = D(a, fake.detach())
+            pred_real = D(a, b)
+            loss_d = 0.5 * (bce(pred_fake, torch.zeros_like(pred_fake)) + bce(pred_real, torch.ones_like(pred_real)))
+            loss_d.backward()
+            opt_d.step()
+            # G: fool D + lambda * L1
+            for p in D.parameters():
+                p.requires_grad_(False)
+            opt_g.zero_grad(set_to_none=True)
+            pred = D(a, fake)
+            loss_gan = bce(pred, torch.ones_like(pred))
+            l1 = F.l1_loss(fake, b)
+            (loss_gan + lam * l1).backward()
+            opt_g.step()
+            return {"G_GAN": loss_gan.item(), "L1_disp": 0.5 * l1.item(), "D": loss_d.item()}
+
+        task = TrainTask(modules={"G": G, "D": D}, optimizers={"G": opt_g, "D": opt_d}, step=step,
+                         schedulers=scheds, lr_of="G")
+        batches = CacheBatches(train, (layer, "disp"), cfg.batch_size, device=device)
+        fp = fingerprint({"config": self.cfg, "train": train.attrs.get("fingerprint", str(train.path)),
+                          "seed": seed, "init_from": str(self.init_from or "")})
+        self.history = run_training(task, batches, epochs=cfg.epochs, seed=seed, work_dir=work_dir, fp=fp,
+                                    restart=restart, quiet=quiet, description=f"i2i {layer}", device=device)
+        for p in D.parameters():
+            p.requires_grad_(True)
+        self.generator = G.cpu().eval()
+        self.fit_info["arch"] = arch
+        if self.init_from is not None:
+            self.fit_info["init_from"] = str(self.init_from)
+
+    # --- published weights -----------------------------------------------------------------
+
+    @classmethod
+    def from_pix2pix(cls, path: Path, cfg: I2IConfig | None = None) -> I2IDetector:
+        """An X0 detector from a released pix2pix ``*_net_G.pth`` (unet, batch norm).
+
+        The file's input must be 3 channels (the image); a 3-channel output is averaged to one
+        (a depth map saved as a grey image). The resolution is taken from the scored cache.
+        """
+        path = Path(path)
+        sd, arch = read_pix2pix_generator(path)
+        if arch["input_nc"] != 3:
+            raise CheckpointError(f"{path}: generator takes {arch['input_nc']} channels; a published generator is usable for the 3-channel image X0 only")
+        cfg = cfg or I2IConfig(layer="X0")
+        if cfg.layer != "X0":
+            raise CheckpointError(f"{path}: a published pix2pix generator maps the image (X0), not {cfg.layer}")
+        det = cls(cfg)
+        det.fit_info = {"source": "pix2pix", "model_dir": str(path), "published_state": True,
+                        "arch": {"in_channels": 3, "in_size": None, "out_size": None,
+                                 "output_nc": arch["output_nc"], "num_downs": arch["num_downs"],
+                                 "ngf": arch["ngf"], "adapter_channels": cfg.adapter_channels, "dropout": True}}
+        det._published_sd = sd
+        return det
+
+    def _generator_for(self, cache) -> I2IGenerator:
+        arch = self.fit_info["arch"]
+        if arch.get("out_size") is None:  # a published file: any resolution (padded to the U-Net multiple)
+            arch = {**arch, "in_size": [cache.height, cache.width], "out_size": [cache.height, cache.width]}
+            G = self._build_generator(arch)
+            load_unet_state(G.unet, dict(self._published_sd), Path(self.fit_info["model_dir"]))
+            return G.eval()
+        if self.generator is None:
+            raise CheckpointError(f"{self.name}: no generator weights loaded")
+        return self.generator
+
+    # --- score -----------------------------------------------------------------------------
+
+    def _score(self, cache, *, device, batch_size, quiet, maps, seed) -> dict[str, np.ndarray]:
+        cfg = self.cfg
+        layer = cfg.layer
+        G = self._generator_for(cache).to(device)
+        pix2pix_mode = cfg.test_mode == "pix2pix"
+        if pix2pix_mode:
+            G = copy.deepcopy(G).train()  # batch statistics + dropout, on a copy (running stats untouched)
+            batch_size = 1
+        else:
+            G.eval()
+        parts: dict[str, list[np.ndarray]] = {a: [] for a in cfg.aggregations}
+        writer = maps.child(layer) if maps is not None else None
+        with torch.no_grad(), bar(f"score i2i {layer}", cache.n, quiet=quiet) as b:
+            for rows, data in cache.iter_batches([layer, "disp"], batch_size):
+                x = torch.from_numpy(data[layer]).to(device)
+                disp = torch.from_numpy(data["disp"]).to(device)
+                if pix2pix_mode:
+                    torch.manual_seed(int(seed) * 1_000_003 + int(rows[0]))
+                out = G(self._prep(x))
+                if out.shape[1] > 1:  # a 3-channel published generator: its grey value
+                    out = out.mean(dim=1, keepdim=True)
+                pred = (out + 1.0) / 2.0
+                err = (disp - pred).abs()[:, 0]
+                err_np = err.float().cpu().numpy()
+                for a, v in aggregate(err_np.reshape(err_np.shape[0], -1), cfg.aggregations).items():
+                    parts[a].append(v)
+                if writer is not None:
+                    writer.write(rows, err_np)
+                b.advance(len(rows))
+        if writer is not None:
+            writer.close()
+        G.cpu()
+        return {f"{layer}-{a}": np.concatenate(v) if v else np.zeros(0) for a, v in parts.items()}
+
+    def predict(self, x: torch.Tensor, *, device: str = "cpu") -> torch.Tensor:
+        """The I2I disparity estimate (B, 1, H, W) in [0, 1] for a batch of X_i (eval mode)."""
+        if self.generator is None:
+            raise CheckpointError(f"{self.name}: no generator weights loaded")
+        G = self.generator.to(device).eval()
+        with torch.no_grad():
+            out = G(self._prep(x.to(device)))
+        return ((out.mean(dim=1, keepdim=True) if out.shape[1] > 1 else out) + 1.0) / 2.0
+
+    # --- state -----------------------------------------------------------------------------
+
+    def _state(self) -> dict:
+        if self.generator is None:
+            raise CheckpointError(f"{self.name}: nothing to save (not fitted)")
+        return {"G": self.generator.state_dict()}
+
+    def _load_state(self, state: dict) -> None:
+        arch = self.fit_info.get("arch")
+        if not arch:
+            raise KeyError("fit.arch missing in detector.json")
+        G = self._build_generator(arch)
+        G.load_state_dict(state["G"], strict=True)
+        self.generator = G.eval()

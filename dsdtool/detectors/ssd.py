@@ -1,0 +1,195 @@
+"""SSD (Sehwag, Chiang, Mittal, ICLR 2021): Mahalanobis distance in a self-supervised space.
+
+Variant ``contrastive`` (the method as published, on depth as [13]/the seed's Table S2 use
+it): a SimCLR encoder (:mod:`dsdtool.models.contrastive`) trained on the ID predicted
+disparity maps X_N (resized to ``image_height x image_width``); its features before the
+projection head are L2-normalised, then standardised with the training mean and std
+(eps 1e-10, as eval_ssd.py); k-means (``clusters``, 1 by default as the reference; sklearn,
+seeded) on the training features; score = min over clusters of the **squared** Mahalanobis
+distance (f - mu_c)^T Sigma_c^-1 (f - mu_c). Sigma_c: Ledoit-Wolf shrinkage by default
+(robust when features outnumber samples); ``covariance="empirical"`` is the reference's
+biased covariance with a pseudo-inverse. A warning is logged when a cluster's covariance is
+ill-conditioned or has fewer samples than dimensions.
+
+Variant ``pooled`` (cheap, no training): the same normalisation and Mahalanobis statistics
+on the MDE's own encoder features, global-average-pooled ``pooled_layers`` (X4 by default),
+concatenated.
+"""
+
+from __future__ import annotations
+
+import logging
+import warnings
+
+import numpy as np
+import torch
+
+from dsdtool.config import SSDConfig
+from dsdtool.detectors.base import Detector
+from dsdtool.detectors.training import CacheBatches, TrainTask, fingerprint, run_training
+from dsdtool.detectors.vae import resize_images
+from dsdtool.errors import CheckpointError
+from dsdtool.models.contrastive import ProjectionHead, augment, build_encoder, nt_xent
+from dsdtool.progress import bar
+
+log = logging.getLogger(__name__)
+
+STD_EPS = 1e-10
+ILL_CONDITIONED = 1e10
+
+
+def l2_normalise(f: np.ndarray) -> np.ndarray:
+    """Rows of f (n, d) divided by their L2 norm (zero rows stay zero)."""
+    norm = np.linalg.norm(f, axis=1, keepdims=True)
+    return f / np.maximum(norm, 1e-12)
+
+
+def fit_gaussians(feats: np.ndarray, *, clusters: int = 1, covariance: str = "ledoit_wolf",
+                  seed: int = 0, what: str = "ssd") -> dict[str, np.ndarray]:
+    """SSD's statistics of training features (n, d): normalisation, cluster means, precisions.
+
+    Returns float64 arrays: mean (d,), std (d,), centers (k, d), precisions (k, d, d).
+    """
+    from sklearn.cluster import KMeans
+    from sklearn.covariance import LedoitWolf
+
+    f = l2_normalise(np.asarray(feats, dtype=np.float64))
+    mean, std = f.mean(0), f.std(0)
+    f = (f - mean) / (std + STD_EPS)
+    n, d = f.shape
+    if clusters > n:
+        raise ValueError(f"{what}: {clusters} clusters for {n} training samples")
+    if clusters == 1:
+        labels = np.zeros(n, dtype=int)
+    else:
+        labels = KMeans(n_clusters=clusters, n_init=10, random_state=seed).fit_predict(f)
+    centers, precisions = [], []
+    for c in range(clusters):
+        x = f[labels == c]
+        if x.shape[0] < d:
+            log.warning("%s: cluster %d has %d samples for %d feature dims; its covariance is singular (%s)",
+                        what, c, x.shape[0], d, "shrunk" if covariance == "ledoit_wolf" else "pseudo-inverse")
+        mu = x.mean(0)
+        if covariance == "ledoit_wolf":
+            lw = LedoitWolf(assume_centered=False).fit(x)
+            cov, prec = lw.covariance_, lw.precision_
+        else:
+            cov = np.cov(x.T, bias=True).reshape(d, d)
+            prec = np.linalg.pinv(cov)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            cond = np.linalg.cond(cov)
+        if not np.isfinite(cond) or cond > ILL_CONDITIONED:
+            log.warning("%s: cluster %d covariance is ill-conditioned (condition number %.3g)", what, c, cond)
+        centers.append(mu)
+        precisions.append(prec)
+    return {"mean": mean, "std": std, "centers": np.stack(centers), "precisions": np.stack(precisions)}
+
+
+def mahalanobis_min(feats: np.ndarray, stats: dict) -> np.ndarray:
+    """min over clusters of the squared Mahalanobis distance of normalised feats (n, d) -> (n,)."""
+    f = (l2_normalise(np.asarray(feats, dtype=np.float64)) - stats["mean"]) / (stats["std"] + STD_EPS)
+    out = np.full(f.shape[0], np.inf)
+    for mu, prec in zip(stats["centers"], stats["precisions"], strict=True):
+        x = f - mu
+        out = np.minimum(out, np.einsum("ij,jk,ik->i", x, prec, x))
+    return out
+
+
+class SSDDetector(Detector):
+    """SSD: variants ``contrastive`` (SimCLR on disparity maps) and ``pooled`` (MDE features)."""
+
+    name = "ssd"
+    config_cls = SSDConfig
+    mde_bound = True
+    score_options = ()
+
+    def __init__(self, cfg: SSDConfig | None = None):
+        super().__init__(cfg)
+        self.encoder = None
+        self.stats: dict[str, dict[str, np.ndarray]] = {}
+
+    def inputs(self) -> tuple[str, ...]:
+        names = []
+        if "contrastive" in self.cfg.variants:
+            names.append("disp")
+        if "pooled" in self.cfg.variants:
+            names += list(self.cfg.pooled_layers)
+        return tuple(names)
+
+    def _maps(self, disp: torch.Tensor) -> torch.Tensor:
+        return resize_images(disp, self.cfg.image_height, self.cfg.image_width)
+
+    def _fit(self, train, *, device, seed, quiet, work_dir, restart) -> None:
+        c = self.cfg
+        if "contrastive" in c.variants:
+            torch.manual_seed(seed)
+            enc = build_encoder(c.backbone, c.width).to(device)
+            head = ProjectionHead(enc.dim, c.proj_dim).to(device)
+            params = list(enc.parameters()) + list(head.parameters())
+            opt = torch.optim.Adam(params, lr=c.lr, weight_decay=c.weight_decay)
+            sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=c.epochs)
+            temp = float(c.temperature)
+
+            def step(batch):
+                x = self._maps(batch["disp"])
+                v1, v2 = augment(x), augment(x)
+                loss = nt_xent(head(enc(v1)), head(enc(v2)), temp)
+                opt.zero_grad(set_to_none=True)
+                loss.backward()
+                opt.step()
+                return {"nt_xent": loss.item()}
+
+            task = TrainTask(modules={"enc": enc, "head": head}, optimizers={"opt": opt}, step=step,
+                             schedulers={"cos": sched}, lr_of="opt")
+            batches = CacheBatches(train, ("disp",), c.batch_size, device=device)
+            fp = fingerprint({"config": c, "train": train.attrs.get("fingerprint", str(train.path)), "seed": seed})
+            self.history = run_training(task, batches, epochs=c.epochs, seed=seed, work_dir=work_dir, fp=fp,
+                                        restart=restart, quiet=quiet, description="ssd simclr", device=device)
+            self.encoder = enc.cpu().eval()
+        feats = self._features(train, device=device, batch_size=64, quiet=quiet)
+        self.stats = {v: fit_gaussians(f, clusters=c.clusters, covariance=c.covariance, seed=seed, what=f"ssd/{v}")
+                      for v, f in feats.items()}
+        self.fit_info["feature_dims"] = {v: int(f.shape[1]) for v, f in feats.items()}
+
+    def _features(self, cache, *, device, batch_size, quiet) -> dict[str, np.ndarray]:
+        c = self.cfg
+        names = list(self.inputs())
+        out: dict[str, list[np.ndarray]] = {v: [] for v in c.variants}
+        enc = self.encoder.to(device).eval() if self.encoder is not None else None
+        if "contrastive" in c.variants and enc is None:
+            raise CheckpointError(f"{self.name}: no contrastive encoder (not fitted)")
+        with torch.no_grad(), bar("ssd features", cache.n, quiet=quiet) as b:
+            for rows, data in cache.iter_batches(names, batch_size):
+                if "contrastive" in c.variants:
+                    x = self._maps(torch.from_numpy(data["disp"]).to(device))
+                    out["contrastive"].append(enc(x).double().cpu().numpy())
+                if "pooled" in c.variants:
+                    out["pooled"].append(np.concatenate([data[n].mean(axis=(2, 3)) for n in c.pooled_layers], 1).astype(np.float64))
+                b.advance(len(rows))
+        if enc is not None:
+            enc.cpu()
+        return {v: np.concatenate(p) for v, p in out.items()}
+
+    def _score(self, cache, *, device, batch_size, quiet, maps, seed) -> dict[str, np.ndarray]:
+        feats = self._features(cache, device=device, batch_size=batch_size, quiet=quiet)
+        return {v: mahalanobis_min(f, self.stats[v]) for v, f in feats.items()}
+
+    def _state(self) -> dict:
+        if not self.stats:
+            raise CheckpointError(f"{self.name}: nothing to save (not fitted)")
+        state = {"stats": {v: {k: torch.from_numpy(np.ascontiguousarray(a)) for k, a in s.items()} for v, s in self.stats.items()}}
+        if self.encoder is not None:
+            state["encoder"] = self.encoder.state_dict()
+        return state
+
+    def _load_state(self, state: dict) -> None:
+        c = self.cfg
+        self.stats = {v: {k: t.double().numpy() for k, t in s.items()} for v, s in state["stats"].items()}
+        missing = [v for v in c.variants if v not in self.stats]
+        if missing:
+            raise KeyError(f"statistics of variant(s) {missing}")
+        if "contrastive" in c.variants:
+            enc = build_encoder(c.backbone, c.width)
+            enc.load_state_dict(state["encoder"], strict=True)
+            self.encoder = enc.eval()

@@ -1,0 +1,230 @@
+"""The one training loop every detector model goes through, and batches from a feature cache.
+
+What varies between models (pix2pix GAN, VAEs, SimCLR, the self-teaching student) is a
+:class:`TrainTask`: its modules, optimizers, per-epoch schedulers and one ``step(batch)``
+function returning its losses. :func:`run_training` owns epochs, shuffling, seeding, the
+progress bar, the history and the per-epoch checkpoint (modules + optimizer + scheduler
+state): rerunning an interrupted fit with the same config continues from the last finished
+epoch and gives the same result as an uninterrupted run on the same device.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import os
+import queue
+import threading
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from dsdtool.errors import CheckpointError
+from dsdtool.progress import bar
+
+log = logging.getLogger(__name__)
+
+CHECKPOINT_FILE = "checkpoint.pt"
+PRELOAD_MAX_BYTES = 2 << 30  # caches smaller than this (as float32) are read into memory once
+
+
+def fingerprint(payload: dict) -> str:
+    """sha256 of a JSON-able dict (config + training data identity)."""
+    return hashlib.sha256(json.dumps(payload, sort_keys=True, default=str).encode()).hexdigest()
+
+
+def epoch_seed(seed: int, epoch: int) -> int:
+    """A per-epoch seed, so a resumed run draws exactly what an uninterrupted one would."""
+    return (int(seed) * 1_000_003 + int(epoch) * 7919) % (2 ** 31)
+
+
+class CacheBatches:
+    """Training batches of cache datasets as float32 tensors on ``device``.
+
+    Small caches (< ``preload_max_bytes`` as float32) are read once into memory; larger ones
+    stream from the HDF5 file with the next batch read on a background thread. Each epoch is
+    a seeded permutation; a trailing batch of a single sample is dropped (BatchNorm).
+    """
+
+    def __init__(self, cache, names: tuple[str, ...], batch_size: int, *, device: str = "cpu",
+                 preload_max_bytes: int = PRELOAD_MAX_BYTES, transform: Callable | None = None):
+        self.cache, self.names, self.batch_size = cache, tuple(names), int(batch_size)
+        self.device, self.transform = device, transform
+        self.n = cache.n
+        per_row = sum(int(np.prod(cache.shape(nm))) * 4 for nm in self.names)
+        self.arrays = None
+        if per_row * self.n <= preload_max_bytes:
+            self.arrays = {nm: cache.read(nm, slice(None)) for nm in self.names}
+
+    def __len__(self) -> int:
+        full, rest = divmod(self.n, self.batch_size)
+        return full + (1 if rest > 1 or (rest == 1 and full == 0) else 0)
+
+    def _rows(self, seed: int) -> list[np.ndarray]:
+        perm = np.random.default_rng(seed).permutation(self.n)
+        chunks = [perm[i:i + self.batch_size] for i in range(0, self.n, self.batch_size)]
+        if len(chunks) > 1 and chunks[-1].size == 1:
+            chunks = chunks[:-1]
+        return chunks
+
+    def _read(self, rows: np.ndarray) -> dict[str, np.ndarray]:
+        if self.arrays is not None:
+            return {nm: self.arrays[nm][rows] for nm in self.names}
+        # FeatureCache.read reads the sorted unique rows and returns them in the order asked
+        return {nm: self.cache.read(nm, rows) for nm in self.names}
+
+    def _to_device(self, data: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
+        out = {k: torch.from_numpy(np.ascontiguousarray(v)).to(self.device, non_blocking=True) for k, v in data.items()}
+        return self.transform(out) if self.transform is not None else out
+
+    def epoch(self, seed: int) -> Iterator[dict[str, torch.Tensor]]:
+        """The batches of one epoch in the order given by ``seed``."""
+        chunks = self._rows(seed)
+        if self.arrays is not None:
+            for rows in chunks:
+                yield self._to_device(self._read(rows))
+            return
+        yield from (self._to_device(d) for d in _prefetch(self._read, chunks))
+
+
+def _prefetch(read: Callable, chunks: list, depth: int = 2) -> Iterator:
+    """Run ``read`` over ``chunks`` one step ahead on a thread (overlaps HDF5 reads and compute)."""
+    q: queue.Queue = queue.Queue(maxsize=depth)
+    stop = threading.Event()
+
+    def work():
+        try:
+            for c in chunks:
+                if stop.is_set():
+                    return
+                q.put(("ok", read(c)))
+            q.put(("end", None))
+        except BaseException as exc:  # noqa: BLE001 - re-raised in the consumer
+            q.put(("err", exc))
+
+    t = threading.Thread(target=work, daemon=True)
+    t.start()
+    try:
+        while True:
+            kind, item = q.get()
+            if kind == "end":
+                return
+            if kind == "err":
+                raise item
+            yield item
+    finally:
+        stop.set()
+        while t.is_alive():
+            try:
+                q.get_nowait()
+            except queue.Empty:
+                t.join(timeout=0.05)
+
+
+@dataclass
+class TrainTask:
+    """What one kind of model brings to :func:`run_training`.
+
+    step(batch) runs one optimisation step and returns its losses (floats); schedulers are
+    stepped once per epoch; ``lr_of`` names the optimizer whose LR the history records.
+    """
+
+    modules: dict[str, torch.nn.Module]
+    optimizers: dict[str, torch.optim.Optimizer]
+    step: Callable[[dict[str, torch.Tensor]], dict[str, float]]
+    schedulers: dict[str, object] = field(default_factory=dict)
+    lr_of: str | None = None
+
+
+def _save_checkpoint(path: Path, task: TrainTask, epoch: int, history: list, fp: str) -> None:
+    state = {
+        "epoch": epoch, "fingerprint": fp, "history": history,
+        "modules": {k: m.state_dict() for k, m in task.modules.items()},
+        "optimizers": {k: o.state_dict() for k, o in task.optimizers.items()},
+        "schedulers": {k: s.state_dict() for k, s in task.schedulers.items()},
+    }
+    tmp = path.with_name(path.name + f".tmp{os.getpid()}")
+    torch.save(state, tmp)
+    tmp.replace(path)
+
+
+def _load_checkpoint(path: Path, task: TrainTask, fp: str, device: str) -> tuple[int, list]:
+    try:
+        state = torch.load(path, map_location=device, weights_only=True)
+    except Exception as exc:  # noqa: BLE001 - a damaged file can raise anything from the unpickler
+        raise CheckpointError(f"{path}: unreadable checkpoint ({exc}); delete it or pass --restart") from None
+    if state.get("fingerprint") != fp:
+        raise CheckpointError(
+            f"{path}: made with another config or training cache; rerun with the same options, "
+            "pass --restart to start over, or use another --out"
+        )
+    for k, m in task.modules.items():
+        m.load_state_dict(state["modules"][k])
+    for k, o in task.optimizers.items():
+        o.load_state_dict(state["optimizers"][k])
+    for k, s in task.schedulers.items():
+        s.load_state_dict(state["schedulers"][k])
+    return int(state["epoch"]), list(state.get("history", []))
+
+
+def run_training(task: TrainTask, batches: CacheBatches, *, epochs: int, seed: int,
+                 work_dir: Path | None = None, fp: str = "", restart: bool = False,
+                 quiet: bool = True, description: str = "train", device: str = "cpu") -> list[dict]:
+    """Train ``task`` for ``epochs`` epochs over ``batches``; returns the per-epoch history.
+
+    With ``work_dir`` a checkpoint is written after every epoch and resumed from on rerun
+    (same ``fp`` required). History rows: epoch, mean of each loss, lr, seconds, samples/s.
+    """
+    ckpt = Path(work_dir) / CHECKPOINT_FILE if work_dir is not None else None
+    start, history = 0, []
+    if ckpt is not None:
+        ckpt.parent.mkdir(parents=True, exist_ok=True)
+        if ckpt.exists() and not restart:
+            start, history = _load_checkpoint(ckpt, task, fp, device)
+            if start < epochs:
+                log.info("%s: resuming at epoch %d of %d", ckpt, start + 1, epochs)
+    per_epoch = len(batches)
+    with bar(description, epochs * per_epoch, quiet=quiet, completed=start * per_epoch) as b:
+        for epoch in range(start, epochs):
+            torch.manual_seed(epoch_seed(seed, epoch))
+            for m in task.modules.values():
+                m.train()
+            sums: dict[str, float] = {}
+            steps, samples, t0 = 0, 0, time.perf_counter()
+            for batch in batches.epoch(epoch_seed(seed, epoch)):
+                losses = task.step(batch)
+                steps += 1
+                samples += int(next(iter(batch.values())).shape[0])
+                for k, v in losses.items():
+                    sums[k] = sums.get(k, 0.0) + float(v)
+                b.advance(1, info=f"ep {epoch + 1}/{epochs} " + " ".join(f"{k} {v:.4g}" for k, v in losses.items()))
+            dt = time.perf_counter() - t0
+            rec = {"epoch": epoch + 1, **{k: v / max(steps, 1) for k, v in sums.items()},
+                   "seconds": round(dt, 3), "samples_per_s": round(samples / dt, 2) if dt > 0 else None}
+            if task.lr_of is not None:
+                rec["lr"] = task.optimizers[task.lr_of].param_groups[0]["lr"]
+            for s in task.schedulers.values():
+                s.step()
+            history.append(rec)
+            log.info("%s epoch %d/%d: %s", description, epoch + 1, epochs,
+                     ", ".join(f"{k} {v:.4g}" for k, v in rec.items() if isinstance(v, float)))
+            if ckpt is not None:
+                _save_checkpoint(ckpt, task, epoch + 1, history, fp)
+    total_steps = epochs * per_epoch
+    if total_steps < 200:
+        log.warning("%s: only %d optimisation steps in total; the model is likely undertrained "
+                    "(raise --epochs for small caches)", description, total_steps)
+    return history
+
+
+def remove_checkpoint(work_dir: Path | None) -> None:
+    """Delete the resume checkpoint once the fitted detector is saved (it holds optimizer state)."""
+    if work_dir is not None:
+        p = Path(work_dir) / CHECKPOINT_FILE
+        if p.exists():
+            p.unlink()

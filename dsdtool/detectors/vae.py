@@ -1,0 +1,121 @@
+"""Self-Oracle (Stocco et al., ICSE 2020): VAE reconstruction error of the input image.
+
+Model: :class:`~dsdtool.models.vae.MLPVAE` on X0 (the image as fed to the MDE, RGB [0, 1])
+resized to ``image_height x image_width`` (80x160 as the reference). Training loss: the
+per-pixel MSE (Keras ``mean_squared_error``, as the reference compiles it) plus
+``kl_weight * KL / D`` (D = number of pixel values, so ``kl_weight=1`` is the usual VAE
+objective with a squared error summed over pixels). The reference has **no KL term**, hence
+the default ``kl_weight=0``. Score: ``||x - x^||_2`` over the flattened image (the reference's
+``_distance_metrics``), with x^ decoded from z = mu so scores are deterministic (the Keras
+model samples z at predict time too) and without the reference's scoring-time augmentation.
+Optional: Gamma-fit thresholds of the training scores (``gamma_thresholds``).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from dsdtool.config import VAEConfig
+from dsdtool.detectors.base import Detector
+from dsdtool.detectors.training import CacheBatches, TrainTask, fingerprint, run_training
+from dsdtool.errors import CheckpointError
+from dsdtool.models.vae import MLPVAE, kl_normal
+from dsdtool.progress import bar
+
+GAMMA_QUANTILES = (0.68, 0.90, 0.95, 0.99, 0.999, 0.9999, 0.99999)  # selforacle utils_thresholds.py
+
+
+def resize_images(x: torch.Tensor, height: int, width: int) -> torch.Tensor:
+    """(B, C, H, W) -> (B, C, height, width), bilinear with antialiasing (a no-op at that size)."""
+    if tuple(x.shape[-2:]) == (height, width):
+        return x
+    return F.interpolate(x, size=(height, width), mode="bilinear", align_corners=False, antialias=True)
+
+
+def gamma_thresholds(train_scores: np.ndarray) -> dict[str, float]:
+    """Self-Oracle's thresholds: quantiles of a Gamma (loc 0) fit to the training scores."""
+    from scipy import stats
+
+    shape, loc, scale = stats.gamma.fit(np.asarray(train_scores, dtype=float), floc=0)
+    return {f"{q:g}": float(stats.gamma.ppf(q, shape, loc=loc, scale=scale)) for q in GAMMA_QUANTILES}
+
+
+class VAEDetector(Detector):
+    """Self-Oracle: score = L2 reconstruction error of the downscaled image (variant ``l2``)."""
+
+    name = "vae"
+    config_cls = VAEConfig
+    mde_bound = False  # reads the image only
+    score_options = ()
+
+    def __init__(self, cfg: VAEConfig | None = None):
+        super().__init__(cfg)
+        self.model: MLPVAE | None = None
+
+    def inputs(self) -> tuple[str, ...]:
+        return ("X0",)
+
+    def _new_model(self) -> MLPVAE:
+        c = self.cfg
+        return MLPVAE((3, c.image_height, c.image_width), hidden=c.hidden, latent=c.latent_dim)
+
+    def _fit(self, train, *, device, seed, quiet, work_dir, restart) -> None:
+        c = self.cfg
+        torch.manual_seed(seed)
+        model = self._new_model().to(device)
+        opt = torch.optim.Adam(model.parameters(), lr=c.lr)
+        n_values = 3 * c.image_height * c.image_width
+        kl_w = float(c.kl_weight)
+
+        def step(batch):
+            x = resize_images(batch["X0"], c.image_height, c.image_width)
+            recon, mu, logvar = model(x, sample=True)
+            mse = F.mse_loss(recon, x)
+            loss = mse
+            kl = kl_normal(mu, logvar).mean()
+            if kl_w > 0:
+                loss = mse + kl_w * kl / n_values
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            return {"mse": mse.item(), "kl": kl.item()}
+
+        task = TrainTask(modules={"vae": model}, optimizers={"vae": opt}, step=step, lr_of="vae")
+        batches = CacheBatches(train, ("X0",), c.batch_size, device=device)
+        fp = fingerprint({"config": c, "train": train.attrs.get("fingerprint", str(train.path)), "seed": seed})
+        self.history = run_training(task, batches, epochs=c.epochs, seed=seed, work_dir=work_dir, fp=fp,
+                                    restart=restart, quiet=quiet, description="vae", device=device)
+        self.model = model.cpu().eval()
+        self.fit_info["kl_weight"] = kl_w
+        train_scores = self._l2(train, device=device, batch_size=64, quiet=True)
+        self.fit_info["gamma_thresholds"] = gamma_thresholds(train_scores)
+
+    def _l2(self, cache, *, device, batch_size, quiet) -> np.ndarray:
+        c = self.cfg
+        if self.model is None:
+            raise CheckpointError(f"{self.name}: not fitted")
+        model = self.model.to(device).eval()
+        out = []
+        with torch.no_grad(), bar("score vae", cache.n, quiet=quiet) as b:
+            for rows, x in cache.iter_batches("X0", batch_size):
+                x = resize_images(torch.from_numpy(x).to(device), c.image_height, c.image_width)
+                recon, _, _ = model(x, sample=False)
+                out.append(torch.linalg.vector_norm((x - recon).flatten(1), dim=1).double().cpu().numpy())
+                b.advance(len(rows))
+        model.cpu()
+        return np.concatenate(out) if out else np.zeros(0)
+
+    def _score(self, cache, *, device, batch_size, quiet, maps, seed) -> dict[str, np.ndarray]:
+        return {"l2": self._l2(cache, device=device, batch_size=batch_size, quiet=quiet)}
+
+    def _state(self) -> dict:
+        if self.model is None:
+            raise CheckpointError(f"{self.name}: nothing to save (not fitted)")
+        return {"vae": self.model.state_dict()}
+
+    def _load_state(self, state: dict) -> None:
+        m = self._new_model()
+        m.load_state_dict(state["vae"], strict=True)
+        self.model = m.eval()

@@ -1,0 +1,226 @@
+"""The generic score runner: any registered detector, any cache -> ``scores.csv``.
+
+``run_score(cfg)`` opens the cache, loads the fitted detector(s) from ``cfg.model`` (a
+detector folder, a folder of per-layer folders such as ``i2i/X0..X4``, or for ``i2i`` a
+released pix2pix ``latest_net_G.pth``), scores every sample, appends the rows
+(dataset, split, key, detector, variant, score; higher = more OOD) with
+:func:`dsdtool.scores.append_scores`, and records the run (config, seconds, images/s) as one
+JSON line in ``<out>.runs.jsonl``.
+
+Per-pixel maps (``--maps DIR``, detectors i2i and ts): one float16 ``.npy`` per sample
+(``DIR/<variant group>/<row>.npy``, shape (H, W), disparity units), an ``index.csv``
+(row, key, file) and a colour PNG of the first few.
+
+Thresholds: the operating point at 95 % ID TPR is picked on an **ID validation** scores file
+only (:func:`thresholds_from_scores`, via ``dsdtool.metrics.threshold_at_tpr``): a sample is
+flagged OOD when its score is above the threshold. With ``threshold_from`` the run writes
+``<out stem>.thresholds.json`` (threshold, target and achieved TPR, source split) and
+``<out stem>.flags.csv`` (key, detector, variant, score, threshold, ood).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import re
+import time
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from dsdtool.config import ScoreConfig, to_dict
+from dsdtool.errors import CheckpointError, ConfigError, ScoresError
+from dsdtool.metrics import threshold_at_tpr
+from dsdtool.scores import append_scores, read_scores
+
+log = logging.getLogger(__name__)
+
+FLAG_COLUMNS = ("dataset", "split", "key", "detector", "variant", "score", "threshold", "ood")
+
+
+# --- loading fitted detectors ----------------------------------------------------------------
+
+
+def load_detectors(model: Path, detector: str) -> list:
+    """The fitted detector(s) of ``detector`` at ``model`` (a folder, a parent of folders, or a .pth)."""
+    from dsdtool.detectors.base import DETECTOR_FILE, get_detector, read_detector_meta
+
+    cls = get_detector(detector)
+    model = Path(model)
+    if model.is_file():
+        if detector == "i2i" and model.suffix in (".pth", ".pt"):
+            return [cls.from_pix2pix(model)]
+        raise CheckpointError(f"{model}: a file; --model takes a fitted detector folder"
+                              + (" (or a pix2pix latest_net_G.pth)" if detector == "i2i" else ""))
+    if not model.is_dir():
+        raise CheckpointError(f"{model}: no such model folder; fit one with `dsdtool "
+                              + ("train-i2i" if detector == "i2i" else f"baselines fit {detector}") + " --out DIR`")
+    if (model / DETECTOR_FILE).is_file():
+        return [cls.load(model)]
+    subs = sorted(p for p in model.iterdir() if (p / DETECTOR_FILE).is_file())
+    if not subs:
+        raise CheckpointError(f"{model}: no {DETECTOR_FILE} in it or its sub-folders; not a fitted detector folder")
+    mine = [p for p in subs if read_detector_meta(p)["detector"] == detector]
+    if not mine:
+        found = sorted({read_detector_meta(p)["detector"] for p in subs})
+        raise CheckpointError(f"{model}: holds {', '.join(found)} detector(s), none of {detector!r}; pass --detector {found[0]}")
+    return [cls.load(p) for p in mine]
+
+
+# --- per-pixel maps --------------------------------------------------------------------------
+
+
+_SAFE = re.compile(r"[^A-Za-z0-9._-]+")
+
+
+class MapWriter:
+    """Writes per-sample uncertainty maps (float16 .npy) and colour PNGs of the first few."""
+
+    def __init__(self, folder: Path, keys: list[str], *, n_png: int = 8, vmax: float = 0.0):
+        self.folder, self.keys, self.n_png, self.vmax = Path(folder), keys, int(n_png), float(vmax)
+        self._index: list[tuple[int, str, str]] = []
+        self._first: list[tuple[int, np.ndarray]] = []
+
+    def child(self, name: str) -> MapWriter:
+        """A writer into the sub-folder ``name`` (e.g. the I2I layer)."""
+        return MapWriter(self.folder / _SAFE.sub("_", name), self.keys, n_png=self.n_png, vmax=self.vmax)
+
+    def write(self, rows, maps: np.ndarray) -> None:
+        """Store maps (b, H, W) of cache rows ``rows``."""
+        self.folder.mkdir(parents=True, exist_ok=True)
+        for r, m in zip(rows, maps, strict=True):
+            r = int(r)
+            name = f"{r:06d}.npy"
+            np.save(self.folder / name, m.astype(np.float16))
+            self._index.append((r, self.keys[r], name))
+            if len(self._first) < self.n_png:
+                self._first.append((r, np.asarray(m, dtype=np.float32)))
+
+    def close(self) -> None:
+        """Write index.csv and the PNGs (colour scale 0..vmax; vmax 0 = their 99th percentile)."""
+        import cv2
+
+        if not self._index:
+            return
+        pd.DataFrame(self._index, columns=["row", "key", "file"]).to_csv(self.folder / "index.csv", index=False)
+        if not self._first:
+            return
+        vmax = self.vmax or float(np.percentile(np.concatenate([m.ravel() for _, m in self._first]), 99.0))
+        vmax = vmax if vmax > 0 else 1.0
+        for r, m in self._first:
+            u8 = np.clip(m / vmax * 255.0, 0, 255).astype(np.uint8)
+            cv2.imwrite(str(self.folder / f"{r:06d}.png"), cv2.applyColorMap(u8, cv2.COLORMAP_INFERNO))
+        (self.folder / "colour_scale.json").write_text(json.dumps({"vmin": 0.0, "vmax": vmax, "colormap": "inferno",
+                                                                  "unit": "detector map units (disparity for i2i)"}) + "\n")
+
+
+# --- thresholds ------------------------------------------------------------------------------
+
+
+def thresholds_from_scores(df: pd.DataFrame, *, tpr: float = 0.95, split: tuple[str, str] | None = None,
+                           source: Path | None = None) -> dict:
+    """Thresholds at ``tpr`` ID TPR per (detector, variant) of an ID validation scores table."""
+    pairs = sorted({(d, s) for d, s in zip(df["dataset"], df["split"], strict=True)})
+    if split is None:
+        if len(pairs) != 1:
+            raise ScoresError(f"{source or 'scores'}: holds {len(pairs)} splits ({', '.join(f'{d}:{s}' for d, s in pairs)}); "
+                              "name the ID validation one with --threshold-split DATASET:SPLIT")
+        split = pairs[0]
+    sub = df[(df["dataset"] == split[0]) & (df["split"] == split[1])]
+    if sub.empty:
+        raise ScoresError(f"{source or 'scores'}: no rows for {split[0]}:{split[1]}")
+    out = []
+    for (det, var), g in sub.groupby(["detector", "variant"], sort=True):
+        s = g["score"].to_numpy(dtype=float)
+        thr = threshold_at_tpr(s, tpr)
+        out.append({"detector": det, "variant": var, "threshold": thr,
+                    "tpr_on_source": float(np.mean(s <= thr)), "n": int(s.size)})
+    return {"tpr_target": tpr, "source": str(source or ""), "id_split": f"{split[0]}:{split[1]}",
+            "rule": "ID if score <= threshold, OOD if score > threshold", "thresholds": out}
+
+
+def load_thresholds(path: Path, *, tpr: float = 0.95, split: tuple[str, str] | None = None) -> dict:
+    """Thresholds from a thresholds JSON, or computed from an ID validation scores.csv."""
+    path = Path(path)
+    if path.suffix.lower() == ".json":
+        try:
+            th = json.loads(path.read_text())
+        except (OSError, ValueError) as exc:
+            raise ScoresError(f"{path}: not a readable thresholds JSON ({exc}); pass a validation scores.csv instead") from None
+        if "thresholds" not in th:
+            raise ScoresError(f"{path}: no 'thresholds' list; written by `dsdtool score --threshold-from` or a fit with --val-cache")
+        return th
+    return thresholds_from_scores(read_scores(path), tpr=tpr, split=split, source=path)
+
+
+def apply_thresholds(df: pd.DataFrame, th: dict, source: Path) -> pd.DataFrame:
+    """Flag rows of a scores table with the matching (detector, variant) threshold."""
+    t = pd.DataFrame(th["thresholds"])[["detector", "variant", "threshold"]]
+    merged = df.merge(t, on=["detector", "variant"], how="inner")
+    if merged.empty:
+        have = sorted({f"{d}/{v}" for d, v in zip(t["detector"], t["variant"], strict=True)})
+        raise ScoresError(f"{source}: no thresholds for the variants scored here; it holds {', '.join(have)}")
+    merged["ood"] = merged["score"] > merged["threshold"]
+    return merged[list(FLAG_COLUMNS)]
+
+
+# --- the run ---------------------------------------------------------------------------------
+
+
+def _runs_log(out: Path, record: dict) -> None:
+    p = out.with_name(out.name + ".runs.jsonl")
+    with open(p, "a") as fh:
+        fh.write(json.dumps(record, sort_keys=True, default=str) + "\n")
+
+
+def run_score(cfg: ScoreConfig, *, quiet: bool = False) -> dict:
+    """Score ``cfg.cache`` with the fitted ``cfg.detector`` at ``cfg.model``; append to ``cfg.out``.
+
+    Returns a summary: n, variants, seconds, images_per_s, per-variant mean score and (with
+    thresholds) the flagged fraction.
+    """
+    from dsdtool.cache import FeatureCache
+
+    out = Path(cfg.out)
+    if out.suffix.lower() != ".csv":
+        raise ConfigError(f"--out {out}: expected a scores .csv file to append to")
+    cache = FeatureCache.open(cfg.cache)
+    dets = load_detectors(cfg.model, cfg.detector)
+    th = None
+    if cfg.threshold_from is not None:
+        th = load_thresholds(cfg.threshold_from, tpr=cfg.tpr, split=cfg.threshold_split)
+        here = f"{cache.attrs.get('dataset')}:{cache.attrs.get('split')}"
+        if th.get("id_split") == here:
+            log.warning("thresholds were picked on %s, the split being scored: pick them on an ID validation split", here)
+    maps = MapWriter(cfg.maps, cache.keys, n_png=cfg.maps_png, vmax=cfg.maps_vmax) if cfg.maps else None
+    frames, summary_variants, seconds = [], {}, 0.0
+    for det in dets:
+        det.with_options(cfg.options)
+        t0 = time.perf_counter()
+        scores = det.score(cache, device=cfg.device, batch_size=cfg.batch_size, quiet=quiet, maps=maps, seed=cfg.seed)
+        dt = time.perf_counter() - t0
+        seconds += dt
+        for variant, s in scores.items():
+            frames.append(pd.DataFrame({
+                "dataset": str(cache.attrs.get("dataset", "")), "split": str(cache.attrs.get("split", "")),
+                "key": cache.keys, "detector": det.name, "variant": variant, "score": s,
+            }))
+            summary_variants[variant] = float(np.mean(s))
+        _runs_log(out, {"config": to_dict(cfg), "model": det.fit_info.get("model_dir"), "detector": det.name,
+                        "detector_config": to_dict(det.cfg), "cache": str(cache.path), "n": cache.n,
+                        "variants": list(scores), "seconds": round(dt, 3),
+                        "seconds_per_image": round(dt / cache.n, 6), "time": time.strftime("%Y-%m-%dT%H:%M:%S")})
+        log.info("%s %s: %d images in %.2f s (%.2f images/s)", det.name, det.fit_info.get("model_dir"),
+                 cache.n, dt, cache.n / dt if dt > 0 else float("inf"))
+    rows = pd.concat(frames, ignore_index=True)
+    append_scores(out, rows)
+    summary = {"n": cache.n, "detector": cfg.detector, "variants": summary_variants, "seconds": round(seconds, 3),
+               "images_per_s": round(cache.n * len(dets) / seconds, 3) if seconds > 0 else None, "out": str(out)}
+    if th is not None:
+        flags = apply_thresholds(rows, th, cfg.threshold_from)
+        stem = out.with_suffix("")
+        flags.to_csv(f"{stem}.flags.csv", index=False, float_format="%.9g")
+        Path(f"{stem}.thresholds.json").write_text(json.dumps(th, indent=2) + "\n")
+        summary["flagged"] = {v: float(g["ood"].mean()) for v, g in flags.groupby("variant")}
+    return summary

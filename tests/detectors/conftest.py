@@ -1,0 +1,172 @@
+"""Tiny synthetic feature caches for the detector tests (written through dsdtool.cache).
+
+Scenes: a sky above a ground plane whose disparity grows linearly below the horizon, plus a
+few boxes standing on the ground (disparity of their foot row); the image colours follow the
+geometry. "Features" X1..X4 come from a randomly initialised, fixed (seed 0) Monodepth2
+encoder, so they are a deterministic function of the image, as real MDE features are. The
+disparity stands in for the MDE's prediction. Variants:
+- clear: the scenes;
+- fog: the same scenes, image blended toward grey with weight 1 - exp(-beta * depth)
+  (depth-dependent), features recomputed from the fogged image, disparity unchanged;
+- outlier: dense fog (beta 25: a near-constant grey image, the constant-image case of the
+  likelihood-regret paper) with a uniform-noise disparity (an MDE output gone wrong): an
+  obvious outlier for every detector's input (image, features or disparity).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+H, W = 64, 64  # the Monodepth2 student (ts) needs >= 64 px a side
+LAYER_SHAPES = {"X0": (3, H, W), "X1": (64, H // 4, W // 4), "X2": (128, H // 8, W // 8),
+                "X3": (256, H // 16, W // 16), "X4": (512, H // 32, W // 32)}
+SHA = "ab" * 32
+
+
+def scenes(n: int, seed: int, boxes: tuple[int, int] = (1, 4)) -> tuple[np.ndarray, np.ndarray]:
+    """(images (n, 3, H, W) in [0, 1], disparities (n, 1, H, W) in (0, 1)); boxes: [lo, hi) per scene."""
+    rng = np.random.default_rng(seed)
+    rows = np.arange(H, dtype=np.float32)[:, None]
+    imgs = np.empty((n, 3, H, W), np.float32)
+    disp = np.empty((n, 1, H, W), np.float32)
+    for i in range(n):
+        hr = rng.uniform(0.35, 0.5) * H
+        t = np.clip((rows - hr) / (H - hr), 0, 1)
+        d = np.where(rows > hr, 0.03 + 0.45 * t, 0.01) * np.ones((1, W), np.float32)
+        sky = np.array([0.45, 0.65, 0.9], np.float32)[:, None, None] * (1 - 0.3 * rows / H)[None]
+        ground = (0.3 + 0.25 * t)[None] + 0.04 * rng.standard_normal((1, H, W)).astype(np.float32)
+        img = np.where((rows > hr)[None], np.repeat(ground, 3, 0), sky * np.ones((1, 1, W), np.float32))
+        for _ in range(int(rng.integers(*boxes))):
+            bw, bh = int(rng.integers(W // 10, W // 4)), int(rng.integers(H // 8, H // 3))
+            x0, yb = int(rng.integers(0, W - bw)), int(rng.integers(int(hr) + 2, H))
+            y0 = max(0, yb - bh)
+            d[y0:yb, x0:x0 + bw] = 0.03 + 0.45 * (yb - hr) / (H - hr)
+            img[:, y0:yb, x0:x0 + bw] = rng.uniform(0.1, 0.9, (3, 1, 1))
+        imgs[i] = np.clip(img * rng.uniform(0.85, 1.15), 0, 1)
+        disp[i, 0] = d
+    return imgs, disp
+
+
+def fog(imgs: np.ndarray, disp: np.ndarray, beta: float = 2.5) -> np.ndarray:
+    """Blend toward grey 0.7 with the depth-dependent weight 1 - exp(-beta * depth)."""
+    depth = 0.05 / np.maximum(disp, 1e-3)  # ~0.1 near .. 5 at the sky
+    a = 1.0 - np.exp(-beta * depth)
+    return (imgs * (1 - a) + 0.7 * a).astype(np.float32)
+
+
+_MDE = {}
+
+
+def features(imgs: np.ndarray) -> dict[str, np.ndarray]:
+    """X1..X4 of a fixed random Monodepth2 encoder (eval mode) for images (n, 3, H, W)."""
+    from dsdtool.models.monodepth2 import Monodepth2
+
+    if "net" not in _MDE:
+        torch.manual_seed(0)
+        _MDE["net"] = Monodepth2(18).eval()
+    with torch.no_grad():
+        f = _MDE["net"].encoder(torch.from_numpy(imgs))
+    return {k: v.numpy() for k, v in zip(("X1", "X2", "X3", "X4"), f[1:], strict=True)}
+
+
+def write_cache(path, imgs: np.ndarray, disp: np.ndarray, *, split: str, dataset: str = "synth",
+                layers=tuple(LAYER_SHAPES), sha: str = SHA, dtype: str = "float16"):
+    """Write a complete cache file through dsdtool.cache; returns its path."""
+    from dsdtool.cache import CacheSpec, CacheWriter
+
+    n = imgs.shape[0]
+    h, w = imgs.shape[-2:]
+    feats = features(imgs) if n else {}
+    shapes = {"X0": (3, h, w), "X1": (64, h // 4, w // 4), "X2": (128, h // 8, w // 8),
+              "X3": (256, h // 16, w // 16), "X4": (512, h // 32, w // 32)}
+    spec = CacheSpec(dataset=dataset, split=split, model="random-monodepth2", model_sha256=sha, height=h, width=w,
+                     layer_shapes={k: shapes[k] for k in layers}, has_gt=False, dtype=dtype,
+                     row_start=0, row_stop=n, n_total=n)
+    keys = [f"{split}/{i:04d}" for i in range(n)]
+    wr = CacheWriter.open(path, spec, keys)
+    if n:
+        arrays = {"disp": disp, "native_hw": np.tile(np.array([[h, w]], np.int32), (n, 1)),
+                  "K": np.tile(np.eye(3), (n, 1, 1))}
+        arrays.update({k: (imgs if k == "X0" else feats[k]) for k in layers})
+        wr.append(arrays)
+    out = wr.finalize()
+    wr.close()
+    return out
+
+
+@pytest.fixture(scope="session")
+def caches(tmp_path_factory):
+    """Paths of the session's caches (64x64): train, small, val, test_clear, test_fog, outlier."""
+    root = tmp_path_factory.mktemp("caches")
+    tr_i, tr_d = scenes(48, 1)
+    va_i, va_d = scenes(24, 2)
+    te_i, te_d = scenes(24, 3)
+    rng = np.random.default_rng(9)
+    out_i = fog(te_i[:16], te_d[:16], beta=25.0)
+    out_d = rng.uniform(0, 1, (16, 1, H, W)).astype(np.float32)
+    return {
+        "train": write_cache(root / "train.h5", tr_i, tr_d, split="train"),
+        "small": write_cache(root / "small.h5", tr_i[:16], tr_d[:16], split="small"),
+        "val": write_cache(root / "val.h5", va_i, va_d, split="val"),
+        "test_clear": write_cache(root / "test_clear.h5", te_i, te_d, split="test_clear"),
+        "test_fog": write_cache(root / "test_fog.h5", fog(te_i, te_d), te_d, split="test_fog"),
+        "outlier": write_cache(root / "outlier.h5", out_i, out_d, split="outlier"),
+    }
+
+
+def tiny_configs():
+    """Per detector: (config, training cache name) small enough for a few seconds of CPU."""
+    from dsdtool.config import I2IConfig, LRConfig, SSDConfig, TSConfig, VAEConfig
+
+    return {
+        "i2i": (I2IConfig(layer="X3", epochs=6, decay_epochs=3, batch_size=8, ngf=16, ndf=16, adapter_channels=16), "train"),
+        "vae": (VAEConfig(image_height=16, image_width=32, hidden=64, epochs=15, batch_size=8), "train"),
+        "lr": (LRConfig(image_height=8, image_width=16, nz=4, ngf=4, epochs=30, batch_size=8, lr=3e-3, steps=10,
+                        importance_samples=16, sample_chunk=16, parallel_images=8), "train"),
+        "ssd": (SSDConfig(image_height=32, image_width=32, backbone="convnet", width=8, proj_dim=16, epochs=3,
+                          batch_size=16), "train"),
+        "ts": (TSConfig(epochs=2, batch_size=8), "small"),
+    }
+
+
+@pytest.fixture(scope="session")
+def fitted(caches, tmp_path_factory):
+    """Folders of each registered detector fitted once with its tiny config (lazy, per name)."""
+    from dsdtool.detectors import get_detector
+
+    root = tmp_path_factory.mktemp("models")
+    done: dict = {}
+
+    def get(name: str):
+        if name not in done:
+            cfg, train = tiny_configs()[name]
+            det = get_detector(name)(cfg).fit(open_cache(caches[train]), seed=0)
+            det.save(root / name)
+            done[name] = root / name
+        return done[name]
+
+    return get
+
+
+def open_cache(path):
+    from dsdtool.cache import FeatureCache
+
+    return FeatureCache.open(path)
+
+
+@pytest.fixture(scope="session")
+def scored(fitted, caches):
+    """Scores of a fitted detector on a session cache, computed once: scored(name, cache)."""
+    from dsdtool.detectors import get_detector
+
+    done: dict = {}
+
+    def get(name: str, cache: str):
+        if (name, cache) not in done:
+            det = get_detector(name).load(fitted(name))
+            done[(name, cache)] = det.score(open_cache(caches[cache]))
+        return done[(name, cache)]
+
+    return get
