@@ -449,7 +449,7 @@ def baselines_score(
     steps: Annotated[int | None, typer.Option("--steps", help="lr: encoder optimisation steps per image (default 100).")] = None,
     step_lr: Annotated[float | None, typer.Option("--step-lr", help="lr: Adam learning rate of those steps (default 2e-4).")] = None,
     importance_samples: Annotated[int | None, typer.Option("--importance-samples", help="lr: IWAE samples per NLL (default 1000).")] = None,
-    maps: Annotated[Path | None, typer.Option("--maps", help="Folder for per-pixel maps (ts).")] = None,
+    maps: Annotated[Path | None, typer.Option("--maps", help="Folder for per-pixel maps (ts, imgdec, post, drop, log).")] = None,
     threshold_from: Annotated[Path | None, typer.Option("--threshold-from", help="ID validation scores.csv or thresholds.json: flag OOD at its 95 %-TPR threshold.")] = None,
     threshold_split: Annotated[str | None, typer.Option("--threshold-split", help="DATASET:SPLIT of the validation rows when the file holds several.")] = None,
     tpr: Tpr = 0.95,

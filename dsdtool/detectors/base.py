@@ -45,8 +45,12 @@ DETECTORS: dict[str, str] = {
     "lr": "dsdtool.detectors.lr:LRDetector",
     "ssd": "dsdtool.detectors.ssd:SSDDetector",
     "ts": "dsdtool.detectors.ts:TSDetector",
+    "imgdec": "dsdtool.detectors.imgdec:ImgDecDetector",
+    "post": "dsdtool.detectors.post:PostDetector",
+    "drop": "dsdtool.detectors.drop:DropDetector",
+    "log": "dsdtool.detectors.log:LogDetector",
 }
-BASELINES: tuple[str, ...] = ("vae", "lr", "ssd", "ts")
+BASELINES: tuple[str, ...] = ("vae", "lr", "ssd", "ts", "imgdec", "post", "drop", "log")
 
 
 def get_detector(name: str) -> type[Detector]:
@@ -166,7 +170,7 @@ class Detector:
             raise CheckpointError(f"{self.name}: the detector is not fitted; fit it or load a fitted one")
         self.check_cache(cache)
         if maps is not None and not self.has_maps:
-            raise ConfigError(f"--maps: detector {self.name} has no per-pixel maps (i2i and ts do)")
+            raise ConfigError(f"--maps: detector {self.name} has no per-pixel maps (i2i, ts, imgdec, post, drop and log do)")
         out = self._score(cache, device=device, batch_size=batch_size, quiet=quiet, maps=maps, seed=seed)
         for variant, s in out.items():
             s = np.asarray(s, dtype=np.float64)

@@ -2,15 +2,22 @@
 
 Scenes: a sky above a ground plane whose disparity grows linearly below the horizon, plus a
 few boxes standing on the ground (disparity of their foot row); the image colours follow the
-geometry. "Features" X1..X4 come from a randomly initialised, fixed (seed 0) Monodepth2
-encoder, so they are a deterministic function of the image, as real MDE features are. The
-disparity stands in for the MDE's prediction. Variants:
+geometry. The MDE is a randomly initialised (seed 0) Monodepth2 saved with
+``save_monodepth2`` into a session folder (fixture ``mde``); the session caches record its
+folder and sha256 (attributes ``model``, ``model_sha256``) as ``dsdtool extract`` does, so the
+detectors that run the MDE (post, the stem recomputation of imgdec/drop/log) find it. The
+features stem, X1..X4 are that encoder's, so they are a deterministic function of the image,
+as real MDE features are. The disparity is the scene's and stands in for the MDE's
+prediction (a random MDE predicts nothing scene-like). Variants:
 - clear: the scenes;
 - fog: the same scenes, image blended toward grey with weight 1 - exp(-beta * depth)
   (depth-dependent), features recomputed from the fogged image, disparity unchanged;
 - outlier: dense fog (beta 25: a near-constant grey image, the constant-image case of the
-  likelihood-regret paper) with a uniform-noise disparity (an MDE output gone wrong): an
-  obvious outlier for every detector's input (image, features or disparity).
+  likelihood-regret paper) with a uniform-noise disparity (an MDE output gone wrong);
+- noise: uniform-noise images (no scene at all; features recomputed) with the test scenes'
+  disparities: a novelty of the image alone, the case image reconstruction and the MDE's
+  mirror consistency are built for (a near-constant grey image is easy to reconstruct and
+  mirror symmetric, so "outlier" defeats those by construction).
 """
 
 from __future__ import annotations
@@ -20,9 +27,9 @@ import pytest
 import torch
 
 H, W = 64, 64  # the Monodepth2 student (ts) needs >= 64 px a side
-LAYER_SHAPES = {"X0": (3, H, W), "X1": (64, H // 4, W // 4), "X2": (128, H // 8, W // 8),
+LAYER_SHAPES = {"X0": (3, H, W), "stem": (64, H // 2, W // 2), "X1": (64, H // 4, W // 4), "X2": (128, H // 8, W // 8),
                 "X3": (256, H // 16, W // 16), "X4": (512, H // 32, W // 32)}
-SHA = "ab" * 32
+SHA = "ab" * 32  # ad-hoc caches only (their MDE is never loaded); session caches carry the real one
 
 
 def scenes(n: int, seed: int, boxes: tuple[int, int] = (1, 4)) -> tuple[np.ndarray, np.ndarray]:
@@ -56,32 +63,41 @@ def fog(imgs: np.ndarray, disp: np.ndarray, beta: float = 2.5) -> np.ndarray:
     return (imgs * (1 - a) + 0.7 * a).astype(np.float32)
 
 
-_MDE = {}
+_MDE: dict = {}
 
 
-def features(imgs: np.ndarray) -> dict[str, np.ndarray]:
-    """X1..X4 of a fixed random Monodepth2 encoder (eval mode) for images (n, 3, H, W)."""
+def mde_net():
+    """The session's MDE: a fixed random Monodepth2-18 (seed 0) in eval mode."""
     from dsdtool.models.monodepth2 import Monodepth2
 
     if "net" not in _MDE:
         torch.manual_seed(0)
         _MDE["net"] = Monodepth2(18).eval()
+    return _MDE["net"]
+
+
+def features(imgs: np.ndarray) -> dict[str, np.ndarray]:
+    """stem, X1..X4 of the session MDE's encoder (eval mode) for images (n, 3, H, W)."""
     with torch.no_grad():
-        f = _MDE["net"].encoder(torch.from_numpy(imgs))
-    return {k: v.numpy() for k, v in zip(("X1", "X2", "X3", "X4"), f[1:], strict=True)}
+        f = mde_net().encoder(torch.from_numpy(imgs))
+    return {k: v.numpy() for k, v in zip(("stem", "X1", "X2", "X3", "X4"), f, strict=True)}
 
 
 def write_cache(path, imgs: np.ndarray, disp: np.ndarray, *, split: str, dataset: str = "synth",
-                layers=tuple(LAYER_SHAPES), sha: str = SHA, dtype: str = "float16"):
-    """Write a complete cache file through dsdtool.cache; returns its path."""
+                layers=tuple(LAYER_SHAPES), sha: str = SHA, model: str = "random-monodepth2",
+                dtype: str = "float16"):
+    """Write a complete cache file through dsdtool.cache; returns its path.
+
+    ``model``/``sha``: the MDE folder and sha256 recorded (the session caches pass ``mde``'s).
+    """
     from dsdtool.cache import CacheSpec, CacheWriter
 
     n = imgs.shape[0]
     h, w = imgs.shape[-2:]
     feats = features(imgs) if n else {}
-    shapes = {"X0": (3, h, w), "X1": (64, h // 4, w // 4), "X2": (128, h // 8, w // 8),
+    shapes = {"X0": (3, h, w), "stem": (64, h // 2, w // 2), "X1": (64, h // 4, w // 4), "X2": (128, h // 8, w // 8),
               "X3": (256, h // 16, w // 16), "X4": (512, h // 32, w // 32)}
-    spec = CacheSpec(dataset=dataset, split=split, model="random-monodepth2", model_sha256=sha, height=h, width=w,
+    spec = CacheSpec(dataset=dataset, split=split, model=model, model_sha256=sha, height=h, width=w,
                      layer_shapes={k: shapes[k] for k in layers}, has_gt=False, dtype=dtype,
                      row_start=0, row_stop=n, n_total=n)
     keys = [f"{split}/{i:04d}" for i in range(n)]
@@ -97,8 +113,18 @@ def write_cache(path, imgs: np.ndarray, disp: np.ndarray, *, split: str, dataset
 
 
 @pytest.fixture(scope="session")
-def caches(tmp_path_factory):
-    """Paths of the session's caches (64x64): train, small, val, test_clear, test_fog, outlier."""
+def mde(tmp_path_factory):
+    """The session MDE saved as a Monodepth2 weights folder: {"dir": Path, "sha256": str}."""
+    from dsdtool.models.monodepth2 import load_mde, save_monodepth2
+
+    folder = save_monodepth2(mde_net(), tmp_path_factory.mktemp("mde") / "random_64x64", height=H, width=W,
+                             use_stereo=False)
+    return {"dir": folder, "sha256": load_mde(folder).sha256}
+
+
+@pytest.fixture(scope="session")
+def caches(tmp_path_factory, mde):
+    """Paths of the session's caches (64x64): train, small, val, test_clear, test_fog, outlier, noise."""
     root = tmp_path_factory.mktemp("caches")
     tr_i, tr_d = scenes(48, 1)
     va_i, va_d = scenes(24, 2)
@@ -106,19 +132,32 @@ def caches(tmp_path_factory):
     rng = np.random.default_rng(9)
     out_i = fog(te_i[:16], te_d[:16], beta=25.0)
     out_d = rng.uniform(0, 1, (16, 1, H, W)).astype(np.float32)
+    noise_i = np.random.default_rng(11).uniform(0, 1, (16, 3, H, W)).astype(np.float32)
+    kw = {"model": str(mde["dir"]), "sha": mde["sha256"]}
     return {
-        "train": write_cache(root / "train.h5", tr_i, tr_d, split="train"),
-        "small": write_cache(root / "small.h5", tr_i[:16], tr_d[:16], split="small"),
-        "val": write_cache(root / "val.h5", va_i, va_d, split="val"),
-        "test_clear": write_cache(root / "test_clear.h5", te_i, te_d, split="test_clear"),
-        "test_fog": write_cache(root / "test_fog.h5", fog(te_i, te_d), te_d, split="test_fog"),
-        "outlier": write_cache(root / "outlier.h5", out_i, out_d, split="outlier"),
+        "train": write_cache(root / "train.h5", tr_i, tr_d, split="train", **kw),
+        "small": write_cache(root / "small.h5", tr_i[:16], tr_d[:16], split="small", **kw),
+        "val": write_cache(root / "val.h5", va_i, va_d, split="val", **kw),
+        "test_clear": write_cache(root / "test_clear.h5", te_i, te_d, split="test_clear", **kw),
+        "test_fog": write_cache(root / "test_fog.h5", fog(te_i, te_d), te_d, split="test_fog", **kw),
+        "outlier": write_cache(root / "outlier.h5", out_i, out_d, split="outlier", **kw),
+        "noise": write_cache(root / "noise.h5", noise_i, te_d[:16], split="noise", **kw),
     }
 
 
 def tiny_configs():
     """Per detector: (config, training cache name) small enough for a few seconds of CPU."""
-    from dsdtool.config import I2IConfig, LRConfig, SSDConfig, TSConfig, VAEConfig
+    from dsdtool.config import (
+        DropConfig,
+        I2IConfig,
+        ImgDecConfig,
+        LogConfig,
+        LRConfig,
+        PostConfig,
+        SSDConfig,
+        TSConfig,
+        VAEConfig,
+    )
 
     return {
         "i2i": (I2IConfig(layer="X3", epochs=6, decay_epochs=3, batch_size=8, ngf=16, ndf=16, adapter_channels=16), "train"),
@@ -128,6 +167,10 @@ def tiny_configs():
         "ssd": (SSDConfig(image_height=32, image_width=32, backbone="convnet", width=8, proj_dim=16, epochs=3,
                           batch_size=16), "train"),
         "ts": (TSConfig(epochs=2, batch_size=8), "small"),
+        "imgdec": (ImgDecConfig(epochs=2, batch_size=8), "train"),
+        "post": (PostConfig(), "train"),
+        "drop": (DropConfig(epochs=2, batch_size=8, passes=4), "train"),
+        "log": (LogConfig(epochs=2, batch_size=8), "train"),
     }
 
 

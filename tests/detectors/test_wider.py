@@ -1,14 +1,15 @@
 """The wider-benchmark detectors: imgdec (Hornauer et al. 2023), post, drop (MC dropout), log.
 
 Caches here are written the way `dsdtool extract` writes them: X0, stem, X1..X4 and disp all
-come from one saved (random, seed 0) Monodepth2 whose folder and sha256 the cache records, so
-post and the stem recomputation can find the MDE. Scenes come from the detector conftest.
+come from the conftest's saved (random, seed 0) Monodepth2 whose folder and sha256 the cache
+records, so post and the stem recomputation can find the MDE (unlike the conftest caches, disp
+is the MDE's own prediction here). Scenes come from the detector conftest. The registry-wide
+tests (test_registry.py) cover these detectors too, on the conftest caches.
 Outliers: uniform-noise images (no scene at all), features and disparity from the same MDE.
 """
 
 from __future__ import annotations
 
-import importlib
 import json
 
 import numpy as np
@@ -18,6 +19,7 @@ import torch
 from typer.testing import CliRunner
 
 from dsdtool.cache import CacheSpec, CacheWriter, FeatureCache
+from dsdtool.cli import app
 from dsdtool.config import DropConfig, ImgDecConfig, LogConfig, PostConfig
 from dsdtool.detectors.base import DETECTOR_FILE, WEIGHTS_FILE, DetectorProtocol
 from dsdtool.detectors.drop import DropDetector
@@ -30,7 +32,7 @@ from dsdtool.metrics import ood_metrics
 from dsdtool.models import DepthDecoder, Monodepth2, load_mde, save_monodepth2
 from dsdtool.models.imgdec import DropoutDepthDecoder
 from dsdtool.scoring import MapWriter
-from tests.detectors.conftest import scenes
+from tests.detectors.conftest import mde_net, scenes
 
 H, W = 64, 64  # the Monodepth2 decoder's reflection padding needs >= 2 px at H/32
 ALL_LAYERS = ("X0", "stem", "X1", "X2", "X3", "X4")
@@ -59,12 +61,11 @@ def write_cache(path, net, sha: str, model: str, imgs, *, layers=ALL_LAYERS, dis
 
 
 @pytest.fixture(scope="module")
-def world(tmp_path_factory):
+def world(tmp_path_factory, mde):
     """The MDE folder and the caches (64x64 unless named otherwise)."""
     root = tmp_path_factory.mktemp("wider")
-    torch.manual_seed(0)
-    net = Monodepth2(18).eval()
-    mde_dir = save_monodepth2(net, root / "mde", height=H, width=W, use_stereo=False)
+    net = mde_net()  # the conftest's session MDE (seed 0), saved once by its ``mde`` fixture
+    mde_dir = mde["dir"]
     mde = load_mde(mde_dir)
     sha, model = mde.sha256, str(mde_dir)
     tr, tr_d = scenes(12, 1)
@@ -412,38 +413,20 @@ def test_configs_refuse_bad_values():
 # --- the CLI: `dsdtool baselines fit|score NAME` --------------------------------------------
 
 
-@pytest.fixture
-def cli_app(monkeypatch):
-    """The CLI app with the wider detectors in the registry (no-ops once base.py lists them)."""
-    from dsdtool.detectors import base, fitting
-
-    for name, cls in WIDER.items():
-        monkeypatch.setitem(base.DETECTORS, name, f"{cls.__module__}:{cls.__name__}")
-    wanted = tuple(dict.fromkeys((*base.BASELINES, *WIDER)))
-    monkeypatch.setattr(base, "BASELINES", wanted)
-    monkeypatch.setattr(fitting, "BASELINES", wanted)
-    import dsdtool.cli
-
-    cli = importlib.reload(dsdtool.cli)  # the command choices are built from the registry at import
-    yield cli.app
-    monkeypatch.undo()
-    importlib.reload(dsdtool.cli)
-
-
-def test_cli_fit_and_score(cli_app, world, tmp_path):
+def test_cli_fit_and_score(world, tmp_path):
     runner = CliRunner()
     c = world["caches"]
     out, scores = tmp_path / "post", tmp_path / "scores.csv"
-    r = runner.invoke(cli_app, ["baselines", "fit", "post", "--cache", str(c["no_model"].path), "--out", str(out),
+    r = runner.invoke(app, ["baselines", "fit", "post", "--cache", str(c["no_model"].path), "--out", str(out),
                                 "--opt", f"mde={world['mde_dir']}", "--quiet"])
     assert r.exit_code == 0, r.output
-    r = runner.invoke(cli_app, ["baselines", "score", "post", "--model", str(out), "--cache", str(c["val"].path),
+    r = runner.invoke(app, ["baselines", "score", "post", "--model", str(out), "--cache", str(c["val"].path),
                                 "--out", str(scores), "--quiet"])
     assert r.exit_code == 0, r.output
-    r = runner.invoke(cli_app, ["baselines", "fit", "log", "--cache", str(c["train"].path), "--out", str(tmp_path / "log"),
+    r = runner.invoke(app, ["baselines", "fit", "log", "--cache", str(c["train"].path), "--out", str(tmp_path / "log"),
                                 "--epochs", "1", "--opt", "scales=0", "--quiet"])
     assert r.exit_code == 0, r.output
-    r = runner.invoke(cli_app, ["baselines", "score", "log", "--model", str(tmp_path / "log"), "--cache",
+    r = runner.invoke(app, ["baselines", "score", "log", "--model", str(tmp_path / "log"), "--cache",
                                 str(c["val"].path), "--out", str(scores), "--maps", str(tmp_path / "maps"), "--quiet"])
     assert r.exit_code == 0, r.output
     df = pd.read_csv(scores)
@@ -452,7 +435,7 @@ def test_cli_fit_and_score(cli_app, world, tmp_path):
     assert df.groupby("detector").size().to_dict() == {"log": 2 * 12, "post": 12}
     assert (tmp_path / "maps" / "b" / "index.csv").is_file()
     # extract's default layers have no stem: recomputed from X0; the ID validation cache gives thresholds
-    r = runner.invoke(cli_app, ["baselines", "fit", "imgdec", "--cache", str(c["train_nostem"].path), "--val-cache",
+    r = runner.invoke(app, ["baselines", "fit", "imgdec", "--cache", str(c["train_nostem"].path), "--val-cache",
                                 str(c["val_nostem"].path), "--out", str(tmp_path / "img"), "--epochs", "1",
                                 "--opt", "scales=0", "--quiet"])
     assert r.exit_code == 0, r.output
@@ -460,13 +443,13 @@ def test_cli_fit_and_score(cli_app, world, tmp_path):
     assert {t["variant"] for t in th["thresholds"]} == {"mean", "minmax-mean"}
 
 
-def test_cli_errors_are_one_line(cli_app, world, fitted, tmp_path):
+def test_cli_errors_are_one_line(world, fitted, tmp_path):
     runner = CliRunner()
-    r = runner.invoke(cli_app, ["baselines", "score", "drop", "--model", str(fitted("drop")), "--cache",
+    r = runner.invoke(app, ["baselines", "score", "drop", "--model", str(fitted("drop")), "--cache",
                                 str(world["caches"]["wide"].path), "--out", str(tmp_path / "s.csv"), "--quiet"])
     assert r.exit_code == 2
     msg = r.output.strip()
     assert "\n" not in msg and "wide.h5: resolution 64x128" in msg
-    r = runner.invoke(cli_app, ["baselines", "fit", "drop", "--cache", str(world["caches"]["train"].path), "--out",
+    r = runner.invoke(app, ["baselines", "fit", "drop", "--cache", str(world["caches"]["train"].path), "--out",
                                 str(tmp_path / "d"), "--opt", "passes=1", "--quiet"])
     assert r.exit_code == 2 and "passes: a variance needs at least 2" in r.output
