@@ -45,15 +45,16 @@ PRESETS: dict[str, dict] = {
         "fog_betas": (0.02, 0.08),
     },
     "small": {
-        "frames": 1000, "val_frames": 100, "test_frames": 150, "seq_frames": 50,
+        "frames": 600, "val_frames": 60, "test_frames": 80, "seq_frames": 40,
         "driving_hw": (96, 320), "drone_hw": (128, 128),
-        "mde_epochs": 6, "mde_batch": 12, "mde_lr": 3e-4,
-        "i2i": {"epochs": 6, "decay_epochs": 3, "ngf": 16, "ndf": 16, "adapter_channels": 16, "batch_size": 8},
+        "mde_epochs": 4, "mde_batch": 12, "mde_lr": 3e-4,
+        "i2i": {"epochs": 4, "decay_epochs": 2, "ngf": 16, "ndf": 16, "adapter_channels": 16, "batch_size": 8},
         "vae": {"epochs": 10},
-        "lr": {"epochs": 10, "steps": 10, "importance_samples": 50, "sample_chunk": 50},
+        "lr": {"epochs": 10, "image_height": 16, "image_width": 16, "steps": 5, "importance_samples": 16,
+               "sample_chunk": 16},
         "ssd": {"epochs": 8, "image_height": 48, "image_width": 160, "width": 16},
-        "ts": {"epochs": 4, "step_epochs": 3, "batch_size": 12},
-        "fog_betas": (0.01, 0.02, 0.04, 0.08, 0.16),
+        "ts": {"epochs": 3, "step_epochs": 2, "batch_size": 12},
+        "fog_betas": (0.01, 0.04, 0.16),
     },
     "paper": {
         "frames": 4000, "val_frames": 400, "test_frames": 500, "seq_frames": 100,
@@ -127,6 +128,7 @@ def run_demo(cfg: DemoConfig, *, quiet: bool = False) -> dict:
     """Run the demo into ``cfg.out``; returns a summary with the table paths and Markdown."""
     from dsdtool.cache import FeatureCache
     from dsdtool.config import (
+        BaselineFitConfig,
         EvalDepthConfig,
         ExtractConfig,
         I2IConfig,
@@ -136,7 +138,6 @@ def run_demo(cfg: DemoConfig, *, quiet: bool = False) -> dict:
         SynthConfig,
         TrainI2IConfig,
         TrainMDEConfig,
-        BaselineFitConfig,
     )
     from dsdtool.data.synth.build import synthesize
     from dsdtool.detectors.fitting import fit_baseline, train_i2i

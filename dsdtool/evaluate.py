@@ -59,3 +59,124 @@ def eval_ood(cfg: EvalOODConfig) -> pd.DataFrame:
         table.to_csv(tmp, index=False, float_format="%.6f")
         tmp.replace(out)
     return table
+
+
+# --- eval depth ---------------------------------------------------------------------------
+
+DEPTH_CSV_COLUMNS = ("dataset", "split", "key", "abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3",
+                     "scale", "scaling", "gt", "crop", "min_depth", "max_depth", "model_sha256")
+
+
+def _depth_options(cfg) -> tuple[dict, str]:
+    from dsdtool.metrics.depth import STEREO_SCALE_FACTOR
+
+    opts = {"min_depth": cfg.min_depth, "max_depth": cfg.max_depth, "crop": cfg.crop}
+    if cfg.scaling == "median":
+        return {**opts, "median_scaling": True}, "median"
+    if cfg.scaling == "stereo":
+        return {**opts, "scale_factor": STEREO_SCALE_FACTOR}, f"stereo x{STEREO_SCALE_FACTOR}"
+    if cfg.scaling == "factor":
+        return {**opts, "scale_factor": float(cfg.factor)}, f"factor x{cfg.factor:g}"
+    return opts, "none"
+
+
+def depth_table(cfg) -> pd.DataFrame:
+    """Per-image Monodepth2 depth metrics of a cache (``EvalDepthConfig``) plus a final mean row.
+
+    Prediction: the cached scale-0 disparity through disp_to_depth(0.1, 100). Against the
+    cached model-resolution ground truth (``gt="cache"``), or against the dataset's own
+    native-resolution ground truth (``gt="native"``), the scaled disparity resized bilinearly
+    to it and inverted, as Monodepth2's evaluate_depth.py does.
+    """
+    import json
+
+    import numpy as np
+
+    from dsdtool.cache import FeatureCache
+    from dsdtool.errors import CacheError, DatasetError
+    from dsdtool.metrics.depth import DepthAccumulator
+    from dsdtool.models.monodepth2 import disp_to_depth, disp_to_native_depth
+
+    opts, scaling = _depth_options(cfg)
+    acc = DepthAccumulator(options=opts)
+    rows, skipped = [], []
+    with FeatureCache.open(cfg.cache) as cache:
+        a = cache.attrs
+        if cfg.gt == "cache":
+            if not cache.has_gt:
+                raise CacheError(f"{cfg.cache}: no ground truth in this cache ({a.get('dataset')}/{a.get('split')}); "
+                                 "evaluate a split with depth ground truth, or use --gt native --gt-root DIR")
+            gt_label = f"cache {cache.height}x{cache.width} ({a.get('gt_resize', '')}); {a.get('gt_source', '')}".strip()
+            gt_source = None
+        else:
+            from dsdtool.data import open_dataset
+            from dsdtool.data.base import coerce_options
+
+            split_ref = a.get("split_ref", a.get("split")) or None
+            overrides = coerce_options(a["dataset"], dict(cfg.dataset_options)) if cfg.dataset_options else {}
+            options = {**json.loads(a.get("dataset_options", "{}") or "{}"), **overrides}
+            ds = open_dataset(a["dataset"], cfg.gt_root, None if split_ref == "all" else split_ref, **options)
+            index = {k: i for i, k in enumerate(ds.keys)}
+            absent = [k for k in cache.keys if k not in index]
+            if absent:
+                raise DatasetError(f"{cfg.gt_root}: {len(absent)} cached keys are not in {a['dataset']} split {split_ref} "
+                                   f"(first {absent[0]!r}); pass the root the cache was extracted from")
+            gt_source = (ds, index)
+            gt_label = "native resolution (disparity resized bilinearly, Monodepth2 order)"
+        for idx, disp in cache.iter_batches("disp", 32):
+            gts = cache.read("gt_depth", slice(int(idx[0]), int(idx[-1]) + 1)) if gt_source is None else None
+            for j, i in enumerate(idx):
+                key = cache.keys[int(i)]
+                d = disp[j, 0]
+                if gt_source is None:
+                    gt = gts[j, 0]
+                    pred = disp_to_depth(d)[1]
+                else:
+                    ds, index = gt_source
+                    sample = ds[index[key]]
+                    if sample.depth_m is None:
+                        skipped.append(key)
+                        continue
+                    gt = sample.depth_m
+                    pred = disp_to_native_depth(d, gt.shape)
+                try:
+                    m = acc.update(gt, pred)
+                except ValueError as exc:
+                    if "no valid ground-truth pixel" not in str(exc):
+                        raise
+                    skipped.append(key)
+                    continue
+                rows.append({"key": key, **m, "scale": acc.ratios[-1]})
+        if skipped:
+            log.warning("%s: %d images without valid ground truth were skipped (first %s)", cfg.cache, len(skipped), skipped[0])
+        if not rows:
+            raise CacheError(f"{cfg.cache}: no image has valid ground truth in ({cfg.min_depth}, {cfg.max_depth}) m; check --min-depth/--max-depth")
+        mean = {"key": "mean", **acc.compute(), "scale": float(np.median(acc.ratios))}
+        df = pd.DataFrame([*rows, mean])
+        df.insert(0, "split", a.get("split"))
+        df.insert(0, "dataset", a.get("dataset"))
+        df["scaling"] = scaling
+        df["gt"] = gt_label
+        df["crop"] = cfg.crop or "none"
+        df["min_depth"] = cfg.min_depth
+        df["max_depth"] = cfg.max_depth
+        df["model_sha256"] = a.get("model_sha256")
+        if len(acc.ratios) > 1 and cfg.scaling == "median":
+            log.info("scaling ratios | med: %.3f | std: %.3f", np.median(acc.ratios), np.std(np.asarray(acc.ratios) / np.median(acc.ratios)))
+    return df[list(DEPTH_CSV_COLUMNS)]
+
+
+def eval_depth(cfg) -> pd.DataFrame:
+    """Run ``eval depth``: the per-image + mean table, written to ``cfg.out`` (CSV file or folder) if set."""
+    table = depth_table(cfg)
+    if cfg.out is not None:
+        out = cfg.out
+        if out.suffix.lower() != ".csv":
+            out.mkdir(parents=True, exist_ok=True)
+            write_config(cfg, out)
+            out = out / "depth_metrics.csv"
+        out.parent.mkdir(parents=True, exist_ok=True)
+        tmp = out.with_suffix(".csv.tmp")
+        table.to_csv(tmp, index=False, float_format="%.6f")
+        tmp.replace(out)
+    return table

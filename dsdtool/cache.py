@@ -1,0 +1,692 @@
+"""The HDF5 feature cache: its schema, its reader and its crash-safe, resumable writer.
+
+This is the only module of dsdtool that imports ``h5py``. One file per (dataset, split), at
+``<out>/<dataset>/<split>.h5`` (:func:`cache_path`).
+
+Schema (``SCHEMA`` = 1)
+-----------------------
+Root attributes:
+    ``schema`` (int), ``dsdtool_version``, ``dataset``, ``split``, ``model`` (where the weights
+    came from), ``model_sha256`` (of the checkpoint files), ``dataset_options`` (JSON of the
+    loader options, e.g. which ground truth), ``height``, ``width`` (model input
+    resolution), ``layers`` (comma-separated, e.g. ``"X0,X1,X2,X3,X4"``), ``dtype`` (of the
+    layers: ``float16`` or ``float32``), ``n``, ``complete`` (bool), ``has_gt`` (bool),
+    ``row_start``/``row_stop``/``n_total`` (the rows of the whole split this file holds; a
+    shard holds a slice, a full cache ``0, n, n``), ``shard`` (``"K/N"`` or ``""``),
+    ``fingerprint`` (sha256 of everything that makes two caches interchangeable) and free-text
+    provenance (``image_resize``, ``gt_resize``, ``gt_source``).
+Datasets (row i = sample ``keys[i]``; every per-sample dataset is chunked one sample a chunk):
+    ``keys``      [n] variable-length UTF-8, the sample keys as the split file names them
+    ``X0``..``X4``, ``stem``   [n, C, H, W] in ``dtype`` (only the layers asked for):
+                  X0 the image as fed to the encoder (RGB in [0, 1], 3@HxW), ``stem``
+                  relu(bn1(conv1)) 64@H/2, X1..X4 ResNet layer1..layer4 (64@H/4, 128@H/8,
+                  256@H/16, 512@H/32)
+    ``disp``      [n, 1, H, W] float32, the scale-0 sigmoid disparity (X_N)
+    ``gt_depth``  [n, 1, H, W] float32 metres at the model resolution (nearest), 0 = invalid;
+                  only when ``has_gt``
+    ``native_hw`` [n, 2] int32, (height, width) of each sample's original image / ground truth
+    ``K``         [n, 3, 3] float64, intrinsics scaled to the model resolution
+
+Reading
+-------
+``FeatureCache.open(path)`` checks the schema and completeness and returns a reader with
+``.keys``, ``.layers``, ``.attrs``, ``.n`` (also ``len``), ``.has_gt``, ``.height``,
+``.width``, ``.shape(name)``, ``.read(name, rows)`` (rows: int, slice or index array ->
+float32 ndarray; ``name`` is a layer, ``disp``, ``gt_depth``, ``native_hw`` or ``K``),
+``.iter_batches(names, batch_size, rows=None)`` yielding ``(row_indices, data)`` (data an
+ndarray for one name, a dict for a list of names) and ``.check_compatible(other)``. A reader
+is safe to pickle into DataLoader workers (it reopens the file in the new process).
+
+Writing and crash safety
+------------------------
+:class:`CacheWriter` writes ``<file>.partial`` with every dataset allocated up front (early
+allocation, no fill, no compression), so writing rows only overwrites raw chunk bytes and
+never touches HDF5 metadata. After each batch the committed row count goes to
+``<file>.partial.done`` (a small JSON replaced atomically). A process killed at any moment
+therefore leaves a partial file whose rows below ``done`` are final; rerunning resumes
+there. Finishing sets ``complete`` and renames the partial to the final name, so a file
+under the final name is always complete. A partial or final file made with another model,
+resolution, layer set, dtype, split or row range is refused (:class:`CacheError`), never
+mixed. Shards (``K/N``) are separate files, :func:`merge_shards` joins them (itself
+resumable) into the file an unsharded run would have written. Safe against process crashes
+(kill -9); not against power loss (no fsync).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import fcntl
+import hashlib
+import json
+import logging
+import os
+import re
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import h5py
+import numpy as np
+
+from dsdtool import __version__
+from dsdtool.errors import CacheError
+
+log = logging.getLogger(__name__)
+
+SCHEMA = 1
+FEATURE_LAYERS = ("X0", "stem", "X1", "X2", "X3", "X4")
+TARGET_DATASETS = ("disp", "gt_depth")
+LAYER_DTYPES = ("float16", "float32")
+# The attributes whose equality makes two caches interchangeable (and a resume legitimate).
+IDENTITY_ATTRS = (
+    "schema", "dataset", "split", "dataset_options", "model_sha256", "height", "width", "layers",
+    "dtype", "has_gt", "row_start", "row_stop", "n_total",
+)
+PARTIAL_SUFFIX = ".partial"
+DONE_SUFFIX = ".partial.done"
+_SHARD_RE = re.compile(r"^(?P<stem>.+)\.shard-(?P<k>\d+)-of-(?P<n>\d+)\.h5$")
+
+
+def cache_path(out, dataset: str, split: str) -> Path:
+    """The cache file of (dataset, split) under output folder ``out``: ``out/dataset/split.h5``."""
+    return Path(out) / dataset / f"{split}.h5"
+
+
+def shard_path(path, k: int, n: int) -> Path:
+    """The file of shard ``k`` (1-based) of ``n`` of the cache at ``path``."""
+    path = Path(path)
+    return path.with_name(f"{path.stem}.shard-{k}-of-{n}.h5")
+
+
+def shard_rows(n_total: int, batch_size: int, k: int, n: int) -> tuple[int, int]:
+    """Row range [start, stop) of shard ``k`` (1-based) of ``n``, aligned to whole batches.
+
+    Aligning to batches makes a merged sharded run bit-identical to an unsharded one with the
+    same batch size (each sample sees the same batch).
+    """
+    if not (1 <= k <= n):
+        raise CacheError(f"--shard: expected K/N with 1 <= K <= N, got {k}/{n}")
+    n_batches = -(-n_total // batch_size)
+    b0, b1 = (k - 1) * n_batches // n, k * n_batches // n
+    return min(b0 * batch_size, n_total), min(b1 * batch_size, n_total)
+
+
+# --- spec ------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class CacheSpec:
+    """What a cache file holds; everything the writer needs besides the keys.
+
+    layer_shapes: per stored layer (``X0``.., ``stem``) its (C, H, W); ``disp`` is
+    (1, height, width) by definition. rows [row_start, row_stop) of a split of n_total samples.
+    """
+
+    dataset: str
+    split: str
+    model: str
+    model_sha256: str
+    height: int
+    width: int
+    layer_shapes: dict
+    has_gt: bool
+    dtype: str = "float16"
+    row_start: int = 0
+    row_stop: int = 0
+    n_total: int = 0
+    shard: str = ""
+    dataset_options: str = "{}"
+    provenance: dict = field(default_factory=dict)
+
+    @property
+    def layers(self) -> tuple[str, ...]:
+        return tuple(name for name in FEATURE_LAYERS if name in self.layer_shapes)
+
+    @property
+    def n(self) -> int:
+        return self.row_stop - self.row_start
+
+    def validate(self) -> None:
+        unknown = [k for k in self.layer_shapes if k not in FEATURE_LAYERS]
+        if unknown:
+            raise CacheError(f"layers: unknown {unknown}; choose from {', '.join(FEATURE_LAYERS)}")
+        if not self.layer_shapes:
+            raise CacheError("layers: at least one layer must be stored (e.g. --layers 0,1,2,3,4)")
+        if self.dtype not in LAYER_DTYPES:
+            raise CacheError(f"dtype: expected one of {', '.join(LAYER_DTYPES)}, got {self.dtype!r}")
+        if not (0 <= self.row_start <= self.row_stop <= self.n_total):
+            raise CacheError(f"rows [{self.row_start}, {self.row_stop}) do not fit a split of {self.n_total}")
+
+    def datasets(self) -> dict[str, tuple[tuple[int, ...], str]]:
+        """Name -> (per-row shape, numpy dtype) of every per-sample dataset."""
+        out = {name: (tuple(int(s) for s in self.layer_shapes[name]), self.dtype) for name in self.layers}
+        out["disp"] = ((1, self.height, self.width), "float32")
+        if self.has_gt:
+            out["gt_depth"] = ((1, self.height, self.width), "float32")
+        out["native_hw"] = ((2,), "int32")
+        out["K"] = ((3, 3), "float64")
+        return out
+
+    def identity(self, keys: Sequence[str]) -> dict:
+        """The identity attributes plus a digest of the keys and the per-layer shapes."""
+        ident = {
+            "schema": SCHEMA, "dataset": self.dataset, "split": self.split,
+            "dataset_options": self.dataset_options, "model_sha256": self.model_sha256, "height": int(self.height), "width": int(self.width),
+            "layers": ",".join(self.layers), "dtype": self.dtype, "has_gt": bool(self.has_gt),
+            "row_start": int(self.row_start), "row_stop": int(self.row_stop), "n_total": int(self.n_total),
+        }
+        ident["shapes"] = {k: list(v[0]) for k, v in self.datasets().items()}
+        ident["keys_sha256"] = hashlib.sha256("\n".join(keys).encode("utf-8")).hexdigest()
+        return ident
+
+
+def _fingerprint(identity: dict) -> str:
+    return hashlib.sha256(json.dumps(identity, sort_keys=True).encode("utf-8")).hexdigest()
+
+
+def _attr(v):
+    if isinstance(v, bytes):
+        return v.decode("utf-8")
+    if isinstance(v, np.generic):
+        return v.item()
+    return v
+
+
+def _read_attrs(f) -> dict:
+    return {k: _attr(v) for k, v in f.attrs.items()}
+
+
+def _file_identity(f) -> dict:
+    """The identity dict of an open cache file, comparable with :meth:`CacheSpec.identity`."""
+    attrs = _read_attrs(f)
+    ident = {k: attrs.get(k) for k in IDENTITY_ATTRS}
+    ident["shapes"] = {k: list(f[k].shape[1:]) for k in f if k != "keys"}
+    keys = [k.decode("utf-8") if isinstance(k, bytes) else str(k) for k in f["keys"][()]] if "keys" in f else []
+    ident["keys_sha256"] = hashlib.sha256("\n".join(keys).encode("utf-8")).hexdigest()
+    ident["fingerprint"] = attrs.get("fingerprint")
+    ident["complete"] = bool(attrs.get("complete", False))
+    return ident
+
+
+def _describe_mismatch(path: Path, found: dict, wanted: dict) -> str:
+    diffs = []
+    for k in (*IDENTITY_ATTRS, "shapes", "keys_sha256"):
+        a, b = found.get(k), wanted.get(k)
+        if a != b:
+            if k == "keys_sha256":
+                diffs.append("sample keys differ")
+            elif k == "model_sha256":
+                diffs.append(f"model sha256 {str(a)[:12]}... vs {str(b)[:12]}...")
+            else:
+                diffs.append(f"{k} {a!r} vs {b!r}")
+    return f"{path}: made with other settings ({'; '.join(diffs)} [file vs this run])"
+
+
+# --- reader ----------------------------------------------------------------------------
+
+
+class FeatureCache:
+    """Read access to one complete cache file (see the module docstring for the schema)."""
+
+    def __init__(self, path: Path, f, attrs: dict):
+        self.path = Path(path)
+        self._f = f
+        self._pid = os.getpid()
+        self.attrs = attrs
+        self.keys: list[str] = [k.decode("utf-8") if isinstance(k, bytes) else str(k) for k in f["keys"][()]]
+        self.layers: tuple[str, ...] = tuple(x for x in str(attrs.get("layers", "")).split(",") if x)
+        self.n = int(attrs["n"])
+        self.has_gt = bool(attrs.get("has_gt", False)) and "gt_depth" in f
+        self.height = int(attrs["height"])
+        self.width = int(attrs["width"])
+        self.dtype = str(attrs.get("dtype", "float16"))
+
+    @classmethod
+    def open(cls, path) -> FeatureCache:
+        """Open and check a cache file; CacheError names the file and the fix when it is unusable."""
+        path = Path(path)
+        if path.name.endswith(PARTIAL_SUFFIX) or path.name.endswith(DONE_SUFFIX):
+            raise CacheError(f"{path}: an unfinished extraction; rerun the same `dsdtool extract` command to finish it")
+        if path.is_dir():
+            raise CacheError(f"{path}: is a folder; pass the cache file <out>/<dataset>/<split>.h5")
+        if not path.exists():
+            hint = " (an unfinished extraction is there: rerun the same `dsdtool extract` command)" if Path(str(path) + PARTIAL_SUFFIX).exists() else ""
+            raise CacheError(f"{path}: no feature cache here{hint}; create it with `dsdtool extract ... --out DIR`")
+        try:
+            f = h5py.File(path, "r")
+        except OSError as exc:
+            raise CacheError(f"{path}: not a readable HDF5 file ({exc}); delete it and rerun `dsdtool extract`") from None
+        try:
+            attrs = _read_attrs(f)
+            schema = attrs.get("schema")
+            if schema is None:
+                raise CacheError(f"{path}: not a dsdtool feature cache (no 'schema' attribute); create caches with `dsdtool extract`")
+            if int(schema) != SCHEMA:
+                raise CacheError(
+                    f"{path}: cache schema {schema}, this dsdtool {__version__} reads schema {SCHEMA}; "
+                    "re-extract it with `dsdtool extract --overwrite`"
+                )
+            if not bool(attrs.get("complete", False)):
+                raise CacheError(f"{path}: marked incomplete; rerun the `dsdtool extract` command that made it")
+            missing = [k for k in ("n", "height", "width", "layers") if k not in attrs]
+            if missing or "keys" not in f or "disp" not in f:
+                raise CacheError(f"{path}: missing {missing or ['keys/disp datasets']}; the file is damaged, re-extract it with `dsdtool extract --overwrite`")
+            n = int(attrs["n"])
+            for name in f:
+                if f[name].shape[0] != n:
+                    raise CacheError(f"{path}: dataset {name} has {f[name].shape[0]} rows, attribute n says {n}; re-extract with --overwrite")
+            return cls(path, f, attrs)
+        except BaseException:
+            f.close()
+            raise
+
+    # pickling for DataLoader workers: reopen by path in the new process
+    def __getstate__(self):
+        return {"path": str(self.path)}
+
+    def __setstate__(self, state):
+        other = FeatureCache.open(state["path"])
+        self.__dict__.update(other.__dict__)
+
+    def _file(self):
+        if os.getpid() != self._pid:  # forked: an inherited HDF5 handle is not safe to use
+            self._f = h5py.File(self.path, "r")
+            self._pid = os.getpid()
+        return self._f
+
+    def __len__(self) -> int:
+        return self.n
+
+    def __enter__(self) -> FeatureCache:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def close(self) -> None:
+        """Close the file (reads afterwards raise)."""
+        with contextlib.suppress(Exception):
+            self._f.close()
+
+    def __contains__(self, name: str) -> bool:
+        return name in self._file()
+
+    @property
+    def names(self) -> tuple[str, ...]:
+        """Every per-sample dataset in the file (layers, disp, gt_depth, native_hw, K)."""
+        return tuple(k for k in self._file() if k != "keys")
+
+    def _dataset(self, name: str):
+        f = self._file()
+        if name not in f or name == "keys":
+            if name in FEATURE_LAYERS:
+                raise CacheError(
+                    f"{self.path}: has no layer {name} (it holds {', '.join(self.layers)}); "
+                    f"re-extract with --layers including {name[1:] if name.startswith('X') else name}"
+                )
+            if name == "gt_depth":
+                raise CacheError(f"{self.path}: has no ground truth (dataset {self.attrs.get('dataset')} split {self.attrs.get('split')} had none)")
+            raise CacheError(f"{self.path}: no dataset {name!r}; it holds {', '.join(self.names)}")
+        return f[name]
+
+    def shape(self, name: str) -> tuple[int, ...]:
+        """Per-row shape of ``name``, e.g. (256, H/16, W/16) for X3."""
+        return tuple(self._dataset(name).shape[1:])
+
+    def read(self, name: str, rows) -> np.ndarray:
+        """Rows of ``name``: int -> (C, H, W), slice / index array -> (b, C, H, W).
+
+        Layers, disp and gt_depth come back as float32; native_hw (int32) and K (float64)
+        keep their stored type.
+        """
+        ds = self._dataset(name)
+        out_dtype = np.float32 if ds.dtype.kind == "f" and ds.dtype.itemsize <= 4 else ds.dtype
+        if isinstance(rows, int | np.integer):
+            i = int(rows)
+            if not (-self.n <= i < self.n):
+                raise IndexError(f"row {i} out of range for {self.n} rows of {self.path}")
+            return np.asarray(ds[i % self.n], dtype=out_dtype)
+        if isinstance(rows, slice):
+            return np.asarray(ds[rows], dtype=out_dtype)
+        idx = np.asarray(rows)
+        if idx.dtype == bool:
+            idx = np.flatnonzero(idx)
+        idx = idx.astype(np.int64).reshape(-1)
+        if idx.size == 0:
+            return np.zeros((0, *ds.shape[1:]), dtype=out_dtype)
+        if idx.min() < -self.n or idx.max() >= self.n:
+            raise IndexError(f"row index out of range for {self.n} rows of {self.path}")
+        idx = idx % self.n
+        uniq, inverse = np.unique(idx, return_inverse=True)
+        out = np.empty((uniq.size, *ds.shape[1:]), dtype=out_dtype)
+        # read contiguous runs as slices (h5py point selection is slow)
+        breaks = np.flatnonzero(np.diff(uniq) != 1) + 1
+        pos = 0
+        for run in np.split(uniq, breaks):
+            out[pos:pos + run.size] = ds[int(run[0]):int(run[-1]) + 1]
+            pos += run.size
+        return out[inverse]
+
+    def iter_batches(self, names, batch_size: int = 32, *, rows=None) -> Iterator[tuple[np.ndarray, object]]:
+        """Stream ``(row_indices, data)`` in order; data is an array for one name, else a dict."""
+        if batch_size < 1:
+            raise ValueError(f"batch_size must be >= 1, got {batch_size}")
+        single = isinstance(names, str)
+        wanted = [names] if single else list(names)
+        for name in wanted:
+            self._dataset(name)
+        order = np.arange(self.n) if rows is None else np.asarray(rows, dtype=np.int64).reshape(-1)
+        for s in range(0, order.size, batch_size):
+            idx = order[s:s + batch_size]
+            contiguous = idx.size > 0 and np.all(np.diff(idx) == 1)
+            sel = slice(int(idx[0]), int(idx[-1]) + 1) if contiguous else idx
+            data = {name: self.read(name, sel) for name in wanted}
+            yield idx, (data[wanted[0]] if single else data)
+
+    def identity(self) -> dict:
+        """The identity attributes of this file (what must match for caches to be comparable)."""
+        return {k: self.attrs.get(k) for k in IDENTITY_ATTRS}
+
+    def check_compatible(self, other: FeatureCache, *, layers: Sequence[str] = ()) -> None:
+        """Raise CacheError unless ``other`` comes from the same model weights and resolution.
+
+        Use it before scoring a test cache with a detector fitted on a training cache.
+        """
+        for k in ("model_sha256", "height", "width"):
+            if self.attrs.get(k) != other.attrs.get(k):
+                raise CacheError(
+                    f"{other.path}: {k} {other.attrs.get(k)!r} differs from {self.path} ({self.attrs.get(k)!r}); "
+                    "extract both caches with the same --mde weights"
+                )
+        for name in layers:
+            other._dataset(name)
+            self._dataset(name)
+
+
+# --- writer ----------------------------------------------------------------------------
+
+
+def _new_dataset(f, name: str, row_shape: tuple[int, ...], dtype: str, n: int):
+    # Early allocation and no fill: every chunk exists from the start, so later row writes
+    # only overwrite raw bytes (no HDF5 metadata changes, hence kill-safe).
+    dcpl = h5py.h5p.create(h5py.h5p.DATASET_CREATE)
+    if n > 0:
+        dcpl.set_chunk((1, *row_shape))
+        dcpl.set_alloc_time(h5py.h5d.ALLOC_TIME_EARLY)
+        dcpl.set_fill_time(h5py.h5d.FILL_TIME_NEVER)
+    return f.create_dataset(name, shape=(n, *row_shape), dtype=dtype, dcpl=dcpl, track_times=False)
+
+
+def _atomic_write_text(path: Path, text: str) -> None:
+    tmp = path.with_name(f"{path.name}.tmp{os.getpid()}")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
+def _remove(*paths: Path) -> None:
+    for p in paths:
+        with contextlib.suppress(FileNotFoundError):
+            p.unlink()
+
+
+class CacheWriter:
+    """Resumable writer of one cache file; rows are appended in order, batch by batch.
+
+    ``CacheWriter.open(path, spec, keys)`` returns a writer whose ``done`` rows are already
+    on disk (0 for a new file, ``n`` when the final file already exists and matches);
+    ``append(arrays)`` writes the next rows and commits them; ``finalize()`` publishes the
+    file under its final name.
+    """
+
+    def __init__(self, path: Path, spec: CacheSpec, keys: list[str], identity: dict, f, done: int, complete: bool):
+        self.path = path
+        self.spec = spec
+        self.keys = keys
+        self.identity = identity
+        self._f = f
+        self.done = done
+        self.complete = complete
+        self._columns = spec.datasets()
+
+    @property
+    def partial_path(self) -> Path:
+        return Path(str(self.path) + PARTIAL_SUFFIX)
+
+    @property
+    def done_path(self) -> Path:
+        return Path(str(self.path) + DONE_SUFFIX)
+
+    @property
+    def n(self) -> int:
+        return self.spec.n
+
+    @classmethod
+    def open(cls, path, spec: CacheSpec, keys: Sequence[str], *, overwrite: bool = False) -> CacheWriter:
+        """Open for writing: resume a matching partial file, or start one; refuse a mismatch."""
+        path = Path(path)
+        spec.validate()
+        keys = [str(k) for k in keys]
+        if len(keys) != spec.n:
+            raise CacheError(f"{path}: {len(keys)} keys for {spec.n} rows")
+        identity = spec.identity(keys)
+        fp = _fingerprint(identity)
+        partial, done_file = Path(str(path) + PARTIAL_SUFFIX), Path(str(path) + DONE_SUFFIX)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        if overwrite:
+            _remove(path, partial, done_file)
+        if path.exists():
+            found = cls._identity_of(path)
+            if found.get("fingerprint") != fp:
+                raise CacheError(_describe_mismatch(path, found, identity) + "; pass another --out, or --overwrite to replace it")
+            _remove(partial, done_file)
+            return cls(path, spec, keys, identity, None, spec.n, True)
+        f = None
+        if partial.exists():
+            try:
+                f = h5py.File(partial, "r+", rdcc_nbytes=0)
+            except OSError as exc:
+                log.warning("%s: unreadable partial file (%s); starting it again", partial, exc)
+                _remove(partial, done_file)
+            if f is not None:
+                found = _file_identity(f)
+                if found.get("fingerprint") != fp:
+                    f.close()
+                    raise CacheError(
+                        _describe_mismatch(partial, found, identity)
+                        + "; rerun with the options that started it, or pass --overwrite to start again"
+                    )
+        if f is None:
+            cls._create(partial, spec, keys, identity, fp)
+            _atomic_write_text(done_file, json.dumps({"done": 0, "fingerprint": fp}))
+            f = h5py.File(partial, "r+", rdcc_nbytes=0)
+        done = cls._read_done(done_file, fp, spec.n)
+        if done:
+            log.info("%s: resuming at row %d of %d", partial, done, spec.n)
+        return cls(path, spec, keys, identity, f, done, False)
+
+    @staticmethod
+    def _identity_of(path: Path) -> dict:
+        try:
+            with h5py.File(path, "r") as f:
+                found = _file_identity(f)
+        except OSError as exc:
+            raise CacheError(f"{path}: exists but is not a readable HDF5 file ({exc}); delete it or pass --overwrite") from None
+        if found.get("schema") != SCHEMA or not found.get("complete", False):
+            raise CacheError(f"{path}: exists but is not a complete schema-{SCHEMA} cache; pass --overwrite to replace it")
+        return found
+
+    @staticmethod
+    def _read_done(done_file: Path, fp: str, n: int) -> int:
+        try:
+            state = json.loads(done_file.read_text())
+        except (OSError, ValueError):
+            return 0
+        if state.get("fingerprint") != fp:
+            return 0
+        done = int(state.get("done", 0))
+        return done if 0 <= done <= n else 0
+
+    @staticmethod
+    def _create(partial: Path, spec: CacheSpec, keys: list[str], identity: dict, fp: str) -> None:
+        tmp = partial.with_name(f"{partial.name}.tmp{os.getpid()}")
+        _remove(tmp)
+        with h5py.File(tmp, "w", libver="earliest") as f:
+            attrs = {
+                **{k: identity[k] for k in IDENTITY_ATTRS},
+                "dsdtool_version": __version__, "model": spec.model, "n": int(spec.n),
+                "shard": spec.shard, "fingerprint": fp, "complete": False,
+            }
+            for k, v in spec.provenance.items():
+                attrs.setdefault(k, v)
+            for k, v in attrs.items():
+                f.attrs[k] = v
+            f.create_dataset("keys", data=np.array(keys, dtype=object), dtype=h5py.string_dtype("utf-8"))
+            for name, (row_shape, dtype) in spec.datasets().items():
+                _new_dataset(f, name, row_shape, dtype, spec.n)
+        os.replace(tmp, partial)
+
+    def append(self, arrays: dict) -> None:
+        """Write the next rows (each array (b, *row_shape)) and commit them."""
+        if self.complete or self._f is None:
+            raise CacheError(f"{self.path}: already complete; nothing more to write")
+        missing = [k for k in self._columns if k not in arrays]
+        if missing:
+            raise ValueError(f"append: missing arrays {missing}")
+        b = len(next(iter(arrays.values())))
+        if self.done + b > self.n:
+            raise ValueError(f"append: {self.done} + {b} rows exceed the {self.n} rows of {self.partial_path}")
+        for name, (row_shape, dtype) in self._columns.items():
+            a = np.asarray(arrays[name])
+            if a.shape != (b, *row_shape):
+                raise ValueError(f"append: {name} has shape {a.shape}, expected {(b, *row_shape)}")
+            self._f[name][self.done:self.done + b] = a.astype(dtype, copy=False)
+        self._f.flush()
+        self.done += b
+        # the commit point: rows below `done` are on disk before the counter says so
+        _atomic_write_text(self.done_path, json.dumps({"done": self.done, "fingerprint": self._f.attrs["fingerprint"]}))
+
+    def finalize(self) -> Path:
+        """Mark complete and rename to the final name (atomic); returns the final path."""
+        if self.complete:
+            return self.path
+        if self.done != self.n:
+            raise CacheError(f"{self.partial_path}: only {self.done} of {self.n} rows written; rerun to finish")
+        self._f.attrs["complete"] = True
+        self._f.close()
+        self._f = None
+        os.replace(self.partial_path, self.path)
+        _remove(self.done_path)
+        self.complete = True
+        return self.path
+
+    def close(self) -> None:
+        """Close the partial file (the work so far stays resumable)."""
+        if self._f is not None:
+            with contextlib.suppress(Exception):
+                self._f.close()
+            self._f = None
+
+
+# --- shards ----------------------------------------------------------------------------
+
+
+def find_shards(path) -> tuple[int, list[Path]]:
+    """(N, complete shard files) next to the cache ``path`` (N = 0 when there are none)."""
+    path = Path(path)
+    found: dict[int, dict[int, Path]] = {}
+    if path.parent.exists():
+        for p in path.parent.iterdir():
+            m = _SHARD_RE.match(p.name)
+            if m and m.group("stem") == path.stem:
+                found.setdefault(int(m.group("n")), {})[int(m.group("k"))] = p
+    if not found:
+        return 0, []
+    if len(found) > 1:
+        raise CacheError(f"{path.parent}: shards of {path.stem} with different N ({sorted(found)}); delete the stale ones")
+    (total, files), = found.items()
+    return total, [files[k] for k in sorted(files)]
+
+
+@contextlib.contextmanager
+def _merge_lock(path: Path):
+    # flock is released by the kernel when a process dies, so a kill never leaves it stale
+    lock = Path(str(path) + ".lock")
+    fh = open(lock, "a+")
+    try:
+        try:
+            fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            yield False
+            return
+        yield True
+    finally:
+        fh.close()
+
+
+def merge_shards(path, *, batch_size: int = 64, remove: bool = True, wait: bool = False) -> Path | None:
+    """Join the complete shard files of ``path`` into ``path`` (resumable, atomic).
+
+    Returns the final path, or None if shards are missing or another process holds the
+    merge. The merged file has exactly the content of an unsharded run.
+    """
+    path = Path(path)
+    if path.exists():
+        return path
+    total, files = find_shards(path)
+    if total == 0:
+        raise CacheError(f"{path.parent}: no shard files {path.stem}.shard-K-of-N.h5 to merge; run `dsdtool extract --shard K/N` first")
+    if len(files) < total:
+        have = sorted(int(_SHARD_RE.match(p.name).group("k")) for p in files)
+        missing = [k for k in range(1, total + 1) if k not in have]
+        if wait:
+            return None
+        raise CacheError(f"{path.parent}: shards {missing} of {total} of {path.stem} are not finished; run them, then merge")
+    with _merge_lock(path) as got:
+        if not got or path.exists():
+            return path if path.exists() else None
+        caches = [FeatureCache.open(p) for p in files]
+        try:
+            first = caches[0]
+            ident0 = {k: first.attrs.get(k) for k in IDENTITY_ATTRS if k not in ("row_start", "row_stop")}
+            rows = 0
+            for c in caches:
+                ident = {k: c.attrs.get(k) for k in ident0}
+                if ident != ident0:
+                    raise CacheError(f"{c.path}: made with other settings than {first.path}; re-extract the shards with one command line")
+                if int(c.attrs["row_start"]) != rows:
+                    raise CacheError(f"{c.path}: starts at row {c.attrs['row_start']}, expected {rows}; the shards were run with different --batch-size, re-extract them")
+                rows = int(c.attrs["row_stop"])
+            if rows != int(first.attrs["n_total"]):
+                raise CacheError(f"{path}: shards cover {rows} of {first.attrs['n_total']} rows; re-extract the shards")
+            spec = CacheSpec(
+                dataset=first.attrs["dataset"], split=first.attrs["split"], model=first.attrs["model"],
+                model_sha256=first.attrs["model_sha256"], height=first.height, width=first.width,
+                layer_shapes={name: first.shape(name) for name in first.layers}, has_gt=first.has_gt,
+                dtype=first.dtype, row_start=0, row_stop=rows, n_total=rows, shard="",
+                dataset_options=first.attrs.get("dataset_options", "{}"),
+                provenance={k: v for k, v in first.attrs.items() if k not in IDENTITY_ATTRS and k not in
+                            ("dsdtool_version", "model", "n", "shard", "fingerprint", "complete")},
+            )
+            keys = [k for c in caches for k in c.keys]
+            writer = CacheWriter.open(path, spec, keys)
+            try:
+                names = list(writer._columns)
+                offset = 0
+                for c in caches:
+                    for idx, data in c.iter_batches(names, batch_size):
+                        if offset + idx[-1] + 1 <= writer.done:
+                            continue
+                        skip = max(0, writer.done - offset - int(idx[0]))
+                        writer.append({k: v[skip:] for k, v in data.items()})
+                    offset += c.n
+                writer.finalize()
+            finally:
+                writer.close()
+        finally:
+            for c in caches:
+                c.close()
+        if remove:
+            _remove(*files)
+        # a process still waiting on this lock finds the final file and returns
+        _remove(Path(str(path) + ".lock"))
+    return path

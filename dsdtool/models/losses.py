@@ -1,0 +1,102 @@
+"""Losses for training the depth network: Monodepth2's photometric terms and depth-supervised ones.
+
+Photometric (Monodepth2 ``trainer.py`` / ``layers.py``): SSIM on 3x3 reflection-padded
+windows, the 0.85 SSIM + 0.15 L1 reprojection error, per-pixel minimum with the identity
+(unwarped) error as auto-masking, and the edge-aware smoothness of the mean-normalised
+disparity. Supervised: Eigen's scale-invariant log loss (as BTS/AdaBins scale it), berHu and
+L1 on log depth, each over the valid ground-truth pixels only.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+
+class SSIM(nn.Module):
+    """(1 - SSIM) / 2 per pixel on 3x3 windows with reflection padding, clamped to [0, 1]."""
+
+    def __init__(self):
+        super().__init__()
+        self.pool = nn.AvgPool2d(3, 1)
+        self.pad = nn.ReflectionPad2d(1)
+        self.c1, self.c2 = 0.01**2, 0.03**2
+
+    def forward(self, x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+        x, y = self.pad(x), self.pad(y)
+        mu_x, mu_y = self.pool(x), self.pool(y)
+        sigma_x = self.pool(x * x) - mu_x**2
+        sigma_y = self.pool(y * y) - mu_y**2
+        sigma_xy = self.pool(x * y) - mu_x * mu_y
+        n = (2 * mu_x * mu_y + self.c1) * (2 * sigma_xy + self.c2)
+        d = (mu_x**2 + mu_y**2 + self.c1) * (sigma_x + sigma_y + self.c2)
+        return torch.clamp((1 - n / d) / 2, 0, 1)
+
+
+def photometric_error(pred: torch.Tensor, target: torch.Tensor, ssim: SSIM, ssim_weight: float = 0.85) -> torch.Tensor:
+    """(B, 3, H, W) images -> (B, 1, H, W) error: ssim_weight * SSIM term + (1 - ssim_weight) * L1."""
+    l1 = (target - pred).abs().mean(1, keepdim=True)
+    return ssim_weight * ssim(pred, target).mean(1, keepdim=True) + (1 - ssim_weight) * l1
+
+
+def edge_aware_smoothness(disp: torch.Tensor, img: torch.Tensor) -> torch.Tensor:
+    """Mean |grad disp| weighted by exp(-|grad img|) (Monodepth2 ``get_smooth_loss``); scalar."""
+    gx = (disp[:, :, :, :-1] - disp[:, :, :, 1:]).abs()
+    gy = (disp[:, :, :-1, :] - disp[:, :, 1:, :]).abs()
+    ix = (img[:, :, :, :-1] - img[:, :, :, 1:]).abs().mean(1, keepdim=True)
+    iy = (img[:, :, :-1, :] - img[:, :, 1:, :]).abs().mean(1, keepdim=True)
+    return (gx * torch.exp(-ix)).mean() + (gy * torch.exp(-iy)).mean()
+
+
+def warp_from_right(right: torch.Tensor, disp_px: torch.Tensor) -> torch.Tensor:
+    """Reconstruct the left view by sampling ``right`` at x - disp_px (rectified pair).
+
+    right: (B, 3, H, W); disp_px: (B, 1, H, W) left-image disparity in pixels of this size.
+    Bilinear, border padding, pixel-centre coordinates normalised with align_corners=True.
+    """
+    b, _, h, w = right.shape
+    xs = torch.arange(w, device=right.device, dtype=right.dtype).view(1, 1, w).expand(b, h, w)
+    ys = torch.arange(h, device=right.device, dtype=right.dtype).view(1, h, 1).expand(b, h, w)
+    x_src = xs - disp_px[:, 0]
+    grid = torch.stack((2 * x_src / max(w - 1, 1) - 1, 2 * ys / max(h - 1, 1) - 1), dim=-1)
+    return F.grid_sample(right, grid, mode="bilinear", padding_mode="border", align_corners=True)
+
+
+def _valid_log_diff(pred: torch.Tensor, gt: torch.Tensor, valid: torch.Tensor) -> list[torch.Tensor]:
+    return [torch.log(p[v]) - torch.log(g[v]) for p, g, v in zip(pred, gt, valid, strict=True) if v.any()]
+
+
+def silog_loss(pred: torch.Tensor, gt: torch.Tensor, valid: torch.Tensor, lam: float = 0.85) -> torch.Tensor:
+    """10 * sqrt(mean d^2 - lam * (mean d)^2), d = log pred - log gt over valid pixels, per image, averaged.
+
+    Eigen et al. 2014's scale-invariant log error; lam = 0.85 and the factor 10 as in BTS.
+    pred, gt: (B, 1, H, W) depth in metres; valid: (B, 1, H, W) bool.
+    """
+    terms = []
+    for d in _valid_log_diff(pred, gt, valid):
+        # mean d^2 - lam (mean d)^2 written as var(d) + (1 - lam)(mean d)^2: no float32 cancellation
+        m = d.mean()
+        value = ((d - m) ** 2).mean() + (1 - lam) * m**2
+        terms.append(torch.sqrt(torch.clamp(value, min=1e-8)) * 10.0)
+    if not terms:
+        return pred.sum() * 0.0
+    return torch.stack(terms).mean()
+
+
+def l1_log_loss(pred: torch.Tensor, gt: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+    """Mean |log pred - log gt| over the valid pixels of each image, averaged over images."""
+    terms = [d.abs().mean() for d in _valid_log_diff(pred, gt, valid)]
+    return torch.stack(terms).mean() if terms else pred.sum() * 0.0
+
+
+def berhu_loss(pred: torch.Tensor, gt: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+    """Reverse Huber on depth (Laina et al. 2016): |e| below c, (e^2 + c^2) / 2c above, c = 0.2 max|e|."""
+    e = (pred - gt)[valid].abs()
+    if e.numel() == 0:
+        return pred.sum() * 0.0
+    c = torch.clamp(0.2 * e.max().detach(), min=1e-6)
+    return torch.where(e <= c, e, (e**2 + c**2) / (2 * c)).mean()
+
+
+DEPTH_LOSSES = {"silog": silog_loss, "l1_log": l1_log_loss, "berhu": berhu_loss}

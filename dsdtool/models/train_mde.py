@@ -1,0 +1,381 @@
+"""`dsdtool train-mde`: the one training loop of the Monodepth2-architecture depth network.
+
+Two supervisions share it: ``depth`` (a loss on log depth against ``depth_m`` where valid,
+every decoder scale upsampled to full resolution) and ``stereo`` (Monodepth2's photometric
+loss of the left image against the right one warped by the predicted depth, with the
+dataset's true baseline and focal length, so the result is metric). No pretrained weights:
+the encoder starts from He initialisation.
+
+Output folder: ``encoder.pth`` (with height, width, use_stereo) and ``depth.pth`` in the
+Monodepth2 format, ``mde_config.json`` (the config, per-epoch history, validation metrics),
+``config.json`` and ``train_state.pt`` (model, optimiser, scheduler and RNG state after the
+last finished epoch: rerunning the same command resumes from there).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import math
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from dsdtool import __version__
+from dsdtool.config import TrainMDEConfig, to_dict, write_config
+from dsdtool.errors import CheckpointError, ConfigError, DatasetError
+from dsdtool.models.losses import (
+    DEPTH_LOSSES,
+    SSIM,
+    edge_aware_smoothness,
+    photometric_error,
+    warp_from_right,
+)
+from dsdtool.models.monodepth2 import (
+    CONFIG_FILE,
+    Monodepth2,
+    depth_to_disp,
+    disp_to_depth,
+    image_to_input,
+    resize_gt,
+    save_monodepth2,
+)
+from dsdtool.progress import bar
+
+log = logging.getLogger(__name__)
+
+STATE_FILE = "train_state.pt"
+DEFAULT_PRIOR_DEPTH_M = 10.0  # initial prediction without ground truth (a typical street scene)
+# Monodepth2's colour augmentation ranges (brightness, contrast, saturation, hue), p = 0.5
+JITTER = (0.2, 0.2, 0.2, 0.1)
+# config fields that may change between a run and its resumption (epochs too, but only with a
+# constant learning rate: the one-cycle and step schedules are laid out over the epoch count)
+RESUMABLE_FIELDS = ("device", "workers")
+
+
+# --- augmentation ----------------------------------------------------------------------
+
+
+def _rgb_to_hsv(img: torch.Tensor) -> torch.Tensor:
+    r, g, b = img.unbind(0)
+    maxc, _ = img.max(0)
+    minc, _ = img.min(0)
+    delta = maxc - minc
+    s = torch.where(maxc > 0, delta / maxc.clamp(min=1e-8), torch.zeros_like(maxc))
+    dc = delta.clamp(min=1e-8)
+    rc, gc, bc = (maxc - r) / dc, (maxc - g) / dc, (maxc - b) / dc
+    h = torch.where(maxc == r, bc - gc, torch.where(maxc == g, 2.0 + rc - bc, 4.0 + gc - rc))
+    h = torch.where(delta > 0, (h / 6.0) % 1.0, torch.zeros_like(h))
+    return torch.stack((h, s, maxc))
+
+
+def _hsv_to_rgb(hsv: torch.Tensor) -> torch.Tensor:
+    h, s, v = hsv.unbind(0)
+    i = torch.floor(h * 6.0)
+    f = h * 6.0 - i
+    i = i.long() % 6
+    p, q, t = v * (1 - s), v * (1 - s * f), v * (1 - s * (1 - f))
+    table = torch.stack((torch.stack((v, q, p, p, t, v)), torch.stack((t, v, v, q, p, p)),
+                         torch.stack((p, p, t, v, v, q))))  # (3, 6, H, W)
+    return table.gather(1, i[None, None].expand(3, 1, *i.shape)).squeeze(1)
+
+
+def color_jitter(img: torch.Tensor, factors: tuple[float, float, float, float]) -> torch.Tensor:
+    """Brightness, contrast, saturation factors and a hue shift (torchvision's definitions).
+
+    img: (3, H, W) RGB in [0, 1]; returns the same shape, clamped to [0, 1].
+    """
+    b, c, s, h = factors
+    gray_w = torch.tensor([0.299, 0.587, 0.114], dtype=img.dtype).view(3, 1, 1)
+    out = (img * b).clamp(0, 1)
+    mean = (out * gray_w).sum(0).mean()
+    out = (c * out + (1 - c) * mean).clamp(0, 1)
+    gray = (out * gray_w).sum(0, keepdim=True)
+    out = (s * out + (1 - s) * gray).clamp(0, 1)
+    if h != 0:
+        hsv = _rgb_to_hsv(out)
+        hsv[0] = (hsv[0] + h) % 1.0
+        out = _hsv_to_rgb(hsv).clamp(0, 1)
+    return out
+
+
+class _TrainRows(torch.utils.data.Dataset):
+    """Samples resized to the model input, with Monodepth2's augmentation (seeded per epoch and sample)."""
+
+    def __init__(self, ds, indices, cfg: TrainMDEConfig, augment: bool):
+        self.ds, self.indices = ds, list(indices)
+        self.cfg, self.augment = cfg, augment
+        self.epoch = 0
+
+    def __len__(self) -> int:
+        return len(self.indices)
+
+    def __getitem__(self, j: int) -> dict:
+        cfg = self.cfg
+        i = self.indices[j]
+        s = self.ds[i]
+        h, w = cfg.height, cfg.width
+        rng = np.random.default_rng([cfg.seed, self.epoch, i])
+        left = torch.from_numpy(image_to_input(s.image, h, w))
+        item = {"index": i}
+        if cfg.supervision == "stereo":
+            right = torch.from_numpy(image_to_input(s.right, h, w))
+            item["fx_px"] = float(s.K[0, 0]) * w / s.image.shape[1]
+            item["baseline_m"] = float(s.baseline_m)
+        if s.depth_m is not None:
+            gt = torch.from_numpy(resize_gt(s.depth_m, h, w))[None]
+        else:
+            gt = torch.zeros(1, h, w)
+        flip = self.augment and rng.random() < 0.5
+        jitter = self.augment and rng.random() < 0.5
+        factors = tuple(float(v) for v in (rng.uniform(1 - JITTER[0], 1 + JITTER[0]),
+                                           rng.uniform(1 - JITTER[1], 1 + JITTER[1]),
+                                           rng.uniform(1 - JITTER[2], 1 + JITTER[2]),
+                                           rng.uniform(-JITTER[3], JITTER[3])))
+        if flip:
+            if cfg.supervision == "stereo":
+                # a mirrored right view is a left view of the mirrored world: swap, keep the warp sign
+                left, right = right.flip(-1), left.flip(-1)
+                gt = torch.zeros_like(gt)  # the left GT does not belong to the new left view
+            else:
+                left, gt = left.flip(-1), gt.flip(-1)
+        item["color"] = left
+        item["color_aug"] = color_jitter(left, factors) if jitter else left
+        item["gt"] = gt
+        if cfg.supervision == "stereo":
+            item["right"] = right
+        return item
+
+
+# --- losses ------------------------------------------------------------------------------
+
+
+def _depth_loss(outputs: dict, batch: dict, cfg: TrainMDEConfig) -> torch.Tensor:
+    gt = batch["gt"]
+    valid = (gt > cfg.min_depth) & (gt < cfg.max_depth)
+    fn = DEPTH_LOSSES[cfg.depth_loss]
+    total = 0.0
+    for s in range(cfg.scales):
+        disp = F.interpolate(outputs[("disp", s)], size=gt.shape[-2:], mode="bilinear", align_corners=False)
+        depth = disp_to_depth(disp, cfg.min_depth, cfg.max_depth)[1]
+        total = total + (fn(depth, gt, valid, cfg.silog_lambda) if cfg.depth_loss == "silog" else fn(depth, gt, valid))
+    return total / cfg.scales
+
+
+def _stereo_loss(outputs: dict, batch: dict, cfg: TrainMDEConfig, ssim: SSIM) -> torch.Tensor:
+    left, right = batch["color"], batch["right"]
+    fb = (batch["fx_px"] * batch["baseline_m"]).view(-1, 1, 1, 1).to(left)
+    identity = photometric_error(right, left, ssim, cfg.ssim_weight)
+    if cfg.automask:
+        # Monodepth2 breaks ties between identical errors with tiny noise
+        identity = identity + torch.randn_like(identity) * 1e-5
+    total = 0.0
+    for s in range(cfg.scales):
+        disp = outputs[("disp", s)]
+        up = F.interpolate(disp, size=left.shape[-2:], mode="bilinear", align_corners=False)
+        depth = disp_to_depth(up, cfg.min_depth, cfg.max_depth)[1]
+        warped = warp_from_right(right, fb / depth)
+        reproj = photometric_error(warped, left, ssim, cfg.ssim_weight)
+        per_pixel = torch.cat((identity, reproj), 1).min(1)[0] if cfg.automask else reproj
+        loss = per_pixel.mean()
+        color_s = F.interpolate(left, size=disp.shape[-2:], mode="area") if s else left
+        norm = disp / (disp.mean((2, 3), keepdim=True) + 1e-7)
+        loss = loss + cfg.smoothness * edge_aware_smoothness(norm, color_s) / (2**s)
+        total = total + loss
+    return total / cfg.scales
+
+
+# --- state -------------------------------------------------------------------------------
+
+
+def _identity(cfg: TrainMDEConfig) -> dict:
+    d = to_dict(cfg)
+    for k in RESUMABLE_FIELDS:
+        d.pop(k, None)
+    if cfg.schedule == "constant":
+        d.pop("epochs", None)
+    return d
+
+
+def _make_scheduler(opt, cfg: TrainMDEConfig, steps_per_epoch: int):
+    if cfg.schedule == "onecycle":
+        return torch.optim.lr_scheduler.OneCycleLR(
+            opt, max_lr=cfg.lr, total_steps=max(1, cfg.epochs * steps_per_epoch), pct_start=0.3,
+            anneal_strategy="cos", div_factor=25.0, final_div_factor=1e3)
+    if cfg.schedule == "step":
+        return torch.optim.lr_scheduler.StepLR(opt, step_size=max(1, round(0.75 * cfg.epochs)), gamma=0.1)
+    return None
+
+
+def _save_state(path: Path, payload: dict) -> None:
+    tmp = path.with_name(f"{path.name}.tmp{os.getpid()}")
+    torch.save(payload, tmp)
+    os.replace(tmp, path)
+
+
+@torch.no_grad()
+def validate(net: Monodepth2, ds, cfg: TrainMDEConfig, *, device, batch_size: int = 8, max_images: int | None = None) -> dict:
+    """Abs Rel etc. on the model-resolution ground truth of ``ds``, unscaled and median-scaled."""
+    from dsdtool.metrics.depth import DepthAccumulator
+
+    net.eval()
+    rows = _TrainRows(ds, range(len(ds) if max_images is None else min(len(ds), max_images)),
+                      dataclasses.replace(cfg, supervision="depth"), augment=False)
+    loader = torch.utils.data.DataLoader(rows, batch_size=batch_size, shuffle=False, num_workers=0)
+    acc_none = DepthAccumulator(options={"min_depth": 1e-3, "max_depth": 80.0})
+    acc_med = DepthAccumulator(options={"min_depth": 1e-3, "max_depth": 80.0, "median_scaling": True})
+    for batch in loader:
+        disp = net(batch["color"].to(device))[("disp", 0)]
+        depth = disp_to_depth(disp, cfg.min_depth, cfg.max_depth)[1].cpu().numpy()
+        for gt, pred in zip(batch["gt"].numpy(), depth, strict=True):
+            if not ((gt[0] > 1e-3) & (gt[0] < 80.0)).any():
+                continue
+            acc_none.update(gt[0], pred[0])
+            acc_med.update(gt[0], pred[0])
+    if not acc_none.rows:
+        return {}
+    out = {f"{k}": v for k, v in acc_none.compute().items()}
+    out.update({f"{k}_median": v for k, v in acc_med.compute().items()})
+    out["n"] = len(acc_none.rows)
+    return out
+
+
+def _median_depth(ds, indices, cfg: TrainMDEConfig, n: int = 16) -> float:
+    """Median valid ground-truth depth over up to ``n`` training samples (10 m without GT)."""
+    values = []
+    idx = list(indices)
+    for i in idx[:: max(1, len(idx) // n)][:n]:
+        d = ds[i].depth_m
+        if d is not None:
+            v = d[(d > cfg.min_depth) & (d < min(cfg.max_depth, 80.0))]
+            if v.size:
+                values.append(float(np.median(v)))
+    return float(np.median(values)) if values else DEFAULT_PRIOR_DEPTH_M
+
+
+def init_depth_prior(net: Monodepth2, depth_m: float, min_depth: float, max_depth: float) -> None:
+    """Set every disparity head's bias so the untrained network predicts ``depth_m`` everywhere.
+
+    Monodepth2 starts at sigmoid(0) = 0.5, i.e. ~0.2 m with the (0.1, 100) range, far from any
+    scene; starting at the data's median depth saves the first few hundred steps (measured).
+    """
+    disp = float(np.clip(depth_to_disp(depth_m, min_depth, max_depth), 1e-4, 1 - 1e-4))
+    logit = math.log(disp / (1 - disp))
+    with torch.no_grad():
+        for s in net.depth.scales:
+            net.depth.conv("dispconv", s).conv.bias.fill_(logit)
+
+
+def _check_supervision(ds, cfg: TrainMDEConfig, what: str) -> None:
+    s = ds[0]
+    if cfg.supervision == "depth" and s.depth_m is None:
+        raise DatasetError(f"{ds.root}: {what} split {ds.split!r} of {cfg.dataset} has no depth ground truth; "
+                           "use --supervision stereo (rectified pairs) or a split with ground truth")
+    if cfg.supervision == "stereo" and (s.right is None or s.baseline_m is None):
+        raise DatasetError(f"{ds.root}: {what} split {ds.split!r} of {cfg.dataset} has no right image/baseline_m; "
+                           "--supervision stereo needs rectified stereo pairs (use --supervision depth)")
+
+
+def fit_mde(train_ds, val_ds, cfg: TrainMDEConfig, *, quiet: bool = False) -> dict:
+    """Train (or resume) on ``train_ds``; writes the checkpoint folder ``cfg.out``; returns a summary."""
+    device = torch.device(cfg.device)
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise ConfigError(f"--device {cfg.device}: CUDA is not available on this machine; use --device cpu")
+    if len(train_ds) == 0:
+        raise DatasetError(f"{cfg.root}: the training split {cfg.split!r} is empty")
+    _check_supervision(train_ds, cfg, "training")
+    out = Path(cfg.out)
+    out.mkdir(parents=True, exist_ok=True)
+    torch.manual_seed(cfg.seed)
+    indices = range(len(train_ds))
+    if cfg.max_samples is not None and cfg.max_samples < len(train_ds):
+        pick = np.random.default_rng(cfg.seed).choice(len(train_ds), cfg.max_samples, replace=False)
+        indices = sorted(int(i) for i in pick)
+    rows = _TrainRows(train_ds, indices, cfg, augment=cfg.augment)
+    steps_per_epoch = max(1, len(rows) // cfg.batch_size)  # drop_last keeps BatchNorm batches full
+    net = Monodepth2(cfg.num_layers, scales=range(cfg.scales))
+    init_depth_prior(net, _median_depth(train_ds, indices, cfg), cfg.min_depth, cfg.max_depth)
+    net.to(device)
+    opt = torch.optim.Adam(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    sched = _make_scheduler(opt, cfg, steps_per_epoch)
+    history: list[dict] = []
+    start_epoch = 0
+    state_path = out / STATE_FILE
+    if state_path.is_file():
+        try:
+            state = torch.load(state_path, map_location=device, weights_only=False)
+        except Exception as exc:  # noqa: BLE001 - a damaged state file is the user's to remove
+            raise CheckpointError(f"{state_path}: unreadable training state ({type(exc).__name__}); delete it to start again") from None
+        if state.get("identity") != _identity(cfg):
+            raise ConfigError(f"{out}: holds a training run with other settings; pass another --out, or delete {state_path} to start again")
+        net.load_state_dict(state["model"])
+        opt.load_state_dict(state["optimizer"])
+        if sched is not None and state.get("scheduler") is not None:
+            sched.load_state_dict(state["scheduler"])
+        torch.set_rng_state(state["torch_rng"])
+        start_epoch, history = int(state["epoch"]), list(state["history"])
+        log.info("%s: resuming after epoch %d of %d", out, start_epoch, cfg.epochs)
+    write_config(cfg, out)
+    ssim = SSIM().to(device)
+    use_stereo = cfg.supervision == "stereo"
+    gen = torch.Generator()
+    t_start = time.perf_counter()
+    for epoch in range(start_epoch, cfg.epochs):
+        rows.epoch = epoch
+        gen.manual_seed(cfg.seed * 1000003 + epoch)
+        loader = torch.utils.data.DataLoader(rows, batch_size=cfg.batch_size, shuffle=True, drop_last=len(rows) >= cfg.batch_size,
+                                             num_workers=cfg.workers, generator=gen)
+        net.train()
+        t0, losses = time.perf_counter(), []
+        with bar(f"train-mde epoch {epoch + 1}/{cfg.epochs}", len(loader), quiet=quiet) as b:
+            for batch in loader:
+                batch = {k: (v.to(device) if torch.is_tensor(v) else v) for k, v in batch.items()}
+                outputs = net(batch["color_aug"])
+                loss = _stereo_loss(outputs, batch, cfg, ssim) if use_stereo else _depth_loss(outputs, batch, cfg)
+                if not torch.isfinite(loss):
+                    raise ConfigError(f"train-mde: the loss became {loss.item()} at epoch {epoch + 1}; lower --lr")
+                opt.zero_grad(set_to_none=True)
+                loss.backward()
+                opt.step()
+                if cfg.schedule == "onecycle":
+                    sched.step()
+                losses.append(loss.item())
+                b.advance(1, info=f"loss {np.mean(losses[-20:]):.4f}")
+        if cfg.schedule == "step":
+            sched.step()
+        entry = {"epoch": epoch + 1, "loss": float(np.mean(losses)) if losses else math.nan,
+                 "seconds": time.perf_counter() - t0, "lr": opt.param_groups[0]["lr"]}
+        if val_ds is not None and len(val_ds):
+            entry["val"] = validate(net, val_ds, cfg, device=device)
+        history.append(entry)
+        log.info("epoch %d: loss %.4f%s", epoch + 1, entry["loss"],
+                 f", val abs_rel {entry['val'].get('abs_rel', math.nan):.4f} (median-scaled {entry['val'].get('abs_rel_median', math.nan):.4f})" if entry.get("val") else "")
+        meta = {"dsdtool_version": __version__, "config": to_dict(cfg), "height": cfg.height, "width": cfg.width,
+                "use_stereo": use_stereo, "supervision": cfg.supervision, "epochs_done": epoch + 1,
+                "history": history, "metric_depth": True,
+                "note": "metric depth: evaluate with --scaling none (or median)"}
+        net.eval()
+        save_monodepth2(net, out, height=cfg.height, width=cfg.width, use_stereo=use_stereo, config=meta)
+        _save_state(state_path, {
+            "epoch": epoch + 1, "epochs": cfg.epochs, "identity": _identity(cfg), "model": net.state_dict(),
+            "optimizer": opt.state_dict(), "scheduler": None if sched is None else sched.state_dict(),
+            "torch_rng": torch.get_rng_state(), "history": history,
+        })
+    summary = json.loads((out / CONFIG_FILE).read_text()) if (out / CONFIG_FILE).is_file() else {}
+    summary["seconds_this_run"] = time.perf_counter() - t_start
+    return summary
+
+
+def train_mde(cfg: TrainMDEConfig, *, quiet: bool = False) -> dict:
+    """Run ``dsdtool train-mde``: open the splits, train, write the checkpoint folder."""
+    from dsdtool.data import open_dataset
+
+    options = dict(cfg.dataset_options)
+    train_ds = open_dataset(cfg.dataset, cfg.root, cfg.split, **options)
+    val_ds = open_dataset(cfg.dataset, cfg.root, cfg.val_split, **options) if cfg.val_split else None
+    return fit_mde(train_ds, val_ds, cfg, quiet=quiet)

@@ -1,0 +1,185 @@
+"""train-mde: losses, one training loop (depth and stereo), Monodepth2-format checkpoints, resume."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from typer.testing import CliRunner
+
+from dsdtool.cli import app
+from dsdtool.config import TrainMDEConfig
+from dsdtool.data.base import Sample
+from dsdtool.errors import ConfigError, DatasetError
+from dsdtool.models import load_mde
+from dsdtool.models.losses import (
+    SSIM,
+    berhu_loss,
+    l1_log_loss,
+    photometric_error,
+    silog_loss,
+    warp_from_right,
+)
+from dsdtool.models.train_mde import color_jitter, fit_mde
+
+
+class StereoWorld:
+    """A ground plane seen by a rectified pair: depth from the row, right view = left shifted by f*B/Z."""
+
+    name = "stereo_world"
+
+    def __init__(self, n: int, seed: int = 0, hw=(64, 96)):
+        self.root, self.split = Path("."), "train"
+        h, w = hw
+        f, b = 0.58 * w, 0.54
+        self.items = []
+        rng = np.random.default_rng(seed)
+        rows = np.arange(h, dtype=np.float32)[:, None].repeat(w, 1)
+        depth = np.where(rows > h / 2 + 1, f * 1.65 / np.maximum(rows - h / 2, 1e-3), 0).astype(np.float32)
+        depth = np.minimum(depth, 79.0) * (depth > 0)
+        for i in range(n):
+            tex = rng.random((h, w + 40, 3)).astype(np.float32)
+            left = (tex[:, 20:20 + w] * 255).astype(np.uint8)
+            disp = np.where(depth > 0, f * b / np.maximum(depth, 1e-3), 0)
+            xs = np.arange(w)[None, :] + disp  # right(x) = left(x + d)
+            right = np.stack([np.array([np.interp(xs[r], np.arange(-20, w + 20), tex[r, :, c]) for r in range(h)])
+                              for c in range(3)], -1)
+            K = np.array([[f, 0, (w - 1) / 2], [0, f, (h - 1) / 2], [0, 0, 1.0]])
+            self.items.append(Sample(key=f"s{i}", image=left, K=K, depth_m=depth.copy(),
+                                     right=(right * 255).astype(np.uint8), baseline_m=b))
+        self.keys = [s.key for s in self.items]
+
+    def __len__(self):
+        return len(self.items)
+
+    def __getitem__(self, i):
+        return self.items[i]
+
+
+def cfg_for(tmp_path, **kw) -> TrainMDEConfig:
+    base = dict(dataset="stereo_world", root=tmp_path, out=tmp_path / "mde", height=64, width=96,
+                batch_size=2, epochs=1, lr=1e-3)
+    return TrainMDEConfig(**{**base, **kw})
+
+
+def test_ssim_and_photometric_error():
+    x = torch.rand(1, 3, 16, 16)
+    ssim = SSIM()
+    assert float(ssim(x, x).max()) < 1e-6
+    assert float(photometric_error(x, x, ssim).abs().max()) < 1e-6
+    assert float(photometric_error(x, torch.rand_like(x), ssim).mean()) > 0.1
+
+
+def test_warp_shifts_by_the_disparity():
+    right = torch.arange(20, dtype=torch.float32).view(1, 1, 1, 20).expand(1, 3, 4, 20).contiguous()
+    warped = warp_from_right(right, torch.full((1, 1, 4, 20), 3.0))
+    # left(x) = right(x - d), clamped at the border
+    torch.testing.assert_close(warped[0, 0, 0, 3:], right[0, 0, 0, :17])
+    assert float(warped[0, 0, 0, 0]) == 0.0
+
+
+def test_depth_losses():
+    gt = torch.rand(2, 1, 8, 8) * 50 + 1
+    valid = gt > 10
+    assert float(silog_loss(gt, gt, valid)) < 2e-3  # sqrt clamped at 1e-8 for its gradient
+    assert float(silog_loss(gt * 2, gt, valid, lam=1.0)) < 2e-3  # lam = 1: fully scale-invariant
+    assert float(silog_loss(gt * 2, gt, valid)) > 1.0
+    assert float(l1_log_loss(gt * np.e, gt, valid)) == pytest.approx(1.0, rel=1e-5)
+    assert float(berhu_loss(gt, gt, valid)) == 0.0
+    # the invalid pixels do not count
+    noisy = gt.clone()
+    noisy[~valid] = 1000.0
+    assert float(l1_log_loss(noisy, gt, valid)) == 0.0
+
+
+def test_color_jitter_identity_and_range():
+    x = torch.rand(3, 8, 8)
+    torch.testing.assert_close(color_jitter(x, (1.0, 1.0, 1.0, 0.0)), x)
+    torch.testing.assert_close(color_jitter(x, (1.0, 1.0, 1.0, 1.0)), x, atol=1e-5, rtol=0)  # a full hue turn
+    y = color_jitter(x, (1.2, 0.8, 1.2, 0.1))
+    assert y.shape == x.shape and float(y.min()) >= 0 and float(y.max()) <= 1
+
+
+@pytest.mark.parametrize("supervision", ["depth", "stereo"])
+def test_train_save_load_round_trip(tmp_path, supervision):
+    torch.manual_seed(0)
+    cfg = cfg_for(tmp_path, supervision=supervision)
+    summary = fit_mde(StereoWorld(4), StereoWorld(2, seed=1), cfg, quiet=True)
+    assert summary["epochs_done"] == 1 and "abs_rel" in summary["history"][0]["val"]
+    files = {p.name for p in cfg.out.iterdir()}
+    assert {"encoder.pth", "depth.pth", "mde_config.json", "config.json", "train_state.pt"} <= files
+    enc = torch.load(cfg.out / "encoder.pth", weights_only=True)
+    assert (enc["height"], enc["width"], enc["use_stereo"]) == (64, 96, supervision == "stereo")
+    assert "encoder.fc.weight" in enc and "encoder.layer1.0.bn1.num_batches_tracked" in enc
+    mde = load_mde(cfg.out)
+    assert (mde.height, mde.width) == (64, 96) and mde.config["supervision"] == supervision
+    x = torch.rand(1, 3, 64, 96)
+    state = torch.load(cfg.out / "train_state.pt", weights_only=False)["model"]
+    from dsdtool.models import Monodepth2
+
+    ref = Monodepth2(18).eval()
+    ref.load_state_dict(state)
+    with torch.no_grad():
+        torch.testing.assert_close(mde.predict_disp(x), ref(x)[("disp", 0)])
+
+
+def test_resume_continues_from_the_last_epoch(tmp_path):
+    ds = StereoWorld(4)
+    torch.manual_seed(0)
+    fit_mde(ds, None, cfg_for(tmp_path, out=tmp_path / "a", epochs=2, schedule="constant"), quiet=True)
+    torch.manual_seed(0)
+    fit_mde(ds, None, cfg_for(tmp_path, out=tmp_path / "b", epochs=1, schedule="constant"), quiet=True)
+    # the same run, asked for 2 epochs, resumes after epoch 1
+    summary = fit_mde(ds, None, cfg_for(tmp_path, out=tmp_path / "b", epochs=2, schedule="constant"), quiet=True)
+    assert [h["epoch"] for h in summary["history"]] == [1, 2]
+    a = torch.load(tmp_path / "a" / "depth.pth", weights_only=True)
+    b = torch.load(tmp_path / "b" / "depth.pth", weights_only=True)
+    for k in a:
+        torch.testing.assert_close(a[k], b[k])
+    with pytest.raises(ConfigError, match="other settings"):
+        fit_mde(ds, None, cfg_for(tmp_path, out=tmp_path / "b", epochs=2, lr=5e-4, schedule="constant"), quiet=True)
+    with pytest.raises(ConfigError, match="other settings"):  # a schedule laid out over another epoch count
+        fit_mde(ds, None, cfg_for(tmp_path, out=tmp_path / "b", epochs=3), quiet=True)
+
+
+def test_supervision_needs_its_data(tmp_path):
+    ds = StereoWorld(2)
+    no_right = [Sample(key=s.key, image=s.image, K=s.K, depth_m=s.depth_m) for s in ds.items]
+    ds.items = no_right
+    with pytest.raises(DatasetError, match="no right image"):
+        fit_mde(ds, None, cfg_for(tmp_path, supervision="stereo"), quiet=True)
+    with pytest.raises(ConfigError, match="multiples of 32"):
+        cfg_for(tmp_path, height=100)
+
+
+def test_cli_train_mde(tmp_path):
+    from tests import mem_dataset
+
+    mem_dataset.register()
+    root = mem_dataset.make_root(tmp_path / "data", 4, hw=(64, 96))
+    args = ["--quiet", "train-mde", "--dataset", "memtest", "--root", str(root), "--height", "64", "--width", "64",
+            "--epochs", "1", "--batch-size", "2", "--out", str(tmp_path / "m")]
+    res = CliRunner().invoke(app, [*args, "--val-split", "all"])
+    assert res.exit_code == 0, res.output
+    assert "1 epochs, val abs_rel" in res.output
+    meta = json.loads((tmp_path / "m" / "mde_config.json").read_text())
+    assert meta["epochs_done"] == 1 and meta["config"]["dataset"] == "memtest"
+    res = CliRunner().invoke(app, [*args, "--supervision", "stereo", "--out", str(tmp_path / "s")])
+    assert res.exit_code == 2 and "no right image" in res.output
+    res = CliRunner().invoke(app, [*args, "--height", "70"])
+    assert res.exit_code == 2 and "--height/--width" in res.output
+
+
+def test_depth_prior_initialisation():
+    from dsdtool.models import Monodepth2, disp_to_depth
+    from dsdtool.models.train_mde import init_depth_prior
+
+    net = Monodepth2(18).eval()
+    init_depth_prior(net, 12.0, 0.1, 100.0)
+    with torch.no_grad():
+        net.depth.conv("dispconv", 0).conv.weight.zero_()
+        depth = disp_to_depth(net(torch.rand(1, 3, 64, 64))[("disp", 0)])[1]
+    torch.testing.assert_close(depth, torch.full_like(depth, 12.0), rtol=1e-4, atol=0)
