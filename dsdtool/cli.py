@@ -231,6 +231,8 @@ def train_mde(
     epochs: Annotated[int, typer.Option("--epochs", help="Training epochs.")] = 20,
     lr: Annotated[float, typer.Option("--lr", help="Adam learning rate (the one-cycle peak).")] = 1e-4,
     schedule: Annotated[str, typer.Option("--schedule", help="onecycle, step (x0.1 at 3/4) or constant.")] = "onecycle",
+    warmup: Annotated[float, typer.Option("--warmup", help="One-cycle: fraction of the steps rising to --lr.")] = 0.3,
+    crop_width: Annotated[int | None, typer.Option("--crop-width", help="Train on random full-height crops this wide (cheaper steps).")] = None,
     height: Annotated[int, typer.Option("--height", help="Input height (multiple of 32).")] = 192,
     width: Annotated[int, typer.Option("--width", help="Input width (multiple of 32).")] = 640,
     num_layers: Annotated[int, typer.Option("--num-layers", help="ResNet depth: 18, 34 or 50.")] = 18,
@@ -252,7 +254,7 @@ def train_mde(
     options = coerce_options(dataset, parse_option_pairs(option)) if option else {}
     cfg = TrainMDEConfig(dataset_options=tuple(sorted(options.items())), dataset=dataset, root=root, out=out, split=split, val_split=val_split,
                          supervision=supervision, depth_loss=depth_loss, epochs=epochs, lr=lr,
-                         schedule=schedule, height=height, width=width, batch_size=batch_size,
+                         schedule=schedule, warmup=warmup, crop_width=crop_width, height=height, width=width, batch_size=batch_size,
                          num_layers=num_layers, augment=augment, max_samples=max_samples,
                          device=device, seed=seed, workers=workers)
     summary = run(cfg, quiet=_quiet(quiet))
@@ -883,7 +885,7 @@ def demo(
     out: Annotated[Path, typer.Option("--out", help="Output folder (everything lands here).")] = Path("demo_out"),
     world: Annotated[str, typer.Option("--world", help="driving (KITTI-format data) or drone (Mid-Air format).")] = "driving",
     size: Annotated[str, typer.Option("--size", help="small (CPU, <= 10 min), paper (640x192, seed epochs, GPU) or tiny.")] = "small",
-    detectors: Annotated[str, typer.Option("--detectors", help="Comma list of detectors (i2i plus baselines).")] = "i2i,vae,lr,ssd,ts",
+    detectors: Annotated[str, typer.Option("--detectors", help="Comma list of detectors (i2i plus baselines).")] = "i2i,vae,lr,ssd,ts,imgdec,post,drop,log",
     layer: Annotated[int, typer.Option("--layer", help="I2I layer shown in the per-method table.")] = 3,
     device: Device = "cpu",
     seed: Seed = 0,

@@ -692,6 +692,7 @@ class TrainMDEConfig:
     epochs: int = 20
     lr: float = 1e-4
     schedule: str = "onecycle"
+    warmup: float = 0.3  # one-cycle: fraction of the steps spent rising to lr
     weight_decay: float = 0.0
     height: int = 192
     width: int = 640
@@ -705,6 +706,7 @@ class TrainMDEConfig:
     min_depth: float = 0.1
     max_depth: float = 100.0
     max_samples: int | None = None
+    crop_width: int | None = None  # train on random full-height crops this wide (multiple of 32)
     dataset_options: tuple[tuple[str, object], ...] = ()  # loader options (-o KEY=VALUE), typed
     device: str = "cpu"
     seed: int = 0
@@ -734,6 +736,10 @@ class TrainMDEConfig:
             raise ConfigError(f"--min-depth/--max-depth: need 0 < min < max, got {self.min_depth}, {self.max_depth}")
         if self.max_samples is not None and self.max_samples < 1:
             raise ConfigError(f"--max-samples: expected >= 1, got {self.max_samples}")
+        if not 0.0 < self.warmup < 1.0:
+            raise ConfigError(f"--warmup: expected a fraction of the steps in (0, 1), got {self.warmup}")
+        if self.crop_width is not None and (self.crop_width < 64 or self.crop_width % 32 or self.crop_width > self.width):
+            raise ConfigError(f"--crop-width: expected a multiple of 32 in [64, --width={self.width}], got {self.crop_width}")
 
 
 @dataclass(frozen=True)
@@ -1224,7 +1230,7 @@ class DemoConfig:
     out: Path = Path("demo_out")
     world: str = "driving"
     size: str = "small"
-    detectors: tuple[str, ...] = ("i2i", "vae", "lr", "ssd", "ts")
+    detectors: tuple[str, ...] = ("i2i", "vae", "lr", "ssd", "ts", "imgdec", "post", "drop", "log")
     layers: tuple[str, ...] = ("X0", "X1", "X2", "X3", "X4")
     table_layer: int = 3
     device: str = "cpu"
