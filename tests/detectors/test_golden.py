@@ -1,0 +1,53 @@
+"""Golden numbers: every detector's AUROC on the fixed tiny benchmark of the conftest.
+
+The benchmark (seeded caches, tiny configs, CPU) is fixed, so these values must not move
+without a reason. A refactor that makes a detector random, flips a score sign or changes what
+it computes shows up here. To regenerate after an intended change:
+``DSD_WRITE_GOLDEN=1 pytest tests/detectors/test_golden.py`` and review the diff of
+``golden/auroc.json``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import pytest
+
+from dsdtool.detectors import DETECTORS
+from dsdtool.metrics import ood_metrics
+
+GOLDEN = Path(__file__).parent / "golden" / "auroc.json"
+# Training on CPU is deterministic for a seed, but float summation order may differ across
+# BLAS builds; a random detector moves AUROC by far more than this.
+TOLERANCE = 0.05
+OOD_CACHES = ("outlier", "noise")
+
+
+def measure(scored) -> dict:
+    out = {}
+    for name in DETECTORS:
+        val = scored(name, "val")
+        for kind in OOD_CACHES:
+            ood = scored(name, kind)
+            for variant in sorted(val):
+                out[f"{name}/{variant}/{kind}"] = round(ood_metrics(val[variant], ood[variant])["AUROC"], 4)
+    return out
+
+
+def test_golden_auroc(scored):
+    got = measure(scored)
+    if os.environ.get("DSD_WRITE_GOLDEN") == "1":
+        GOLDEN.parent.mkdir(exist_ok=True)
+        GOLDEN.write_text(json.dumps(got, indent=1, sort_keys=True) + "\n")
+    want = json.loads(GOLDEN.read_text())
+    assert sorted(got) == sorted(want), "the set of (detector, variant) changed: regenerate the golden file"
+    moved = {k: (want[k], got[k]) for k in want if abs(want[k] - got[k]) > TOLERANCE}
+    assert not moved, f"golden AUROC moved by more than {TOLERANCE}: {moved}"
+
+
+@pytest.mark.parametrize("name", list(DETECTORS))
+def test_golden_covers_every_detector(name):
+    want = json.loads(GOLDEN.read_text())
+    assert any(k.startswith(f"{name}/") for k in want)
