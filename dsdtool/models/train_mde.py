@@ -204,8 +204,11 @@ def _identity(cfg: TrainMDEConfig) -> dict:
 
 def _make_scheduler(opt, cfg: TrainMDEConfig, steps_per_epoch: int):
     if cfg.schedule == "onecycle":
+        total = max(1, cfg.epochs * steps_per_epoch)
+        # torch divides by (warmup * total - 1): a warm-up of exactly one step would divide by zero
+        pct = cfg.warmup if abs(cfg.warmup * total - 1.0) > 1e-9 else cfg.warmup * 0.999
         return torch.optim.lr_scheduler.OneCycleLR(
-            opt, max_lr=cfg.lr, total_steps=max(1, cfg.epochs * steps_per_epoch), pct_start=0.3,
+            opt, max_lr=cfg.lr, total_steps=total, pct_start=pct,
             anneal_strategy="cos", div_factor=25.0, final_div_factor=1e3)
     if cfg.schedule == "step":
         return torch.optim.lr_scheduler.StepLR(opt, step_size=max(1, round(0.75 * cfg.epochs)), gamma=0.1)
@@ -328,12 +331,18 @@ def fit_mde(train_ds, val_ds, cfg: TrainMDEConfig, *, quiet: bool = False) -> di
     for epoch in range(start_epoch, cfg.epochs):
         rows.epoch = epoch
         gen.manual_seed(cfg.seed * 1000003 + epoch)
+        crop_rng = np.random.default_rng([cfg.seed, epoch, 17])
         loader = torch.utils.data.DataLoader(rows, batch_size=cfg.batch_size, shuffle=True, drop_last=len(rows) >= cfg.batch_size,
                                              num_workers=cfg.workers, generator=gen)
         net.train()
         t0, losses = time.perf_counter(), []
         with bar(f"train-mde epoch {epoch + 1}/{cfg.epochs}", len(loader), quiet=quiet) as b:
             for batch in loader:
+                if cfg.crop_width is not None and cfg.crop_width < cfg.width:
+                    # one random full-height window per batch: the vertical position cues stay
+                    x0 = int(crop_rng.integers(0, cfg.width - cfg.crop_width + 1))
+                    batch = {k: (v[..., x0:x0 + cfg.crop_width] if torch.is_tensor(v) and v.ndim == 4 else v)
+                             for k, v in batch.items()}
                 batch = {k: (v.to(device) if torch.is_tensor(v) else v) for k, v in batch.items()}
                 outputs = net(batch["color_aug"])
                 loss = _stereo_loss(outputs, batch, cfg, ssim) if use_stereo else _depth_loss(outputs, batch, cfg)

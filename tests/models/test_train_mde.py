@@ -106,7 +106,7 @@ def test_color_jitter_identity_and_range():
 @pytest.mark.parametrize("supervision", ["depth", "stereo"])
 def test_train_save_load_round_trip(tmp_path, supervision):
     torch.manual_seed(0)
-    cfg = cfg_for(tmp_path, supervision=supervision)
+    cfg = cfg_for(tmp_path, supervision=supervision, crop_width=64 if supervision == "depth" else None)
     summary = fit_mde(StereoWorld(4), StereoWorld(2, seed=1), cfg, quiet=True)
     assert summary["epochs_done"] == 1 and "abs_rel" in summary["history"][0]["val"]
     files = {p.name for p in cfg.out.iterdir()}
@@ -124,6 +124,28 @@ def test_train_save_load_round_trip(tmp_path, supervision):
     ref.load_state_dict(state)
     with torch.no_grad():
         torch.testing.assert_close(mde.predict_disp(x), ref(x)[("disp", 0)])
+
+
+def test_crop_width_trains_on_crops_and_keeps_full_width_checkpoint(tmp_path, monkeypatch):
+    from dsdtool.models import Monodepth2
+
+    widths = []
+    forward = Monodepth2.forward
+
+    def spy(self, x):
+        if self.training:
+            widths.append(x.shape[-1])
+        return forward(self, x)
+
+    monkeypatch.setattr(Monodepth2, "forward", spy)
+    torch.manual_seed(0)
+    cfg = cfg_for(tmp_path, crop_width=64, warmup=0.5)
+    fit_mde(StereoWorld(4), None, cfg, quiet=True)
+    assert widths and set(widths) == {64}
+    enc = torch.load(cfg.out / "encoder.pth", weights_only=True)
+    assert enc["width"] == 96
+    with pytest.raises(ConfigError, match="--crop-width"):
+        cfg_for(tmp_path, crop_width=80)
 
 
 def test_resume_continues_from_the_last_epoch(tmp_path):
