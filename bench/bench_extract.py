@@ -11,6 +11,7 @@ DSD_BENCH_QUICK=1: 96x320 and fewer images; otherwise 192x640 (Monodepth2's KITT
 from __future__ import annotations
 
 import json
+import logging
 import os
 import sys
 import tempfile
@@ -39,7 +40,7 @@ def make_images(root: Path, n: int, hw=(375, 1242)) -> None:
     (root / "intrinsics.json").write_text(json.dumps({"fx": 0.58, "fy": 1.92, "cx": 0.5, "cy": 0.5}))
 
 
-def bench_extract(tmp: Path, height: int, width: int, n: int, batch: int, workers: int) -> tuple[float, float, Path]:
+def bench_extract(tmp: Path, height: int, width: int, n: int, batch: int, workers: int) -> tuple[float, float, float, Path]:
     torch.manual_seed(0)
     weights = tmp / "weights"
     save_monodepth2(Monodepth2(18), weights, height=height, width=width, use_stereo=False)
@@ -47,23 +48,38 @@ def bench_extract(tmp: Path, height: int, width: int, n: int, batch: int, worker
     make_images(root, n)
     mde = load_mde(weights)
     cfg = ExtractConfig(dataset="folder", root=root, mde=weights, out=tmp / "cache", batch_size=batch, workers=workers)
-    # warm-up of both paths (allocator, oneDNN kernels, file cache)
+    # warm-up (allocator, oneDNN kernels); the bare forward is timed before and after the
+    # extraction and the faster run kept, so a load change on a shared machine favours the baseline
     x = torch.rand(batch, 3, height, width)
     mde.predict_disp(x)
+    t_bare_before = bare_forward(mde, [torch.rand(min(batch, n - s), 3, height, width) for s in range(0, n, batch)])
+    records: list[logging.LogRecord] = []
+    handler = logging.Handler()
+    handler.emit = records.append
+    logger = logging.getLogger("dsdtool.extract")
+    logger.addHandler(handler)
+    logger.setLevel(logging.INFO)
     t0 = time.perf_counter()
     path = extract(cfg, quiet=True)
     t_extract = time.perf_counter() - t0
+    logger.removeHandler(handler)
+    # the loop alone (decode, forward, write), as extract logs it: "<file>: N images in S s"
+    t_loop = next((r.args[2] for r in records if "images in" in r.msg), t_extract)
     from dsdtool.data import open_dataset
 
     ds = open_dataset("folder", root)
     batches = [torch.from_numpy(np.stack([mde.prepare(ds[i].image) for i in range(s, min(s + batch, n))]))
                for s in range(0, n, batch)]
+    t_bare = min(bare_forward(mde, batches), t_bare_before)
+    return t_extract, t_loop, t_bare, path
+
+
+def bare_forward(mde, batches) -> float:
     t0 = time.perf_counter()
     with torch.no_grad():
         for xb in batches:
             mde.net(xb)
-    t_bare = time.perf_counter() - t0
-    return t_extract, t_bare, path
+    return time.perf_counter() - t0
 
 
 def bench_reads(path: Path, steps: int, batch: int) -> tuple[float, float]:
@@ -103,14 +119,15 @@ def bench_reads(path: Path, steps: int, batch: int) -> tuple[float, float]:
 
 def main() -> None:
     quick = os.environ.get("DSD_BENCH_QUICK") == "1"
-    height, width, n = (96, 320, 24) if quick else (192, 640, 48)
+    height, width, n = (96, 320, 32) if quick else (192, 640, 64)
     batch = 8
     with tempfile.TemporaryDirectory() as d:
         tmp = Path(d)
         for workers in (0, 1):
-            t_ext, t_bare, path = bench_extract(tmp / f"w{workers}", height, width, n, batch, workers)
-            print(f"extract {n} images {height}x{width} X0-X4 float16 (workers={workers}): {n / t_ext:.2f} img/s vs "
-                  f"bare model(x) {n / t_bare:.2f} img/s -> ratio {t_bare / t_ext:.2f}x (goal >= 0.9x)")
+            t_ext, t_loop, t_bare, path = bench_extract(tmp / f"w{workers}", height, width, n, batch, workers)
+            print(f"extract loop {n} images {height}x{width} X0-X4 float16 (workers={workers}): {n / t_loop:.2f} img/s vs "
+                  f"bare model(x) {n / t_bare:.2f} img/s -> ratio {t_bare / t_loop:.2f}x (goal >= 0.9x); "
+                  f"whole command incl. loading {n / t_ext:.2f} img/s ({t_bare / t_ext:.2f}x)")
         read_rate, step_rate = bench_reads(path, 3 if quick else 5, batch)
         print(f"cache random reads X3+disp (batch {batch}): {read_rate:.0f} samples/s vs I2I generator train step "
               f"on X3 {step_rate:.1f} samples/s -> ratio {read_rate / step_rate:.1f}x (goal >= 1x)")

@@ -43,6 +43,7 @@ from dsdtool.models.monodepth2 import (
     resize_gt,
     scale_intrinsics,
 )
+from dsdtool.prefetch import prefetch
 from dsdtool.progress import bar
 
 log = logging.getLogger(__name__)
@@ -186,7 +187,7 @@ def write_features(ds, mde: MDE, writer: CacheWriter, layers: tuple[str, ...], *
     t0 = time.perf_counter()
     try:
         with bar(f"extract {spec.dataset}/{spec.split}", spec.n, quiet=quiet, completed=writer.done) as b:
-            for batch in loader:
+            for batch in (prefetch(loader) if workers == 0 else loader):
                 tf = time.perf_counter()
                 feats = mde.features(batch["image"])
                 arrays = _outputs_to_numpy(feats, layers, dtype)

@@ -14,8 +14,6 @@ import hashlib
 import json
 import logging
 import os
-import queue
-import threading
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
@@ -25,6 +23,7 @@ import numpy as np
 import torch
 
 from dsdtool.errors import CheckpointError
+from dsdtool.prefetch import prefetch
 from dsdtool.progress import bar
 
 log = logging.getLogger(__name__)
@@ -89,41 +88,7 @@ class CacheBatches:
             for rows in chunks:
                 yield self._to_device(self._read(rows))
             return
-        yield from (self._to_device(d) for d in _prefetch(self._read, chunks))
-
-
-def _prefetch(read: Callable, chunks: list, depth: int = 2) -> Iterator:
-    """Run ``read`` over ``chunks`` one step ahead on a thread (overlaps HDF5 reads and compute)."""
-    q: queue.Queue = queue.Queue(maxsize=depth)
-    stop = threading.Event()
-
-    def work():
-        try:
-            for c in chunks:
-                if stop.is_set():
-                    return
-                q.put(("ok", read(c)))
-            q.put(("end", None))
-        except BaseException as exc:  # noqa: BLE001 - re-raised in the consumer
-            q.put(("err", exc))
-
-    t = threading.Thread(target=work, daemon=True)
-    t.start()
-    try:
-        while True:
-            kind, item = q.get()
-            if kind == "end":
-                return
-            if kind == "err":
-                raise item
-            yield item
-    finally:
-        stop.set()
-        while t.is_alive():
-            try:
-                q.get_nowait()
-            except queue.Empty:
-                t.join(timeout=0.05)
+        yield from (self._to_device(d) for d in prefetch(map(self._read, chunks)))
 
 
 @dataclass

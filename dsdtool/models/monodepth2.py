@@ -215,12 +215,15 @@ def _shape(v) -> list[int]:
 
 
 def load_state_checked(module: nn.Module, state: dict, path: Path, what: str,
-                       ignore: tuple[str, ...] = (), optional_prefixes: tuple[str, ...] = ()) -> None:
+                       ignore: tuple[str, ...] = (), optional_prefixes: tuple[str, ...] = (),
+                       assign: bool = False) -> None:
     """Load ``state`` into ``module`` exactly; CheckpointError lists expected vs found keys/shapes.
 
     ``num_batches_tracked`` buffers may be absent (older torch); a ``module.`` prefix
     (DataParallel) is stripped; keys in ``ignore`` are skipped; parameters under
-    ``optional_prefixes`` may be missing (they keep their initial values).
+    ``optional_prefixes`` may be missing (they keep their initial values, zeros when
+    ``assign``). ``assign=True`` adopts the file's tensors (as float32) instead of copying, for a
+    module built on the meta device.
     """
     state = {(k[7:] if k.startswith("module.") else k): v for k, v in state.items() if k not in ignore}
     expected = module.state_dict()
@@ -243,8 +246,15 @@ def load_state_checked(module: nn.Module, state: dict, path: Path, what: str,
         raise CheckpointError(f"{path}: not a {what}: {'; '.join(parts)}; pass the matching Monodepth2 weights file")
     for k, v in expected.items():
         if k not in state:
-            state[k] = v  # num_batches_tracked / optional entries keep the module's own value
-    module.load_state_dict(state, strict=True)
+            if not assign:
+                state[k] = v  # num_batches_tracked / optional entries keep the module's own value
+            elif k.endswith("num_batches_tracked"):
+                state[k] = torch.tensor(0, dtype=torch.long)
+            else:
+                state[k] = torch.zeros(v.shape, dtype=torch.float32)
+        elif assign and state[k].is_floating_point():
+            state[k] = state[k].float().contiguous()
+    module.load_state_dict(state, strict=True, assign=assign)
 
 
 def _encoder_layout(state: dict, path: Path) -> int:
@@ -335,11 +345,13 @@ def load_monodepth2(path, device="cpu") -> tuple[Monodepth2, dict]:
     dep_state = _torch_load(dep_path, "cpu")
     num_layers = _encoder_layout(enc_state, enc_path)
     channels, uncertainty = _decoder_layout(dep_state)
-    net = Monodepth2(num_layers, num_output_channels=channels, uncertainty=uncertainty)
+    with torch.device("meta"):  # no random initialisation: every tensor comes from the files
+        net = Monodepth2(num_layers, num_output_channels=channels, uncertainty=uncertainty)
     extras = {k: enc_state.get(k) for k in ENCODER_EXTRA_KEYS}
     load_state_checked(net.encoder, enc_state, enc_path, f"Monodepth2 ResNet-{num_layers} encoder",
-                       ignore=ENCODER_EXTRA_KEYS, optional_prefixes=("encoder.fc.",))
-    load_state_checked(net.depth, dep_state, dep_path, f"Monodepth2 depth decoder (ResNet-{num_layers})")
+                       ignore=ENCODER_EXTRA_KEYS, optional_prefixes=("encoder.fc.",), assign=True)
+    load_state_checked(net.depth, dep_state, dep_path, f"Monodepth2 depth decoder (ResNet-{num_layers})",
+                       assign=True)
     config = {}
     cfg_path = enc_path.parent / CONFIG_FILE
     if cfg_path.is_file():

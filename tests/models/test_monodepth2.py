@@ -70,6 +70,9 @@ def test_load_released_format(tmp_path, with_nbt):
     enc, dep = released_files(tmp_path / "w", with_nbt=with_nbt)
     mde = load_mde(tmp_path / "w")
     assert (mde.height, mde.width, mde.use_stereo, mde.num_layers) == (64, 96, True, 18)
+    assert not any(t.is_meta for t in [*mde.net.parameters(), *mde.net.buffers()])
+    nbt = mde.net.encoder.state_dict()["encoder.bn1.num_batches_tracked"]
+    assert int(nbt) == (7 if with_nbt else 0)
     sd = mde.net.encoder.state_dict()
     for k in ("encoder.conv1.weight", "encoder.layer4.1.bn2.running_var", "encoder.fc.bias"):
         torch.testing.assert_close(sd[k], enc[k])
