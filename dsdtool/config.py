@@ -156,6 +156,7 @@ class ReportPlotsConfig:
 LAYER_NAMES = ("X0", "X1", "X2", "X3", "X4")
 I2I_AGGREGATIONS = ("mean", "median", "p95")
 I2I_TEST_MODES = ("eval", "pix2pix")
+I2I_DISP_SCALES = ("auto", "none")
 SSD_VARIANTS = ("contrastive", "pooled")
 SSD_COVARIANCES = ("ledoit_wolf", "empirical")
 SSD_BACKBONES = ("resnet18", "convnet")
@@ -216,6 +217,7 @@ class I2IConfig:
     dropout: bool = True
     test_mode: str = "eval"
     aggregations: tuple[str, ...] = I2I_AGGREGATIONS
+    disp_scale: str = "auto"  # target B = 2·clip(X_N / s, 0, 1) − 1; auto: s = p99.9 of the ID disparity
 
     def __post_init__(self):
         if self.layer not in LAYER_NAMES:
@@ -230,6 +232,8 @@ class I2IConfig:
             raise ConfigError(f"beta1: expected [0, 1), got {self.beta1}")
         if self.test_mode not in I2I_TEST_MODES:
             raise ConfigError(f"test_mode: expected one of {', '.join(I2I_TEST_MODES)}, got {self.test_mode!r}")
+        if self.disp_scale not in I2I_DISP_SCALES:
+            raise ConfigError(f"disp_scale: expected one of {', '.join(I2I_DISP_SCALES)}, got {self.disp_scale!r}")
         bad = [a for a in self.aggregations if a not in I2I_AGGREGATIONS]
         if bad or not self.aggregations:
             raise ConfigError(f"aggregations: expected some of {', '.join(I2I_AGGREGATIONS)}, got {list(self.aggregations)}")
@@ -1215,6 +1219,7 @@ class LogConfig:
 
 DEMO_WORLDS = ("driving", "drone")
 DEMO_SIZES = ("tiny", "small", "paper")
+DEMO_DETECTORS = ("i2i", "vae", "lr", "ssd", "ts")  # the seed's Table S2 set
 
 
 @dataclass(frozen=True)
@@ -1224,13 +1229,15 @@ class DemoConfig:
     size: ``small`` (default; 320x96 driving / 128x128 drone, CPU budget <= 10 min on 2 cores),
     ``paper`` (640x192 and the seed's epochs, for a machine with a GPU), ``tiny`` (seconds; the
     test suite's smoke run). The per-size numbers live in ``dsdtool.demo.PRESETS``.
-    detectors: which detectors to run (i2i plus baselines); layers: the I2I inputs.
+    detectors: which detectors to run; the default is the seed's comparison (i2i and the four
+    baselines of Table S2), ``imgdec``, ``post``, ``drop`` and ``log`` can be added (each costs
+    minutes of CPU at size small). layers: the I2I inputs.
     """
 
     out: Path = Path("demo_out")
     world: str = "driving"
     size: str = "small"
-    detectors: tuple[str, ...] = ("i2i", "vae", "lr", "ssd", "ts", "imgdec", "post", "drop", "log")
+    detectors: tuple[str, ...] = DEMO_DETECTORS
     layers: tuple[str, ...] = ("X0", "X1", "X2", "X3", "X4")
     table_layer: int = 3
     device: str = "cpu"
@@ -1244,6 +1251,16 @@ class DemoConfig:
             raise ConfigError(f"--size: expected one of {', '.join(DEMO_SIZES)}, got {self.size!r}")
         if not self.detectors:
             raise ConfigError("--detectors: give at least one detector")
+        from dsdtool.detectors.base import DETECTORS
+
+        unknown = [d for d in self.detectors if d not in DETECTORS]
+        if unknown:
+            raise ConfigError(f"--detectors: unknown detector(s) {', '.join(map(repr, unknown))}; choose from {', '.join(DETECTORS)}")
+        if len(set(self.detectors)) != len(self.detectors):
+            raise ConfigError(f"--detectors: a detector is named twice in {','.join(self.detectors)}")
+        bad = [x for x in self.layers if x not in LAYER_NAMES]
+        if bad or not self.layers:
+            raise ConfigError(f"layers: expected some of {', '.join(LAYER_NAMES)}, got {list(self.layers)}")
         if not 0 <= self.table_layer <= 4:
             raise ConfigError(f"--layer: expected 0..4, got {self.table_layer}")
         if self.workers < 1:

@@ -79,21 +79,26 @@ class MapWriter:
 
     def __init__(self, folder: Path, keys: list[str], *, n_png: int = 8, vmax: float = 0.0):
         self.folder, self.keys, self.n_png, self.vmax = Path(folder), keys, int(n_png), float(vmax)
-        self._index: list[tuple[int, str, str]] = []
+        self._index: list[tuple] = []
         self._first: list[tuple[int, np.ndarray]] = []
 
     def child(self, name: str) -> MapWriter:
         """A writer into the sub-folder ``name`` (e.g. the I2I layer)."""
         return MapWriter(self.folder / _SAFE.sub("_", name), self.keys, n_png=self.n_png, vmax=self.vmax)
 
-    def write(self, rows, maps: np.ndarray) -> None:
-        """Store maps (b, H, W) of cache rows ``rows``."""
+    def write(self, rows, maps: np.ndarray, pred: np.ndarray | None = None) -> None:
+        """Store maps (b, H, W) of cache rows ``rows``; ``pred`` (b, H, W): the detector's own
+        prediction (the I2I disparity), stored beside as ``<row>_pred.npy``."""
         self.folder.mkdir(parents=True, exist_ok=True)
-        for r, m in zip(rows, maps, strict=True):
+        for i, (r, m) in enumerate(zip(rows, maps, strict=True)):
             r = int(r)
             name = f"{r:06d}.npy"
             np.save(self.folder / name, m.astype(np.float16))
-            self._index.append((r, self.keys[r], name))
+            if pred is not None:
+                np.save(self.folder / f"{r:06d}_pred.npy", pred[i].astype(np.float16))
+                self._index.append((r, self.keys[r], name, f"{r:06d}_pred.npy"))
+            else:
+                self._index.append((r, self.keys[r], name))
             if len(self._first) < self.n_png:
                 self._first.append((r, np.asarray(m, dtype=np.float32)))
 
@@ -103,7 +108,8 @@ class MapWriter:
 
         if not self._index:
             return
-        pd.DataFrame(self._index, columns=["row", "key", "file"]).to_csv(self.folder / "index.csv", index=False)
+        columns = ["row", "key", "file", "pred"] if any(len(t) == 4 for t in self._index) else ["row", "key", "file"]
+        pd.DataFrame(self._index, columns=columns).to_csv(self.folder / "index.csv", index=False)
         if not self._first:
             return
         vmax = self.vmax or float(np.percentile(np.concatenate([m.ravel() for _, m in self._first]), 99.0))

@@ -5,12 +5,15 @@ Training (pix2pix, Isola et al. 2017, as the seed uses it): conditional GAN on p
 (U-Net), D = PatchGAN on concat(A, B); loss_G = BCE(D(A, G(A)), real) + lambda * |G(A) - B|_1,
 loss_D = 0.5 [BCE(D(A, B), real) + BCE(D(A, G(A)), fake)]; Adam 2e-4 (0.5, 0.999); LR
 constant for ``epochs - decay_epochs`` epochs, then linear decay to 0 (pix2pix's 'linear'
-policy). B is the disparity mapped to [-1, 1] (2d - 1), as pix2pix normalises targets; X0 is
-mapped to [-1, 1] too; X1..X4 go through the generator's 1x1 conv + BN adapter unscaled.
+policy). B is the disparity as a pix2pix image in [-1, 1]: 2 clip(d / s, 0, 1) - 1, with s the
+99.9th percentile of the training cache's disparity (``disp_scale="auto"``; a Monodepth2
+sigmoid disparity of a metric model spans only ~[0, 0.02], which 2d - 1 would squeeze into
+tanh's saturated corner) or s = 1 (``"none"``); s is stored with the model. X0 is mapped to
+[-1, 1] too; X1..X4 go through the generator's 1x1 conv + BN adapter unscaled.
 
-Scoring (Eq. 7 of the seed): U = |X_N - (G(X_i) + 1) / 2| per pixel, in disparity units
-[0, 1], aggregated per image by mean (the seed's choice), median and 95th percentile:
-variants ``X3-mean``, ``X3-median``, ``X3-p95``.
+Scoring (Eq. 7 of the seed): U = |X_N - s (G(X_i) + 1) / 2| per pixel, in disparity units,
+aggregated per image by mean (the seed's choice), median and 95th percentile: variants
+``X3-mean``, ``X3-median``, ``X3-p95``.
 
 Test mode: pix2pix's test.py keeps BatchNorm on batch statistics and dropout active unless
 ``--eval`` is given; that makes an image's score depend on the other images of its batch and
@@ -56,6 +59,14 @@ def linear_decay(epochs: int, decay_epochs: int):
         return 1.0 - max(0, epoch + 1 - n_const) / float(decay_epochs + 1)
 
     return factor
+
+
+def disp_scale_of(cache, max_rows: int = 256) -> float:
+    """The 99.9th percentile of the disparity over up to ``max_rows`` evenly spread cache rows."""
+    rows = np.unique(np.linspace(0, cache.n - 1, min(cache.n, max_rows)).astype(np.int64))
+    d = cache.read("disp", rows)
+    s = float(np.percentile(d[np.isfinite(d)], 99.9)) if d.size else 0.0
+    return s if s > 0 else 1.0
 
 
 def aggregate(err: np.ndarray, aggregations) -> dict[str, np.ndarray]:
@@ -108,7 +119,7 @@ class I2IDetector(Detector):
         arch = {"in_channels": int(in_shape[0]), "in_size": [int(in_shape[1]), int(in_shape[2])],
                 "out_size": [int(out_size[0]), int(out_size[1])], "output_nc": 1,
                 "num_downs": cfg.num_downs or auto_num_downs(*out_size), "ngf": cfg.ngf,
-                "adapter_channels": cfg.adapter_channels, "dropout": cfg.dropout}
+                "adapter_channels": cfg.adapter_channels, "dropout": cfg.dropout, "disp_scale": 1.0}
         if init is not None:
             if arch["in_channels"] != init["input_nc"]:
                 raise CheckpointError(f"{self.init_from}: generator takes {init['input_nc']} channels, {cfg.layer} has {arch['in_channels']}")
@@ -126,6 +137,11 @@ class I2IDetector(Detector):
         if self.init_from is not None:
             init_sd, init = read_pix2pix_generator(self.init_from)
         arch = self._arch(train.shape(layer), (train.height, train.width), init)
+        if cfg.disp_scale == "auto":
+            arch["disp_scale"] = disp_scale_of(train)
+            log.info("i2i %s: target B = 2 clip(X_N / %.4g, 0, 1) - 1 (99.9th percentile of the ID disparity)",
+                     layer, arch["disp_scale"])
+        scale = float(arch["disp_scale"])
         torch.manual_seed(seed)
         G = self._build_generator(arch)
         D = ConditionalDiscriminator(arch["in_channels"], tuple(arch["in_size"]), tuple(arch["out_size"]),
@@ -152,7 +168,7 @@ class I2IDetector(Detector):
 
         def step(batch):
             a = prep(batch[layer])
-            b = batch["disp"] * 2.0 - 1.0
+            b = (batch["disp"] / scale).clamp(0.0, 1.0) * 2.0 - 1.0
             fake = G(a)
             # D: real pairs -> 1, fake pairs -> 0 (fake detached: no gradient into G)
             for p in D.parameters():
@@ -172,7 +188,7 @@ class I2IDetector(Detector):
             l1 = F.l1_loss(fake, b)
             (loss_gan + lam * l1).backward()
             opt_g.step()
-            return {"G_GAN": loss_gan.item(), "L1_disp": 0.5 * l1.item(), "D": loss_d.item()}
+            return {"G_GAN": loss_gan.item(), "L1_disp": 0.5 * scale * l1.item(), "D": loss_d.item()}
 
         task = TrainTask(modules={"G": G, "D": D}, optimizers={"G": opt_g, "D": opt_d}, step=step,
                          schedulers=scheds, lr_of="G")
@@ -237,6 +253,7 @@ class I2IDetector(Detector):
             G.eval()
         parts: dict[str, list[np.ndarray]] = {a: [] for a in cfg.aggregations}
         writer = maps.child(layer) if maps is not None else None
+        scale = self.disp_scale
         with torch.no_grad(), bar(f"score i2i {layer}", cache.n, quiet=quiet) as b:
             for rows, data in cache.iter_batches([layer, "disp"], batch_size):
                 x = torch.from_numpy(data[layer]).to(device)
@@ -246,27 +263,32 @@ class I2IDetector(Detector):
                 out = G(self._prep(x))
                 if out.shape[1] > 1:  # a 3-channel published generator: its grey value
                     out = out.mean(dim=1, keepdim=True)
-                pred = (out + 1.0) / 2.0
+                pred = (out + 1.0) / 2.0 * scale
                 err = (disp - pred).abs()[:, 0]
                 err_np = err.float().cpu().numpy()
                 for a, v in aggregate(err_np.reshape(err_np.shape[0], -1), cfg.aggregations).items():
                     parts[a].append(v)
                 if writer is not None:
-                    writer.write(rows, err_np)
+                    writer.write(rows, err_np, pred[:, 0].float().cpu().numpy())
                 b.advance(len(rows))
         if writer is not None:
             writer.close()
         G.cpu()
         return {f"{layer}-{a}": np.concatenate(v) if v else np.zeros(0) for a, v in parts.items()}
 
+    @property
+    def disp_scale(self) -> float:
+        """s of the target normalisation (1.0 for models saved before it, and published files)."""
+        return float((self.fit_info.get("arch") or {}).get("disp_scale", 1.0))
+
     def predict(self, x: torch.Tensor, *, device: str = "cpu") -> torch.Tensor:
-        """The I2I disparity estimate (B, 1, H, W) in [0, 1] for a batch of X_i (eval mode)."""
+        """The I2I disparity estimate (B, 1, H, W), in the cache's disparity units, for a batch of X_i (eval mode)."""
         if self.generator is None:
             raise CheckpointError(f"{self.name}: no generator weights loaded")
         G = self.generator.to(device).eval()
         with torch.no_grad():
             out = G(self._prep(x.to(device)))
-        return ((out.mean(dim=1, keepdim=True) if out.shape[1] > 1 else out) + 1.0) / 2.0
+        return ((out.mean(dim=1, keepdim=True) if out.shape[1] > 1 else out) + 1.0) / 2.0 * self.disp_scale
 
     # --- state -----------------------------------------------------------------------------
 

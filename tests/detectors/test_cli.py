@@ -53,7 +53,8 @@ def test_train_i2i_then_score_with_maps_and_thresholds(i2i_dir, caches, tmp_path
     assert set(df["detector"]) == {"i2i"} and set(df["split"]) == {"test_fog"} and len(df) == 6 * 24
     flags = pd.read_csv(tmp_path / "scores.flags.csv")
     assert set(flags["variant"]) == {"X3-mean", "X3-median", "X3-p95"} and flags["ood"].dtype == bool
-    assert len(list((tmp_path / "maps" / "X3").glob("*.npy"))) == 24
+    assert len(list((tmp_path / "maps" / "X3").glob("??????.npy"))) == 24  # the maps
+    assert len(list((tmp_path / "maps" / "X3").glob("*_pred.npy"))) == 24  # the I2I disparities
     # rerunning appends nothing twice; a finished fit is reused, not retrained
     _ok(["score", "--cache", str(caches["test_fog"]), "--model", str(i2i_dir / "X3"), "--out", str(out), "-q"])
     assert len(read_scores(out)) == 6 * 24

@@ -61,6 +61,28 @@ def test_maps_are_the_per_pixel_error(fitted, caches, tmp_path):
     assert m0.mean(dtype=np.float64) == pytest.approx(scores["X3-mean"][0], rel=2e-3)
     pred = det.predict(torch.from_numpy(cache.read("X3", [0])))[0, 0].numpy()
     np.testing.assert_allclose(m0, np.abs(cache.read("disp", 0)[0] - pred), atol=1e-3)
+    # the I2I disparity itself is kept beside the map, for the example strips
+    p0 = np.load(folder / index["pred"][0])
+    assert p0.dtype == np.float16 and p0.shape == (64, 64)
+    np.testing.assert_allclose(p0, pred, atol=1e-3)
+
+
+def test_target_is_the_disparity_scaled_to_the_pix2pix_range(caches):
+    from dsdtool.detectors.i2i import disp_scale_of
+
+    train = open_cache(caches["small"])
+    d = train.read("disp", np.arange(train.n))
+    s = disp_scale_of(train)
+    assert s == pytest.approx(float(np.percentile(d, 99.9)), rel=1e-6)
+    cfg = I2IConfig(layer="X2", epochs=1, decay_epochs=0, batch_size=8, ngf=8, ndf=8, adapter_channels=8)
+    auto = I2IDetector(cfg).fit(train, seed=0)
+    assert auto.disp_scale == pytest.approx(s)
+    x = torch.from_numpy(train.read("X2", [0, 1]))
+    assert float(auto.predict(x).max()) <= s * (1 + 1e-6)  # predictions come back in disparity units
+    none = I2IDetector(I2IConfig(**{**cfg.__dict__, "disp_scale": "none"})).fit(train, seed=0)
+    assert none.disp_scale == 1.0
+    with pytest.raises(Exception, match="disp_scale"):
+        I2IConfig(disp_scale="max")
 
 
 def test_linear_decay_is_pix2pix_linear_policy():
