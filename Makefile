@@ -6,7 +6,7 @@ PIP    := $(VENV)/bin/pip
 STAMP  := $(VENV)/.installed
 OUT    ?= demo_out
 
-.PHONY: install demo test bench lint clean
+.PHONY: install demo test bench lint clean reproduction
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -27,8 +27,12 @@ test: $(STAMP)
 bench: $(STAMP)
 	$(PY) bench/run_all.py
 
+# docs/reproduction.md: the demo over seeds 0, 1, 2 (~25 min on 2 cores), then the tables
+reproduction: $(STAMP)
+	$(PY) -m dsdtool.report.reproduction --out repro_out --seeds 0,1,2 --size small
+
 lint: $(STAMP)
 	$(VENV)/bin/ruff check dsdtool tests bench
 
 clean:
-	rm -rf $(VENV) $(OUT) bench/out .pytest_cache
+	rm -rf $(VENV) $(OUT) repro_out bench/out .pytest_cache

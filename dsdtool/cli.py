@@ -885,7 +885,7 @@ def demo(
     out: Annotated[Path, typer.Option("--out", help="Output folder (everything lands here).")] = Path("demo_out"),
     world: Annotated[str, typer.Option("--world", help="driving (KITTI-format data) or drone (Mid-Air format).")] = "driving",
     size: Annotated[str, typer.Option("--size", help="small (CPU, <= 10 min), paper (640x192, seed epochs, GPU) or tiny.")] = "small",
-    detectors: Annotated[str, typer.Option("--detectors", help="Comma list of detectors (i2i plus baselines).")] = "i2i,vae,lr,ssd,ts,imgdec,post,drop,log",
+    detectors: Annotated[str, typer.Option("--detectors", help="Comma list of detectors: the seed's set by default; imgdec, post, drop, log may be added (minutes each on a CPU).")] = "i2i,vae,lr,ssd,ts",
     layer: Annotated[int, typer.Option("--layer", help="I2I layer shown in the per-method table.")] = 3,
     device: Device = "cpu",
     seed: Seed = 0,
@@ -904,6 +904,8 @@ def demo(
         if name.endswith(".md") and name != "tables.md" and ("layers" in name or "methods" in name):
             typer.echo(Path(md[name]).read_text())
     typer.echo(f"stage seconds: {summary['stage_seconds']}")
+    if summary["stage_seconds"] != summary["stage_seconds_when_run"]:
+        typer.echo(f"stage seconds when they ran (reused stages took no time now): {summary['stage_seconds_when_run']}")
     typer.echo(f"all outputs under {summary['out']} (tables/, plots/, scores.csv, models/, config.json)")
 
 

@@ -8,7 +8,7 @@ Stages (each resumable; a rerun with the same options reuses what is finished):
 3. ``extract``   cache X0..X4 and the disparity of every split to HDF5;
 4. ``depth``     depth metrics of every test split (the MDE degrades under the shifts);
 5. ``i2i``       one pix2pix I2I per layer (the seed method);
-6. ``baselines`` fit the baselines (vae, lr, ssd, ts, and any other registered detector asked for);
+6. ``baseline_<name>`` fit each baseline (vae, lr, ssd, ts, and any other detector asked for);
 7. ``score``     score every test split with every detector into ``scores.csv``;
 8. ``report``    tables (Table S1 per layer, Table S2 per method, depth) and plots.
 
@@ -21,10 +21,11 @@ import dataclasses
 import hashlib
 import json
 import logging
+import shutil
 import time
 from pathlib import Path
 
-from dsdtool.config import DemoConfig, to_dict, write_config
+from dsdtool.config import DemoConfig, write_config
 
 log = logging.getLogger(__name__)
 
@@ -47,23 +48,27 @@ PRESETS: dict[str, dict] = {
         "fog_betas": (0.02, 0.08),
     },
     "small": {
-        "frames": 400, "val_frames": 40, "test_frames": 60, "seq_frames": 40,
+        # measured on a quiet 2-core CPU (docs/demo.md): ~8 minutes in all
+        "frames": 320, "val_frames": 32, "test_frames": 40, "seq_frames": 40,
         "driving_hw": (96, 320), "drone_hw": (128, 128),
-        "mde_epochs": 2, "mde_batch": 8, "mde_lr": 1e-3,
-        "i2i": {"epochs": 3, "decay_epochs": 1, "ngf": 16, "ndf": 16, "adapter_channels": 16, "batch_size": 8},
-        "vae": {"epochs": 10},
-        "lr": {"epochs": 10, "image_height": 16, "image_width": 16, "steps": 5, "importance_samples": 16,
+        "mde_epochs": 2, "mde_batch": 8, "mde_lr": 1e-3, "mde_crop_width": 160,
+        # a few dozen steps per model: the learning rates of i2i (seed: 2e-4) and ts (reference:
+        # 1e-4) are raised so that they leave the start of training (docs/demo.md, measured)
+        "i2i": {"epochs": 2, "decay_epochs": 1, "lr": 1e-3, "ngf": 8, "ndf": 8, "adapter_channels": 8,
+                "batch_size": 8, "disp_scale": "auto"},
+        "vae": {"epochs": 8},
+        "lr": {"epochs": 8, "image_height": 16, "image_width": 16, "steps": 5, "importance_samples": 16,
                "sample_chunk": 16},
-        "ssd": {"epochs": 5, "image_height": 48, "image_width": 160, "width": 16},
-        "ts": {"epochs": 2, "step_epochs": 1, "batch_size": 8},
-        "imgdec": {"epochs": 3}, "drop": {"epochs": 3}, "log": {"epochs": 3},
+        "ssd": {"epochs": 3, "image_height": 32, "image_width": 96, "width": 16, "batch_size": 32},
+        "ts": {"epochs": 1, "step_epochs": 1, "batch_size": 8, "lr": 1e-3},
+        "imgdec": {"epochs": 2}, "drop": {"epochs": 2}, "log": {"epochs": 2},
         "fog_betas": (0.01, 0.04, 0.16),
     },
     "paper": {
         "frames": 4000, "val_frames": 400, "test_frames": 500, "seq_frames": 100,
         "driving_hw": (192, 640), "drone_hw": (384, 384),
         "mde_epochs": 20, "mde_batch": 12, "mde_lr": 1e-4,
-        "i2i": {"epochs": 200, "decay_epochs": 100},
+        "i2i": {"epochs": 200, "decay_epochs": 100, "disp_scale": "auto"},
         "vae": {},
         "lr": {"epochs": 100},
         "ssd": {"epochs": 100},
@@ -87,28 +92,45 @@ def _fingerprint(payload: dict) -> str:
 
 
 class _Stages:
-    """Markers under ``out/stages/`` so a rerun skips finished stages (same options only)."""
+    """Markers under ``out/stages/`` so a rerun skips finished stages.
 
-    def __init__(self, out: Path, cfg: DemoConfig):
+    A stage's fingerprint covers the options it uses and the fingerprints of the stages it
+    reads, so changing one detector's preset refits that detector only, and a retrained MDE
+    re-extracts every cache. A stage whose marker holds another fingerprint is stale: its
+    outputs and marker are removed before it runs again (a stage killed midway has no marker,
+    and keeps its partial outputs, which its own resume picks up).
+    """
+
+    def __init__(self, out: Path):
         self.dir = out / "stages"
         self.dir.mkdir(parents=True, exist_ok=True)
-        self.base = to_dict(cfg)
-        self.timings: dict[str, float] = {}
+        self.timings: dict[str, float] = {}  # this run (0 for a reused stage)
+        self.recorded: dict[str, float] = {}  # when each stage ran
+        self.fps: dict[str, str] = {}
 
-    def run(self, name: str, fn, *, index: int, total: int, **key):
-        fp = _fingerprint({"demo": self.base, "stage": name, **key})
+    def run(self, name: str, fn, *, index: int, total: int, key: dict, outputs=()):
+        fp = _fingerprint({"stage": name, **key})
+        self.fps[name] = fp
         marker = self.dir / f"{name}.json"
         if marker.is_file():
             rec = json.loads(marker.read_text())
             if rec.get("fingerprint") == fp:
                 log.info("demo stage %d/%d %s: done before, reused", index, total, name)
                 self.timings[name] = 0.0
+                self.recorded[name] = float(rec.get("seconds", 0.0))
                 return rec.get("result")
+            log.info("demo stage %d/%d %s: options changed since the last run; removing its outputs", index, total, name)
+            for path in map(Path, outputs):
+                if path.is_dir():
+                    shutil.rmtree(path)
+                elif path.exists():
+                    path.unlink()
+            marker.unlink()
         log.info("demo stage %d/%d %s ...", index, total, name)
         t0 = time.perf_counter()
         result = fn()
         dt = time.perf_counter() - t0
-        self.timings[name] = dt
+        self.timings[name] = self.recorded[name] = dt
         tmp = marker.with_suffix(".tmp")
         tmp.write_text(json.dumps({"fingerprint": fp, "seconds": round(dt, 2), "result": result},
                                   indent=2, default=str) + "\n")
@@ -155,7 +177,8 @@ def run_demo(cfg: DemoConfig, *, quiet: bool = False) -> dict:
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
     write_config(cfg, out)
-    stages = _Stages(out, cfg)
+    (out / "preset.json").write_text(json.dumps({"size": cfg.size, **p}, indent=2, default=list) + "\n")
+    stages = _Stages(out)
     total = 8
     fmt = FORMAT[cfg.world]
     height, width = p[f"{cfg.world}_hw"]
@@ -171,20 +194,26 @@ def run_demo(cfg: DemoConfig, *, quiet: bool = False) -> dict:
         return {"root": str(m["root"]), "splits": {k: str(v) for k, v in m["splits"].items()},
                 "frames": m.get("frames", {})}
 
-    data = stages.run("data", stage_data, index=1, total=total)
+    data_keys = ("frames", "val_frames", "test_frames", "seq_frames", f"{cfg.world}_hw", "fog_betas")
+    data = stages.run("data", stage_data, index=1, total=total, outputs=[data_root],
+                      key={"world": cfg.world, "seed": cfg.seed, **{k: p[k] for k in data_keys}})
     splits = data["splits"]
     test_splits = [s for s in splits if s.startswith("test_")]
 
     mde_dir = out / "mde"
 
+    crop = p.get("mde_crop_width")  # driving only: the drone frames are narrower than the crop
+
     def stage_mde():
         res = train_mde(TrainMDEConfig(
             dataset=fmt, root=data_root, out=mde_dir, split=splits["train"], val_split=splits["val"],
             epochs=p["mde_epochs"], lr=p["mde_lr"], height=height, width=width, batch_size=p["mde_batch"],
+            crop_width=crop if crop and crop < width else None,
             device=cfg.device, seed=cfg.seed, workers=0), quiet=quiet)
         return json.loads(json.dumps(res, default=str))
 
-    stages.run("mde", stage_mde, index=2, total=total)
+    stages.run("mde", stage_mde, index=2, total=total, outputs=[mde_dir],
+               key={"up": stages.fps["data"], **{k: p.get(k) for k in ("mde_epochs", "mde_batch", "mde_lr", "mde_crop_width")}})
 
     cache_dir = out / "cache"
     caches: dict[str, Path] = {}
@@ -198,7 +227,8 @@ def run_demo(cfg: DemoConfig, *, quiet: bool = False) -> dict:
             done[name] = str(path)
         return done
 
-    caches = {k: Path(v) for k, v in stages.run("extract", stage_extract, index=3, total=total).items()}
+    caches = {k: Path(v) for k, v in stages.run("extract", stage_extract, index=3, total=total, outputs=[cache_dir],
+                                                  key={"up": stages.fps["mde"], "layers": list(cfg.layers)}).items()}
     ds_name = str(FeatureCache.open(caches["train"]).attrs.get("dataset", fmt))
 
     def stage_depth():
@@ -210,7 +240,8 @@ def run_demo(cfg: DemoConfig, *, quiet: bool = False) -> dict:
             written.append(str(path))
         return written
 
-    depth_csvs = [Path(x) for x in stages.run("depth", stage_depth, index=4, total=total)]
+    depth_csvs = [Path(x) for x in stages.run("depth", stage_depth, index=4, total=total, outputs=[out / "depth"],
+                                              key={"up": stages.fps["extract"]})]
 
     models = out / "models"
     detectors = [d for d in cfg.detectors]
@@ -222,21 +253,25 @@ def run_demo(cfg: DemoConfig, *, quiet: bool = False) -> dict:
                 val_cache=caches["val"], device=cfg.device, seed=cfg.seed), quiet=quiet)
             return json.loads(json.dumps(res, default=str))
 
-        stages.run("i2i", stage_i2i, index=5, total=total)
+        stages.run("i2i", stage_i2i, index=5, total=total, outputs=[models / "i2i"],
+                   key={"up": stages.fps["extract"], "i2i": p["i2i"], "layers": list(cfg.layers)})
 
     baselines = [d for d in detectors if d != "i2i"]
 
-    def stage_baselines():
-        res = {}
-        for name in baselines:
+    baseline_seconds = 0.0
+    for name in baselines:
+        def stage_baseline(name=name):
             det_cfg = _detector_config(name, p.get(name, {}))
-            res[name] = fit_baseline(BaselineFitConfig(
+            res = fit_baseline(BaselineFitConfig(
                 name=name, cache=caches["train"], out=models / name, detector=det_cfg,
                 val_cache=caches["val"], device=cfg.device, seed=cfg.seed), quiet=quiet)
-        return json.loads(json.dumps(res, default=str))
+            return json.loads(json.dumps(res, default=str))
 
-    if baselines:
-        stages.run("baselines", stage_baselines, index=6, total=total)
+        stages.run(f"baseline_{name}", stage_baseline, index=6, total=total, outputs=[models / name],
+                   key={"up": stages.fps["extract"], "detector": name, "preset": p.get(name, {})})
+        baseline_seconds += stages.timings[f"baseline_{name}"]
+    stages.timings["baselines"] = baseline_seconds
+    stages.recorded["baselines"] = sum(stages.recorded[f"baseline_{n}"] for n in baselines)
 
     scores = out / "scores.csv"
 
@@ -251,7 +286,10 @@ def run_demo(cfg: DemoConfig, *, quiet: bool = False) -> dict:
                 timing[f"{det}/{name}"] = res.get("images_per_s")
         return timing
 
-    stages.run("score", stage_score, index=7, total=total)
+    stages.run("score", stage_score, index=7, total=total,
+               outputs=[scores, scores.with_name(scores.name + ".runs.jsonl"), out / "maps"],
+               key={"up": [stages.fps["i2i" if d == "i2i" else f"baseline_{d}"] for d in detectors],
+                    "detectors": detectors})
 
     id_ref = (ds_name, "test_clear")
     ood_refs = tuple((ds_name, s) for s in test_splits if s != "test_clear")
@@ -266,11 +304,13 @@ def run_demo(cfg: DemoConfig, *, quiet: bool = False) -> dict:
             examples=out / "maps" if "i2i" in detectors else None), quiet=quiet)
         return {"tables": {k: str(v) for k, v in tables.items()}, "plots": [str(x) for x in plots]}
 
-    report = stages.run("report", stage_report, index=8, total=total)
+    report = stages.run("report", stage_report, index=8, total=total, outputs=[out / "tables", out / "plots"],
+                        key={"up": [stages.fps["score"], stages.fps["depth"]], "layer": cfg.table_layer})
     summary = {
         "out": str(out), "world": cfg.world, "size": cfg.size, "id": f"{id_ref[0]}:{id_ref[1]}",
         "ood": [f"{d}:{s}" for d, s in main_ood], "tables": report["tables"], "plots": report["plots"],
         "stage_seconds": {k: round(v, 1) for k, v in stages.timings.items()},
+        "stage_seconds_when_run": {k: round(v, 1) for k, v in stages.recorded.items()},
     }
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     return summary

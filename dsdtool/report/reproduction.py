@@ -1,0 +1,287 @@
+"""The reproduction report: seed 000's Tables S1/S2 beside the demo's, over several seeds.
+
+``python -m dsdtool.report.reproduction --out repro --seeds 0,1,2`` (``make reproduction``)
+runs ``dsdtool demo`` once per seed (each run resumes), computes the per-layer and per-method
+tables as mean ± sample std over the runs (``report tables --runs``), and rewrites the block
+between the GENERATED markers of ``docs/reproduction.md``; the prose outside the markers (the
+reading of the numbers) is kept. Nothing here is typed in by hand except the published tables,
+transcribed from ``seeds/000`` (its text extraction loses the Cityscapes X4 row of Table S1,
+marked "n/a").
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from dsdtool.errors import DsdError
+
+log = logging.getLogger(__name__)
+
+BEGIN = "<!-- BEGIN GENERATED: python -m dsdtool.report.reproduction -->"
+END = "<!-- END GENERATED -->"
+METRICS = ("FPR", "DTERR", "AUROC", "AUIN", "AUOUT")
+LOWER_BETTER = {"FPR": True, "DTERR": True, "AUROC": False, "AUIN": False, "AUOUT": False}
+
+# Seed 000 (KITTI RAW as D_in), values in %: FPR, DTERR, AUROC, AUIN, AUOUT.
+PUBLISHED_S1 = {
+    "DDAD": {
+        "X0": (84.07, 28.34, 78.03, 80.48, 71.77),
+        "X1": (95.27, 27.76, 75.73, 80.19, 65.93),
+        "X2": (52.8, 17.93, 88.63, 90.19, 83.72),
+        "X3": (36.01, 13.34, 93.90, 94.65, 92.13),
+        "X4": (74.32, 19.94, 85.8, 88.27, 79.86),
+    },
+    "Cityscapes": {
+        "X0": (57.82, 23.46, 84.94, 85.82, 84.24),
+        "X1": (63.56, 22.09, 85.57, 87.66, 83.38),
+        "X2": (46.48, 16.21, 90.56, 91.5, 88.55),
+        "X3": (46.34, 18.29, 89.84, 90.21, 88.77),
+        "X4": None,  # not legible in the seed's text
+    },
+}
+# Table S2: [29] Poggi et al. (self-teaching) = ts, [35] likelihood regret = lr, [32] SSD = ssd,
+# [33] Self-Oracle VAE = vae, Ours = i2i at X3.
+PUBLISHED_S2 = {
+    "DDAD": {
+        "ts": (82.93, 34.86, 69.62, 68.43, 68.24),
+        "lr": (63.6, 21.9, 84.37, 84.95, 81.24),
+        "ssd": (77.63, 29.41, 76.87, 75.47, 73.12),
+        "vae": (61.49, 19.8, 87.76, 88.90, 84.42),
+        "i2i": (36.01, 13.34, 93.90, 94.65, 92.13),
+    },
+    "Cityscapes": {
+        "ts": (83.64, 34.65, 69.75, 69.57, 67.42),
+        "lr": (98.00, 43.00, 51.40, 48.90, 51.16),
+        "ssd": (97.41, 45.62, 53.13, 52.29, 51.30),
+        "vae": (73.88, 26.97, 78.61, 75.00, 76.77),
+        "i2i": (46.34, 18.29, 89.84, 90.21, 88.77),
+    },
+}
+SEED_METHODS = ("ts", "lr", "ssd", "vae", "i2i")
+METHOD_LABEL = {"ts": "ts ([29])", "lr": "lr ([35])", "ssd": "ssd ([32])", "vae": "vae ([33])", "i2i": "i2i X3 (Ours)"}
+
+
+def run_seeds(out: Path, seeds: list[int], size: str, world: str = "driving", quiet: bool = True) -> list[Path]:
+    """One demo per seed under ``out/seed<S>`` (each resumes); returns the run folders."""
+    from dsdtool.config import DemoConfig
+    from dsdtool.demo import run_demo
+
+    runs = []
+    for s in seeds:
+        run = out / f"seed{s}"
+        log.info("reproduction: demo seed %d -> %s", s, run)
+        run_demo(DemoConfig(out=run, size=size, world=world, seed=s), quiet=quiet)
+        runs.append(run)
+    return runs
+
+
+def _marks(values: list[float | None], lower: bool) -> list[str]:
+    vals = np.array([np.nan if v is None else v for v in values], dtype=float)
+    order = sorted({v for v in vals[np.isfinite(vals)]}, reverse=not lower)
+    best = order[0] if order else None
+    second = order[1] if len(order) > 1 else None
+    out = []
+    for v in vals:
+        out.append("best" if best is not None and v == best else "second" if second is not None and v == second else "")
+    return out
+
+
+def _cell(text: str, mark: str) -> str:
+    return f"**{text}**" if mark == "best" else f"<ins>{text}</ins>" if mark == "second" else text
+
+
+def _grid(header: list[str], labels: list[str], cells: list[list[float | None]],
+          stds: list[list[float]] | None = None) -> str:
+    """Markdown table with best/second marks per column (on the means)."""
+    lines = ["| " + " | ".join(header) + " |", "| --- |" + " ---: |" * (len(header) - 1)]
+    marks = [_marks([row[j] for row in cells], LOWER_BETTER[m]) for j, m in enumerate(METRICS)]
+    for i, label in enumerate(labels):
+        row = []
+        for j in range(len(METRICS)):
+            v = cells[i][j]
+            if v is None:
+                row.append("n/a")
+                continue
+            text = f"{v:.2f}" if stds is None else f"{v:.1f} ± {stds[i][j]:.1f}"
+            row.append(_cell(text, marks[j][i]))
+        lines.append(f"| {label} | " + " | ".join(row) + " |")
+    return "\n".join(lines)
+
+
+def _header() -> list[str]:
+    return ["", *(f"{m}{'↓' if LOWER_BETTER[m] else '↑'}" for m in METRICS)]
+
+
+def published_tables() -> str:
+    parts = []
+    for title, table, rows in (("Table S1 (per layer, i2i)", PUBLISHED_S1, [f"X{i}" for i in range(5)]),
+                               ("Table S2 (per method)", PUBLISHED_S2, list(SEED_METHODS))):
+        for ood, values in table.items():
+            labels = rows if table is PUBLISHED_S1 else [METHOD_LABEL[r] for r in rows]
+            cells = [list(values[r]) if values[r] is not None else [None] * 5 for r in rows]
+            parts.append(f"**{title}, seed 000: D_in KITTI RAW, D_out {ood}**\n\n"
+                         + _grid(_header(), labels, cells))
+    return "\n\n".join(parts)
+
+
+def _measured(tables: Path, kind: str, id_ref: str, ood_ref: str) -> pd.DataFrame:
+    name = f"ood_{kind}__{id_ref.replace(':', '-')}__{ood_ref.replace(':', '-')}.csv"
+    path = tables / name
+    if not path.is_file():
+        raise DsdError(f"{path}: missing; run `report tables --runs ...` first (the reproduction does)")
+    return pd.read_csv(path)
+
+
+def measured_tables(tables: Path, id_ref: str, ood_refs: list[str]) -> tuple[str, dict]:
+    """Markdown of the measured mean ± std tables and the facts the reading refers to."""
+    parts, facts = [], {}
+    for ood in ood_refs:
+        lt = _measured(tables, "layers", id_ref, ood)
+        mt = _measured(tables, "methods", id_ref, ood)
+        n_runs = int(mt["n_runs"].iloc[0]) if "n_runs" in mt else 1
+        stds = [[float(r.get(f"{m}_std", 0.0)) for m in METRICS] for _, r in lt.iterrows()]
+        parts.append(f"**Per layer (i2i, mean aggregate): ID {id_ref}, OOD {ood}** — mean ± std over {n_runs} seeds, "
+                     f"n_id = {int(lt['n_id'].iloc[0])}, n_ood = {int(lt['n_ood'].iloc[0])} per seed\n\n"
+                     + _grid(_header(), list(lt["row"]), [[float(r[m]) for m in METRICS] for _, r in lt.iterrows()], stds))
+        rows = []
+        for det in SEED_METHODS:
+            sel = mt[(mt["detector"] == det) & ~mt["variant"].isin(["nll"])] if det == "lr" else mt[mt["detector"] == det]
+            if len(sel):
+                rows.append((det, sel.iloc[0]))
+        others = mt[~mt["detector"].isin(SEED_METHODS)]
+        rows += [(f"{r['detector']} ({r['variant']})", r) for _, r in others.iterrows()]
+        nll = mt[(mt["detector"] == "lr") & (mt["variant"] == "nll")]
+        if len(nll):
+            rows.append(("lr (nll, no regret)", nll.iloc[0]))
+        labels = [METHOD_LABEL.get(k, k) for k, _ in rows]
+        parts.append(f"**Per method: ID {id_ref}, OOD {ood}** — mean ± std over {n_runs} seeds\n\n"
+                     + _grid(_header(), labels, [[float(r[m]) for m in METRICS] for _, r in rows],
+                             [[float(r.get(f"{m}_std", 0.0)) for m in METRICS] for _, r in rows]))
+        seed_rows = {k: r for k, r in rows if k in SEED_METHODS}
+        base = {k: r for k, r in seed_rows.items() if k != "i2i"}
+        best_base = min(base, key=lambda k: base[k]["FPR"]) if base else None
+        facts[ood] = {
+            "best_layer_auroc": str(lt.loc[lt["AUROC"].idxmax(), "row"]),
+            "best_layer_fpr": str(lt.loc[lt["FPR"].idxmin(), "row"]),
+            "x3_auroc": float(lt.loc[lt["row"] == "X3", "AUROC"].iloc[0]) if (lt["row"] == "X3").any() else None,
+            "i2i_auroc": float(seed_rows["i2i"]["AUROC"]) if "i2i" in seed_rows else None,
+            "i2i_fpr": float(seed_rows["i2i"]["FPR"]) if "i2i" in seed_rows else None,
+            "best_baseline_by_fpr": best_base,
+            "best_baseline_fpr": float(base[best_base]["FPR"]) if best_base else None,
+            "best_baseline_auroc": max((float(r["AUROC"]) for r in base.values()), default=None),
+            "i2i_beats_all_baselines_auroc": bool("i2i" in seed_rows and all(
+                float(seed_rows["i2i"]["AUROC"]) > float(r["AUROC"]) for r in base.values())),
+        }
+    return "\n\n".join(parts), facts
+
+
+def depth_table(runs: list[Path]) -> str:
+    frames = []
+    for run in runs:
+        path = run / "tables" / "depth.csv"
+        if path.is_file():
+            frames.append(pd.read_csv(path))
+    if not frames:
+        return "(no depth tables)"
+    df = pd.concat(frames)
+    cols = ["abs_rel", "sq_rel", "rmse", "rmse_log", "a1"]
+    g = df.groupby("split", sort=False)[cols]
+    mean, std = g.mean(), g.std(ddof=1).fillna(0.0)
+    lines = ["| split | abs_rel | sq_rel | rmse (m) | rmse_log | a1 (%) |", "| --- |" + " ---: |" * len(cols)]
+    for split in mean.index:
+        lines.append(f"| {split} | " + " | ".join(
+            f"{mean.loc[split, c]:.3f} ± {std.loc[split, c]:.3f}" if c != "a1" else
+            f"{mean.loc[split, c]:.1f} ± {std.loc[split, c]:.1f}" for c in cols) + " |")
+    return "\n".join(lines)
+
+
+def stage_table(runs: list[Path]) -> str:
+    rows = {}
+    for run in runs:
+        for marker in sorted((run / "stages").glob("*.json")):
+            rec = json.loads(marker.read_text())
+            rows.setdefault(marker.stem, []).append(float(rec.get("seconds", np.nan)))
+    head = [s for s in ("data", "mde", "extract", "depth", "i2i") if s in rows]
+    tail = [s for s in ("score", "report") if s in rows]
+    order = head + sorted(s for s in rows if s not in head and s not in tail) + tail
+    lines = ["| stage | " + " | ".join(r.name for r in runs) + " |", "| --- |" + " ---: |" * len(runs)]
+    totals = np.zeros(len(runs))
+    for stage in order:
+        vals = rows[stage] + [np.nan] * (len(runs) - len(rows[stage]))
+        totals += np.nan_to_num(vals)
+        lines.append(f"| {stage} | " + " | ".join(f"{v:.0f}" for v in vals) + " |")
+    lines.append("| **total** | " + " | ".join(f"**{t:.0f}** ({t / 60:.1f} min)" for t in totals) + " |")
+    return "\n".join(lines)
+
+
+def generate(out: Path, seeds: list[int], size: str, doc: Path, *, run: bool = True, quiet: bool = True) -> dict:
+    """Run (or reuse) the seeds, write the runs tables and the generated block of ``doc``."""
+    from dsdtool.config import ReportTablesConfig
+    from dsdtool.report.tables import write_tables
+
+    runs = run_seeds(out, seeds, size, quiet=quiet) if run else [out / f"seed{s}" for s in seeds]
+    summary = json.loads((runs[0] / "summary.json").read_text())
+    id_ref, ood_refs = summary["id"], summary["ood"]
+    ds = id_ref.split(":")[0]
+    write_tables(ReportTablesConfig(
+        out=out / "tables", runs=tuple(r / "scores.csv" for r in runs), id_ref=(ds, id_ref.split(":")[1]),
+        ood_refs=tuple((ds, o.split(":")[1]) for o in ood_refs), layer=3), quiet=quiet)
+    measured, facts = measured_tables(out / "tables", id_ref, ood_refs)
+    cfg = json.loads((runs[0] / "config.json").read_text())
+    seeds_txt = ",".join(str(s) for s in seeds)
+    block = "\n\n".join([
+        BEGIN,
+        f"Generated from `{out}` by `python -m dsdtool.report.reproduction --out {out} --seeds {seeds_txt} "
+        f"--size {size}` (`make reproduction`); demo config of seed {seeds[0]}: detectors "
+        f"{', '.join(cfg['detectors'])}, layers {', '.join(cfg['layers'])}.",
+        "### Published (seed 000)",
+        published_tables(),
+        f"### Measured on the synthetic driving benchmark (`dsdtool demo --size {size}`, seeds {seeds_txt})",
+        measured,
+        "### The demo MDE's depth per split (no scaling; mean ± std over seeds)",
+        depth_table(runs),
+        "### Stage seconds per seed",
+        stage_table(runs),
+        "### Facts the reading refers to (computed from the tables above)",
+        "```json\n" + json.dumps(facts, indent=1) + "\n```",
+        END,
+    ])
+    text = doc.read_text() if doc.is_file() else f"# Reproduction report\n\n{BEGIN}\n{END}\n"
+    if BEGIN not in text or END not in text:
+        raise DsdError(f"{doc}: no GENERATED markers; add the lines {BEGIN!r} and {END!r} where the tables go")
+    head, rest = text.split(BEGIN, 1)
+    tail = rest.split(END, 1)[1]
+    tmp = doc.with_suffix(".md.tmp")
+    tmp.write_text(head + block + tail)
+    tmp.replace(doc)
+    return facts
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m dsdtool.report.reproduction", description=__doc__.split("\n\n")[0])
+    p.add_argument("--out", type=Path, default=Path("repro_out"), help="folder of the per-seed demo runs")
+    p.add_argument("--seeds", default="0,1,2", help="comma list of seeds")
+    p.add_argument("--size", default="small", help="demo size (tiny, small, paper)")
+    p.add_argument("--doc", type=Path, default=Path("docs/reproduction.md"), help="Markdown file to update")
+    p.add_argument("--no-run", action="store_true", help="only rebuild the tables and the doc from finished runs")
+    a = p.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    try:
+        seeds = [int(s) for s in a.seeds.split(",") if s.strip()]
+        facts = generate(a.out, seeds, a.size, a.doc, run=not a.no_run)
+    except (DsdError, ValueError) as exc:
+        print(f"error: {exc}")
+        return 2
+    print(json.dumps(facts, indent=1))
+    print(f"updated {a.doc}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

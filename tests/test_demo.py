@@ -1,0 +1,158 @@
+"""`dsdtool demo`: the whole evaluation end to end on the tiny preset, its resume, its refusals."""
+
+from __future__ import annotations
+
+import json
+
+import pandas as pd
+import pytest
+from typer.testing import CliRunner
+
+from dsdtool.cli import app
+from dsdtool.config import DemoConfig
+from dsdtool.demo import CONDITIONS, PRESETS
+from dsdtool.errors import ConfigError
+
+runner = CliRunner()
+
+
+@pytest.fixture(scope="module")
+def demo_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("demo") / "out"
+    args = ["--quiet", "demo", "--out", str(out), "--size", "tiny", "--detectors", "i2i,vae,lr", "--workers", "1"]
+    first = runner.invoke(app, args)
+    assert first.exit_code == 0, first.output
+    scores_before = (out / "scores.csv").read_bytes()
+    second = runner.invoke(app, args)
+    return out, first, second, scores_before
+
+
+def test_demo_writes_every_output(demo_run):
+    out, first, _, _ = demo_run
+    for rel in ("config.json", "summary.json", "scores.csv", "mde/encoder.pth", "mde/depth.pth",
+                "tables/tables.md", "tables/depth.csv", "models/i2i/X3/weights.pt"):
+        assert (out / rel).is_file(), rel
+    pngs = list((out / "plots").rglob("*.png"))
+    assert pngs and all(p.stat().st_size > 1000 for p in pngs)
+    cfg = json.loads((out / "config.json").read_text())
+    assert cfg["size"] == "tiny" and cfg["detectors"] == ["i2i", "vae", "lr"]
+    # split names say what they hold; every detector scored every test split
+    scores = pd.read_csv(out / "scores.csv")
+    want = {f"test_{c}" for c in CONDITIONS["driving"]} | {f"test_fog_b{b:g}" for b in PRESETS["tiny"]["fog_betas"]}
+    assert want <= set(scores["split"])
+    assert set(scores["detector"]) == {"i2i", "vae", "lr"}
+    per = scores.groupby(["detector", "variant", "split"]).size()
+    assert (per == PRESETS["tiny"]["test_frames"]).loc[:, :, "test_clear"].all()
+
+
+def test_demo_prints_table_s1_and_s2_analogues(demo_run):
+    out, first, _, _ = demo_run
+    text = first.output
+    for ood in ("test_fog", "test_night", "test_rain", "test_domain"):
+        assert f"OOD kitti:{ood}" in text
+    assert "| X0 |" in text and "| X4 |" in text  # per-layer rows (Table S1)
+    assert "| i2i | X3-mean |" in text and "| vae | l2 |" in text  # per-method rows (Table S2)
+    layers = pd.read_csv(out / "tables" / "ood_layers__kitti-test_clear__kitti-test_fog.csv")
+    assert list(layers["variant"]) == [f"X{i}-mean" for i in range(5)]
+    assert layers["AUROC"].between(0, 1).all() and layers["AUROC"].notna().all()
+
+
+def test_demo_rerun_reuses_every_stage(demo_run):
+    out, _, second, scores_before = demo_run
+    assert second.exit_code == 0, second.output
+    summary = json.loads((out / "summary.json").read_text())
+    assert set(summary["stage_seconds"]) >= {"data", "mde", "extract", "i2i", "baselines", "score", "report"}
+    assert all(v == 0.0 for v in summary["stage_seconds"].values())
+    assert summary["stage_seconds_when_run"]["mde"] > 0 and "stage seconds when they ran" in second.output
+    assert (out / "scores.csv").read_bytes() == scores_before
+
+
+@pytest.mark.parametrize("args, field", [
+    (["--size", "huge"], "--size"),
+    (["--detectors", "i2i,nope"], "--detectors"),
+    (["--detectors", "i2i,i2i"], "--detectors"),
+    (["--world", "moon"], "--world"),
+    (["--layer", "7"], "--layer"),
+])
+def test_demo_bad_options_fail_before_any_work(tmp_path, args, field):
+    r = runner.invoke(app, ["demo", "--out", str(tmp_path / "o"), *args])
+    assert r.exit_code == 2, r.output
+    assert field in r.output and "Traceback" not in r.output
+    assert not (tmp_path / "o").exists()
+
+
+def test_default_detectors_are_the_seed_set():
+    assert DemoConfig().detectors == ("i2i", "vae", "lr", "ssd", "ts")
+    with pytest.raises(ConfigError, match="layers"):
+        DemoConfig(layers=("X9",))
+
+
+def test_stage_markers_reuse_redo_and_keep_partial_work(tmp_path):
+    from dsdtool.demo import _Stages
+
+    out = tmp_path / "o"
+    product = out / "models" / "x"
+    calls = []
+
+    def fn(tag):
+        def run():
+            calls.append(tag)
+            product.mkdir(parents=True, exist_ok=True)
+            (product / f"{tag}.txt").write_text(tag)
+            return {"tag": tag}
+        return run
+
+    st = _Stages(out)
+    assert st.run("fit", fn("a"), index=1, total=1, key={"epochs": 1}, outputs=[product]) == {"tag": "a"}
+    # same options: reused, nothing runs
+    assert _Stages(out).run("fit", fn("b"), index=1, total=1, key={"epochs": 1}, outputs=[product]) == {"tag": "a"}
+    assert calls == ["a"]
+    # other options: the stale outputs go, the stage runs again
+    assert _Stages(out).run("fit", fn("c"), index=1, total=1, key={"epochs": 2}, outputs=[product]) == {"tag": "c"}
+    assert calls == ["a", "c"] and sorted(p.name for p in product.iterdir()) == ["c.txt"]
+    # a stage killed midway leaves no marker: its partial outputs stay for its own resume
+    (out / "stages" / "fit.json").unlink()
+    _Stages(out).run("fit", fn("d"), index=1, total=1, key={"epochs": 3}, outputs=[product])
+    assert sorted(p.name for p in product.iterdir()) == ["c.txt", "d.txt"]
+    # the fingerprint of a stage chains into the stages that read it
+    s1, s2 = _Stages(tmp_path / "p"), _Stages(tmp_path / "q")
+    s1.run("up", lambda: 1, index=1, total=2, key={"k": 1})
+    s2.run("up", lambda: 1, index=1, total=2, key={"k": 2})
+    assert s1.fps["up"] != s2.fps["up"]
+
+
+def test_reproduction_report_from_finished_runs(demo_run, tmp_path):
+    import shutil
+
+    import numpy as np
+
+    from dsdtool.report.reproduction import BEGIN, END, generate, main
+
+    out, _, _, _ = demo_run
+    runs = tmp_path / "runs"
+    for s in (0, 1):
+        dst = runs / f"seed{s}"
+        dst.mkdir(parents=True)
+        for name in ("summary.json", "config.json", "scores.csv"):
+            shutil.copy(out / name, dst / name)
+        shutil.copytree(out / "stages", dst / "stages")
+        shutil.copytree(out / "tables", dst / "tables")
+    # a second "seed": the same run with its scores jittered, so the std is not zero
+    df = pd.read_csv(runs / "seed1" / "scores.csv")
+    df["score"] = df["score"] + np.random.default_rng(1).normal(0, df["score"].std(), len(df))
+    df.to_csv(runs / "seed1" / "scores.csv", index=False)
+    doc = tmp_path / "reproduction.md"
+    doc.write_text(f"# Reproduction\n\nreading before\n\n{BEGIN}\nold\n{END}\n\nreading after\n")
+    facts = generate(runs, [0, 1], "tiny", doc, run=False)
+    text = doc.read_text()
+    assert "reading before" in text and "reading after" in text and "\nold\n" not in text
+    assert "| X3 | **36.01** | **13.34** | **93.90** | **94.65** | **92.13** |" in text  # seed 000, DDAD
+    assert "Per layer (i2i, mean aggregate): ID kitti:test_clear, OOD kitti:test_domain" in text
+    assert " ± " in text and "n/a" in text  # mean ± std cells; the illegible published row
+    assert set(facts) == {f"kitti:test_{c}" for c in ("fog", "night", "rain", "domain")}
+    assert facts["kitti:test_fog"]["best_layer_auroc"] in {f"X{i}" for i in range(5)}
+    # a doc without the markers is refused with a one-line error, and left as it was
+    bad = tmp_path / "bad.md"
+    bad.write_text("# no markers\n")
+    assert main(["--out", str(runs), "--seeds", "0,1", "--doc", str(bad), "--no-run"]) == 2
+    assert bad.read_text() == "# no markers\n"
