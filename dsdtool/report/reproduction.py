@@ -276,10 +276,10 @@ def main(argv: list[str] | None = None) -> int:
         seeds = [int(s) for s in a.seeds.split(",") if s.strip()]
         facts = generate(a.out, seeds, a.size, a.doc, run=not a.no_run)
     except (DsdError, ValueError) as exc:
-        print(f"error: {exc}")
+        log.error("%s", exc)
         return 2
-    print(json.dumps(facts, indent=1))
-    print(f"updated {a.doc}")
+    log.info("facts: %s", json.dumps(facts))
+    log.info("updated %s", a.doc)
     return 0
 
 
