@@ -587,54 +587,18 @@ def iso_noise(image, severity, rng, depth_m=None):
     return _u8(x + _normal(rng, ISO_GAUSS[severity - 1], x.shape))
 
 
-@functools.lru_cache(maxsize=16)
-def _box_ranges(n_in: int, n_out: int) -> tuple[np.ndarray, np.ndarray]:
-    """[lo, hi) input ranges of Pillow's BOX reduction: the input pixels whose centres fall in each box.
-
-    Pillow weights input j of output i by box((j + 0.5 - centre_i) / s), centre_i = (i + 0.5) s,
-    s = n_in / n_out, box(x) = 1 on (-0.5, 0.5]; the kept pixels form one run, averaged equally.
-    """
-    scale = n_in / n_out
-    fs = max(scale, 1.0)
-    lo = np.empty(n_out, np.int64)
-    hi = np.empty(n_out, np.int64)
-    for i in range(n_out):
-        centre = (i + 0.5) * scale
-        a, b = max(int(centre - fs / 2 + 0.5), 0), min(int(centre + fs / 2 + 0.5), n_in)
-        j = np.arange(a, b)
-        x = (j - centre + 0.5) / fs
-        keep = j[(x > -0.5) & (x <= 0.5)]
-        lo[i], hi[i] = (keep[0], keep[-1] + 1) if len(keep) else (a, max(a + 1, b))
-    return lo, hi
-
-
-def _box_axis(x: np.ndarray, n_out: int, axis: int) -> np.ndarray:
-    """Box-average ``x`` (uint8) along ``axis`` to ``n_out`` samples, rounded half up like Pillow."""
-    lo, hi = _box_ranges(x.shape[axis], n_out)
-    n = hi - lo
-    shape = [1] * x.ndim
-    shape[axis] = n_out
-    total = np.zeros(x.shape[:axis] + (n_out,) + x.shape[axis + 1:], np.float32)
-    # The runs are short (at most ceil(1/c) + 1 pixels), so sum them tap by tap.
-    for k in range(int(n.max())):
-        v = np.take(x, np.minimum(lo + k, x.shape[axis] - 1), axis=axis).astype(np.float32)
-        if (n <= k).any():
-            v *= (n > k).reshape(shape)
-        total += v
-    return np.floor(total / n.reshape(shape).astype(np.float32) + 0.5).astype(np.uint8)
-
-
-def _box_resize(image: np.ndarray, w_out: int, h_out: int) -> np.ndarray:
-    """Pillow's ``resize(..., Image.BOX)`` of a uint8 image: horizontal pass, 8-bit rounding, vertical pass."""
-    return _box_axis(_box_axis(image, w_out, axis=1), h_out, axis=0)
-
-
 def pixelate(image, severity, rng, depth_m=None):
-    """Box-average down by c, nearest-neighbour back up (imagecorruptions: PIL BOX then NEAREST)."""
+    """Box-average down by c, nearest-neighbour back up (imagecorruptions: PIL BOX then NEAREST).
+
+    Pillow's own filters (Pillow comes with matplotlib): exact by construction, and about 3x
+    faster than the NumPy re-implementation of its box ranges and rounding used before.
+    """
+    from PIL import Image
+
     h, w = image.shape[:2]
     c = PIXELATE_FACTOR[severity - 1]
-    small = np.ascontiguousarray(_box_resize(image, max(1, int(w * c)), max(1, int(h * c))))
-    return cv2.resize(small, (w, h), interpolation=cv2.INTER_NEAREST_EXACT)
+    small = Image.fromarray(np.ascontiguousarray(image)).resize((max(1, int(w * c)), max(1, int(h * c))), Image.BOX)
+    return np.array(small.resize((w, h), Image.NEAREST))  # a writable copy
 
 
 def jpeg_compression(image, severity, rng, depth_m=None):
