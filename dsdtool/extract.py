@@ -33,6 +33,7 @@ from dsdtool.cache import (
     shard_rows,
 )
 from dsdtool.config import ExtractConfig
+from dsdtool.data.base import split_name
 from dsdtool.errors import CacheError, DatasetError
 from dsdtool.models.monodepth2 import (
     GT_RESIZE,
@@ -47,16 +48,6 @@ from dsdtool.prefetch import prefetch
 from dsdtool.progress import bar
 
 log = logging.getLogger(__name__)
-
-
-def split_name(split) -> str:
-    """The cache's split name: a bundled name as is, a split-file path by its stem, None = 'all'."""
-    if split is None:
-        return "all"
-    s = str(split)
-    if "/" in s or "\\" in s or s.endswith(".txt"):
-        return Path(s).stem
-    return s
 
 
 @dataclass

@@ -194,6 +194,17 @@ def bundled_splits_dir() -> Path:
     return here.parents[2] / "datasets" / "splits"
 
 
+def split_name(split) -> str:
+    """The name a split goes by in caches and copies: a bundled name as is, a split-file path by its
+    stem, None = 'all'."""
+    if split is None:
+        return "all"
+    s = str(split)
+    if "/" in s or "\\" in s or s.endswith(".txt"):
+        return Path(s).stem
+    return s
+
+
 def read_split_file(path: Path) -> list[tuple[int, str]]:
     """The non-blank, non-comment (``#``) lines of a split file as (1-based line number, text)."""
     path = Path(path)

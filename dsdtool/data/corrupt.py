@@ -727,16 +727,6 @@ LINK_MODES = ("hard", "symlink", "copy")
 _SAVE_EVERY_S = 5.0
 
 
-def split_label(split) -> str:
-    """The split's name as ``dsdtool extract`` names caches: bundled name as is, a file by its stem, None = all."""
-    if split is None:
-        return "all"
-    s = str(split)
-    if "/" in s or "\\" in s or s.endswith(".txt"):
-        return Path(s).stem
-    return s
-
-
 @dataclass(frozen=True)
 class CorruptTarget:
     """One corrupted copy: its root, the split file to open it with, and what was written."""
@@ -1047,7 +1037,7 @@ def corrupt_dataset(name: str, root, split, corruption, severity, out, seed: int
     Returns a :class:`CorruptResult`; the source is never modified.
     """
     from dsdtool.config import DatasetsCorruptConfig, to_dict, write_config
-    from dsdtool.data.base import open_dataset
+    from dsdtool.data.base import open_dataset, split_name
     from dsdtool.progress import bar
 
     cfg = DatasetsCorruptConfig(
@@ -1064,7 +1054,7 @@ def corrupt_dataset(name: str, root, split, corruption, severity, out, seed: int
     keys = list(ds.keys)
     if not keys:
         raise DatasetError(f"{cfg.root}: split {cfg.split!r} of {cfg.name} has no samples")
-    label = split_label(cfg.split if cfg.split is not None else getattr(ds, "split", None))
+    label = split_name(cfg.split if cfg.split is not None else getattr(ds, "split", None))
     jobs = [(c, s) for c in cfg.corruptions for s in cfg.severities]
     nested = len(jobs) > 1
     identity = {"dataset": cfg.name, "source_root": str(src), "split": cfg.split, "seed": cfg.seed,
@@ -1223,6 +1213,6 @@ def _write_index(out_dir: Path, results: Sequence[CorruptTarget]) -> Path:
 __all__ = [
     "CORRUPTIONS", "DETERMINISTIC", "GROUPS", "SEVERITIES", "CorruptResult", "CorruptTarget", "atmospheric_light",
     "corrupt", "corrupt_dataset", "fill_depth", "frost_texture", "glass_shuffle", "motion_kernel",
-    "parse_corruptions", "parse_severities", "plasma_fractal", "sample_seed", "split_label",
+    "parse_corruptions", "parse_severities", "plasma_fractal", "sample_seed",
 ]
 
