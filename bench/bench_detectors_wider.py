@@ -19,7 +19,6 @@ import logging
 import os
 import sys
 import tempfile
-import time
 from pathlib import Path
 
 import numpy as np
@@ -36,28 +35,14 @@ from dsdtool.detectors.log import LogDetector  # noqa: E402
 from dsdtool.detectors.post import PostDetector  # noqa: E402
 from dsdtool.models import Monodepth2, load_mde, save_monodepth2  # noqa: E402
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from bench_detectors import timed  # noqa: E402  (same DSD_BENCH_DEVICE sync)
+
 QUICK = os.environ.get("DSD_BENCH_QUICK") == "1"
 DEVICE = os.environ.get("DSD_BENCH_DEVICE", "cpu")
 H, W = 96, 320
 LAYERS = ("X0", "stem", "X1", "X2", "X3", "X4")
 BATCH = 16
-
-
-def sync():
-    if DEVICE.startswith("cuda"):
-        torch.cuda.synchronize()
-
-
-def timed(fn, repeat: int) -> float:
-    fn()  # warm-up
-    sync()
-    best = float("inf")
-    for _ in range(repeat):
-        t0 = time.perf_counter()
-        fn()
-        sync()
-        best = min(best, time.perf_counter() - t0)
-    return best
 
 
 def make_cache(folder: Path, n: int):

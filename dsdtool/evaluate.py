@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+from pathlib import Path
 
 import pandas as pd
 
@@ -43,21 +44,28 @@ def ood_table(df: pd.DataFrame, id_ref, ood_refs, *, convention: str = "dsdtool"
     return pd.DataFrame(out, columns=list(OOD_TABLE_COLUMNS))
 
 
+def write_table(table: pd.DataFrame, cfg, name: str) -> Path:
+    """Write ``table`` to ``cfg.out``: a ``.csv`` path as is, otherwise a folder holding ``name``
+    and the command's config.json; atomically (temp file, then rename)."""
+    out = Path(cfg.out)
+    if out.suffix.lower() != ".csv":
+        out.mkdir(parents=True, exist_ok=True)
+        write_config(cfg, out)
+        out = out / name
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_suffix(".csv.tmp")
+    table.to_csv(tmp, index=False, float_format="%.6f")
+    tmp.replace(out)
+    return out
+
+
 def eval_ood(cfg: EvalOODConfig) -> pd.DataFrame:
     """Run ``eval ood``: read the scores, compute the table, write it to ``cfg.out`` if set."""
     df = read_scores(cfg.scores)
     table = ood_table(df, cfg.id_ref, cfg.ood_refs, convention=cfg.convention,
                       detector=cfg.detector, source=cfg.scores)
     if cfg.out is not None:
-        out = cfg.out
-        if out.suffix.lower() != ".csv":
-            out.mkdir(parents=True, exist_ok=True)
-            write_config(cfg, out)
-            out = out / "ood_metrics.csv"
-        out.parent.mkdir(parents=True, exist_ok=True)
-        tmp = out.with_suffix(".csv.tmp")
-        table.to_csv(tmp, index=False, float_format="%.6f")
-        tmp.replace(out)
+        write_table(table, cfg, "ood_metrics.csv")
     return table
 
 
@@ -170,13 +178,5 @@ def eval_depth(cfg) -> pd.DataFrame:
     """Run ``eval depth``: the per-image + mean table, written to ``cfg.out`` (CSV file or folder) if set."""
     table = depth_table(cfg)
     if cfg.out is not None:
-        out = cfg.out
-        if out.suffix.lower() != ".csv":
-            out.mkdir(parents=True, exist_ok=True)
-            write_config(cfg, out)
-            out = out / "depth_metrics.csv"
-        out.parent.mkdir(parents=True, exist_ok=True)
-        tmp = out.with_suffix(".csv.tmp")
-        table.to_csv(tmp, index=False, float_format="%.6f")
-        tmp.replace(out)
+        write_table(table, cfg, "depth_metrics.csv")
     return table
