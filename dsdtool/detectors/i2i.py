@@ -253,17 +253,13 @@ class I2IDetector(Detector):
             G.eval()
         parts: dict[str, list[np.ndarray]] = {a: [] for a in cfg.aggregations}
         writer = maps.child(layer) if maps is not None else None
-        scale = self.disp_scale
         with torch.no_grad(), bar(f"score i2i {layer}", cache.n, quiet=quiet) as b:
             for rows, data in cache.iter_batches([layer, "disp"], batch_size):
                 x = torch.from_numpy(data[layer]).to(device)
                 disp = torch.from_numpy(data["disp"]).to(device)
                 if pix2pix_mode:
                     torch.manual_seed(int(seed) * 1_000_003 + int(rows[0]))
-                out = G(self._prep(x))
-                if out.shape[1] > 1:  # a 3-channel published generator: its grey value
-                    out = out.mean(dim=1, keepdim=True)
-                pred = (out + 1.0) / 2.0 * scale
+                pred = self._to_disp(G(self._prep(x)))
                 err = (disp - pred).abs()[:, 0]
                 err_np = err.float().cpu().numpy()
                 for a, v in aggregate(err_np.reshape(err_np.shape[0], -1), cfg.aggregations).items():
@@ -276,6 +272,12 @@ class I2IDetector(Detector):
         G.cpu()
         return {f"{layer}-{a}": np.concatenate(v) if v else np.zeros(0) for a, v in parts.items()}
 
+    def _to_disp(self, out: torch.Tensor) -> torch.Tensor:
+        """Generator output in [-1, 1] -> disparity: a 3-channel (published) output by its grey value."""
+        if out.shape[1] > 1:
+            out = out.mean(dim=1, keepdim=True)
+        return (out + 1.0) / 2.0 * self.disp_scale
+
     @property
     def disp_scale(self) -> float:
         """s of the target normalisation (1.0 for models saved before it, and published files)."""
@@ -287,8 +289,7 @@ class I2IDetector(Detector):
             raise CheckpointError(f"{self.name}: no generator weights loaded")
         G = self.generator.to(device).eval()
         with torch.no_grad():
-            out = G(self._prep(x.to(device)))
-        return ((out.mean(dim=1, keepdim=True) if out.shape[1] > 1 else out) + 1.0) / 2.0 * self.disp_scale
+            return self._to_disp(G(self._prep(x.to(device))))
 
     # --- state -----------------------------------------------------------------------------
 
