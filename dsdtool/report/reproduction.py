@@ -20,13 +20,20 @@ import numpy as np
 import pandas as pd
 
 from dsdtool.errors import DsdError
+from dsdtool.report.tables import (
+    LOWER_IS_BETTER,
+    OOD_COLUMNS,
+    _marks,
+    _wrap,
+    markdown_grid,
+    pair_name,
+)
 
 log = logging.getLogger(__name__)
 
 BEGIN = "<!-- BEGIN GENERATED: python -m dsdtool.report.reproduction -->"
 END = "<!-- END GENERATED -->"
-METRICS = ("FPR", "DTERR", "AUROC", "AUIN", "AUOUT")
-LOWER_BETTER = {"FPR": True, "DTERR": True, "AUROC": False, "AUIN": False, "AUOUT": False}
+METRICS = OOD_COLUMNS
 
 # Seed 000 (KITTI RAW as D_in), values in %: FPR, DTERR, AUROC, AUIN, AUOUT.
 PUBLISHED_S1 = {
@@ -81,41 +88,22 @@ def run_seeds(out: Path, seeds: list[int], size: str, world: str = "driving", qu
     return runs
 
 
-def _marks(values: list[float | None], lower: bool) -> list[str]:
-    vals = np.array([np.nan if v is None else v for v in values], dtype=float)
-    order = sorted({v for v in vals[np.isfinite(vals)]}, reverse=not lower)
-    best = order[0] if order else None
-    second = order[1] if len(order) > 1 else None
-    out = []
-    for v in vals:
-        out.append("best" if best is not None and v == best else "second" if second is not None and v == second else "")
-    return out
-
-
-def _cell(text: str, mark: str) -> str:
-    return f"**{text}**" if mark == "best" else f"<ins>{text}</ins>" if mark == "second" else text
-
-
-def _grid(header: list[str], labels: list[str], cells: list[list[float | None]],
-          stds: list[list[float]] | None = None) -> str:
-    """Markdown table with best/second marks per column (on the means)."""
-    lines = ["| " + " | ".join(header) + " |", "| --- |" + " ---: |" * (len(header) - 1)]
-    marks = [_marks([row[j] for row in cells], LOWER_BETTER[m]) for j, m in enumerate(METRICS)]
+def _grid(labels: list[str], cells: list[list[float | None]], stds: list[list[float]] | None = None) -> str:
+    """Markdown table of METRICS columns with best/second marks per column (on the means)."""
+    vals = np.array([[np.nan if v is None else v for v in row] for row in cells], dtype=float)
+    marks = [_marks(vals[:, j], m in LOWER_IS_BETTER) for j, m in enumerate(METRICS)]
+    rows = []
     for i, label in enumerate(labels):
-        row = []
+        row = [label]
         for j in range(len(METRICS)):
-            v = cells[i][j]
-            if v is None:
+            if cells[i][j] is None:
                 row.append("n/a")
                 continue
-            text = f"{v:.2f}" if stds is None else f"{v:.1f} ± {stds[i][j]:.1f}"
-            row.append(_cell(text, marks[j][i]))
-        lines.append(f"| {label} | " + " | ".join(row) + " |")
-    return "\n".join(lines)
-
-
-def _header() -> list[str]:
-    return ["", *(f"{m}{'↓' if LOWER_BETTER[m] else '↑'}" for m in METRICS)]
+            text = f"{vals[i, j]:.2f}" if stds is None else f"{vals[i, j]:.1f} ± {stds[i][j]:.1f}"
+            row.append(_wrap(text, marks[j][i]))
+        rows.append(row)
+    header = ["", *(f"{m}{'↓' if m in LOWER_IS_BETTER else '↑'}" for m in METRICS)]
+    return markdown_grid(header, rows, ["l"] + ["r"] * len(METRICS))
 
 
 def published_tables() -> str:
@@ -126,12 +114,12 @@ def published_tables() -> str:
             labels = rows if table is PUBLISHED_S1 else [METHOD_LABEL[r] for r in rows]
             cells = [list(values[r]) if values[r] is not None else [None] * 5 for r in rows]
             parts.append(f"**{title}, seed 000: D_in KITTI RAW, D_out {ood}**\n\n"
-                         + _grid(_header(), labels, cells))
+                         + _grid(labels, cells))
     return "\n\n".join(parts)
 
 
 def _measured(tables: Path, kind: str, id_ref: str, ood_ref: str) -> pd.DataFrame:
-    name = f"ood_{kind}__{id_ref.replace(':', '-')}__{ood_ref.replace(':', '-')}.csv"
+    name = f"ood_{kind}__{pair_name(tuple(id_ref.split(':')), tuple(ood_ref.split(':')))}.csv"
     path = tables / name
     if not path.is_file():
         raise DsdError(f"{path}: missing; run `report tables --runs ...` first (the reproduction does)")
@@ -148,7 +136,7 @@ def measured_tables(tables: Path, id_ref: str, ood_refs: list[str]) -> tuple[str
         stds = [[float(r.get(f"{m}_std", 0.0)) for m in METRICS] for _, r in lt.iterrows()]
         parts.append(f"**Per layer (i2i, mean aggregate): ID {id_ref}, OOD {ood}** — mean ± std over {n_runs} seeds, "
                      f"n_id = {int(lt['n_id'].iloc[0])}, n_ood = {int(lt['n_ood'].iloc[0])} per seed\n\n"
-                     + _grid(_header(), list(lt["row"]), [[float(r[m]) for m in METRICS] for _, r in lt.iterrows()], stds))
+                     + _grid(list(lt["row"]), [[float(r[m]) for m in METRICS] for _, r in lt.iterrows()], stds))
         rows = []
         for det in SEED_METHODS:
             sel = mt[(mt["detector"] == det) & ~mt["variant"].isin(["nll"])] if det == "lr" else mt[mt["detector"] == det]
@@ -161,7 +149,7 @@ def measured_tables(tables: Path, id_ref: str, ood_refs: list[str]) -> tuple[str
             rows.append(("lr (nll, no regret)", nll.iloc[0]))
         labels = [METHOD_LABEL.get(k, k) for k, _ in rows]
         parts.append(f"**Per method: ID {id_ref}, OOD {ood}** — mean ± std over {n_runs} seeds\n\n"
-                     + _grid(_header(), labels, [[float(r[m]) for m in METRICS] for _, r in rows],
+                     + _grid(labels, [[float(r[m]) for m in METRICS] for _, r in rows],
                              [[float(r.get(f"{m}_std", 0.0)) for m in METRICS] for _, r in rows]))
         seed_rows = {k: r for k, r in rows if k in SEED_METHODS}
         base = {k: r for k, r in seed_rows.items() if k != "i2i"}
