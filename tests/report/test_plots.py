@@ -129,6 +129,39 @@ def test_example_strip_from_score_maps(tmp_path, caplog):
     assert "no I2I disparity files" in caplog.text
 
 
+def test_example_strip_shows_the_i2i_disparity_when_the_maps_keep_it(tmp_path, caplog):
+    import cv2
+
+    cache = tmp_path / "cache" / "toy" / "test_fog.h5"
+    cache.parent.mkdir(parents=True)
+    keys = _cache(cache, "test_fog")
+    rng = np.random.default_rng(3)
+    scores = tmp_path / "scores.csv"
+    spec = {(*ID_REF, "i2i", "X3-mean"): np.linspace(0, 1, 6), (*FOG, "i2i", "X3-mean"): np.linspace(0.5, 2, 6)}
+    rows = scores_frame(spec)
+    rows.loc[rows.split == FOG[1], "key"] = keys
+    append_scores(scores, rows)
+    widths = {}
+    for with_pred in (False, True):
+        maps_dir = tmp_path / f"maps_{with_pred}"
+        writer = MapWriter(maps_dir, keys, n_png=0).child("X3")
+        pred = rng.random((len(keys), H, W)).astype(np.float32) if with_pred else None
+        writer.write(np.arange(len(keys)), rng.random((len(keys), H, W)).astype(np.float32), pred)
+        writer.close()
+        rec = {"config": {"maps": str(maps_dir), "cache": str(cache)}, "cache": str(cache), "detector": "i2i"}
+        scores.with_name(scores.name + ".runs.jsonl").write_text(json.dumps(rec) + "\n")
+        out = tmp_path / f"plots_{with_pred}"
+        caplog.clear()
+        with caplog.at_level(logging.INFO, logger="dsdtool.report"):
+            written = write_plots(ReportPlotsConfig(out=out, scores=scores, id_ref=ID_REF, ood_refs=(FOG,),
+                                                    examples=maps_dir, n_examples=2, dpi=60))
+        strip = out / "examples__toy-test_fog__i2i-X3.png"
+        assert strip in written and _is_png(strip)
+        assert ("no I2I disparity files" in caplog.text) is not with_pred
+        widths[with_pred] = cv2.imread(str(strip)).shape[1]
+    assert widths[True] > widths[False]  # one more column: image | X_N | I2I disparity | map
+
+
 def test_example_strip_skipped_not_crashed(tmp_path, caplog):
     severity_scores = tmp_path / "s.csv"
     scores_frame({(*ID_REF, "vae", "mse"): [0, 1, 2], (*NIGHT, "vae", "mse"): [1, 2, 3]}).to_csv(severity_scores, index=False)
