@@ -26,6 +26,7 @@ import time
 from pathlib import Path
 
 from dsdtool.config import DemoConfig, write_config
+from dsdtool.errors import ConfigError
 
 log = logging.getLogger(__name__)
 
@@ -146,7 +147,10 @@ def _detector_config(name: str, overrides: dict):
     cls = get_detector(name)
     base = cls().cfg
     fields = {f.name for f in dataclasses.fields(base)}
-    return dataclasses.replace(base, **{k: v for k, v in overrides.items() if k in fields})
+    unknown = sorted(set(overrides) - fields)
+    if unknown:  # a typo in PRESETS must not be dropped silently
+        raise ConfigError(f"demo preset for {name}: unknown option(s) {', '.join(unknown)}")
+    return dataclasses.replace(base, **overrides)
 
 
 def run_demo(cfg: DemoConfig, *, quiet: bool = False) -> dict:

@@ -156,3 +156,34 @@ def test_reproduction_report_from_finished_runs(demo_run, tmp_path):
     bad.write_text("# no markers\n")
     assert main(["--out", str(runs), "--seeds", "0,1", "--doc", str(bad), "--no-run"]) == 2
     assert bad.read_text() == "# no markers\n"
+
+
+def test_demo_drone_world_end_to_end(tmp_path):
+    out = tmp_path / "drone"
+    r = runner.invoke(app, ["--quiet", "demo", "--out", str(out), "--world", "drone", "--size", "tiny",
+                            "--detectors", "i2i", "--workers", "1"])
+    assert r.exit_code == 0, r.output
+    scores = pd.read_csv(out / "scores.csv")
+    assert {"test_clear", "test_fog", "test_dusk", "test_domain"} <= set(scores["split"])
+    for ood in ("test_fog", "test_dusk", "test_domain"):
+        assert f"OOD midair:{ood}" in r.output
+    assert (out / "data" / "drone_midair").is_dir()
+
+
+@pytest.mark.parametrize("size", sorted(PRESETS))
+@pytest.mark.parametrize("world", sorted(CONDITIONS))
+def test_every_preset_builds_valid_configs(size, world):
+    """A preset that only a GPU runs (paper) must not fail on a config error hours in."""
+    import dataclasses
+
+    from dsdtool.config import I2IConfig, TrainMDEConfig
+    from dsdtool.demo import _detector_config
+
+    p = PRESETS[size]
+    height, width = p[f"{world}_hw"]
+    crop = p.get("mde_crop_width")
+    TrainMDEConfig(dataset="kitti", root=".", out=".", epochs=p["mde_epochs"], lr=p["mde_lr"], height=height,
+                   width=width, batch_size=p["mde_batch"], crop_width=crop if crop and crop < width else None)
+    dataclasses.replace(I2IConfig(), **p["i2i"])
+    for name in ("vae", "lr", "ssd", "ts", "imgdec", "post", "drop", "log"):
+        _detector_config(name, p.get(name, {}))
