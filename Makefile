@@ -29,7 +29,7 @@ bench: $(STAMP)
 
 # docs/reproduction.md: the demo over seeds 0, 1, 2 (~25 min on 2 cores), then the tables
 reproduction: $(STAMP)
-	$(PY) -m dsdtool.report.reproduction --out repro_out --seeds 0,1,2 --size small
+	$(PY) -m dsdtool.reproduction --out repro_out --seeds 0,1,2 --size small
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check dsdtool tests bench

@@ -28,8 +28,12 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from dsdtool.config import I2IConfig, LRConfig, SSDConfig, TSConfig, VAEConfig  # noqa: E402
 from dsdtool.detectors import get_detector  # noqa: E402
+from dsdtool.detectors.i2i import I2IConfig
+from dsdtool.detectors.lr import LRConfig
+from dsdtool.detectors.ssd import SSDConfig
+from dsdtool.detectors.ts import TSConfig
+from dsdtool.detectors.vae import VAEConfig
 from dsdtool.models.pix2pix import (  # noqa: E402
     ConditionalDiscriminator,
     I2IGenerator,

@@ -28,11 +28,22 @@ import torch.nn.functional as F
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from dsdtool.cache import CacheSpec, CacheWriter, FeatureCache  # noqa: E402
-from dsdtool.config import DropConfig, ImgDecConfig, LogConfig, PostConfig  # noqa: E402
-from dsdtool.detectors.drop import DropDetector  # noqa: E402
-from dsdtool.detectors.imgdec import ImgDecDetector  # noqa: E402
-from dsdtool.detectors.log import LogDetector  # noqa: E402
-from dsdtool.detectors.post import PostDetector  # noqa: E402
+from dsdtool.detectors.drop import (
+    DropConfig,
+    DropDetector,  # noqa: E402
+)
+from dsdtool.detectors.imgdec import (
+    ImgDecConfig,
+    ImgDecDetector,  # noqa: E402
+)
+from dsdtool.detectors.log import (
+    LogConfig,
+    LogDetector,  # noqa: E402
+)
+from dsdtool.detectors.post import (
+    PostConfig,
+    PostDetector,  # noqa: E402
+)
 from dsdtool.models import Monodepth2, load_mde, save_monodepth2  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))

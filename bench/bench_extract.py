@@ -23,8 +23,7 @@ import numpy as np
 import torch
 
 from dsdtool.cache import FeatureCache
-from dsdtool.config import ExtractConfig
-from dsdtool.extract import extract
+from dsdtool.extract import ExtractConfig, extract
 from dsdtool.models import Monodepth2, load_mde, save_monodepth2
 
 

@@ -70,11 +70,11 @@ import numpy as np
 
 from dsdtool import __version__
 from dsdtool.errors import CacheError
+from dsdtool.features import FEATURE_NAMES
 
 log = logging.getLogger(__name__)
 
 SCHEMA = 1
-FEATURE_LAYERS = ("X0", "stem", "X1", "X2", "X3", "X4")
 TARGET_DATASETS = ("disp", "gt_depth")
 LAYER_DTYPES = ("float16", "float32")
 # The attributes whose equality makes two caches interchangeable (and a resume legitimate).
@@ -140,16 +140,16 @@ class CacheSpec:
 
     @property
     def layers(self) -> tuple[str, ...]:
-        return tuple(name for name in FEATURE_LAYERS if name in self.layer_shapes)
+        return tuple(name for name in FEATURE_NAMES if name in self.layer_shapes)
 
     @property
     def n(self) -> int:
         return self.row_stop - self.row_start
 
     def validate(self) -> None:
-        unknown = [k for k in self.layer_shapes if k not in FEATURE_LAYERS]
+        unknown = [k for k in self.layer_shapes if k not in FEATURE_NAMES]
         if unknown:
-            raise CacheError(f"layers: unknown {unknown}; choose from {', '.join(FEATURE_LAYERS)}")
+            raise CacheError(f"layers: unknown {unknown}; choose from {', '.join(FEATURE_NAMES)}")
         if not self.layer_shapes:
             raise CacheError("layers: at least one layer must be stored (e.g. --layers 0,1,2,3,4)")
         if self.dtype not in LAYER_DTYPES:
@@ -319,7 +319,7 @@ class FeatureCache:
     def _dataset(self, name: str):
         f = self._file()
         if name not in f or name == "keys":
-            if name in FEATURE_LAYERS:
+            if name in FEATURE_NAMES:
                 raise CacheError(
                     f"{self.path}: has no layer {name} (it holds {', '.join(self.layers)}); "
                     f"re-extract with --layers including {name[1:] if name.startswith('X') else name}"

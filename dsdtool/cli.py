@@ -132,8 +132,7 @@ def datasets_synth(
     quiet: Quiet = False,
 ):
     """Write the built-in synthetic datasets (driving, drone; clear and shifted) in real formats."""
-    from dsdtool.config import SynthConfig
-    from dsdtool.data.synth.build import synthesize
+    from dsdtool.data.synth.build import SynthConfig, synthesize
     from dsdtool.errors import ConfigError
 
     try:
@@ -164,9 +163,8 @@ def datasets_inspect(
     quiet: Quiet = False,
 ):
     """Check a dataset root + split: counts, resolution, ground truth present, what is missing."""
-    from dsdtool.config import DatasetsInspectConfig
     from dsdtool.data.base import coerce_options, parse_option_pairs
-    from dsdtool.data.inspect import inspect_dataset
+    from dsdtool.data.inspect import DatasetsInspectConfig, inspect_dataset
     from dsdtool.errors import DatasetError
 
     raw = parse_option_pairs(option or [])
@@ -199,9 +197,13 @@ def datasets_corrupt(
     quiet: Quiet = False,
 ):
     """Write corrupted copies of a dataset (ImageNet-C / KITTI-C families, severities 1..5) in its own format."""
-    from dsdtool.config import DatasetsCorruptConfig
     from dsdtool.data.base import coerce_options, parse_option_pairs
-    from dsdtool.data.corrupt import corrupt_dataset, parse_corruptions, parse_severities
+    from dsdtool.data.corrupt import (
+        DatasetsCorruptConfig,
+        corrupt_dataset,
+        parse_corruptions,
+        parse_severities,
+    )
 
     cfg = DatasetsCorruptConfig(
         name=name, root=root, out=out, corruptions=parse_corruptions(corruption), severities=parse_severities(severity),
@@ -247,8 +249,8 @@ def train_mde(
     quiet: Quiet = False,
 ):
     """Train the Monodepth2-architecture depth network (ResNet-18 encoder)."""
-    from dsdtool.config import TrainMDEConfig
     from dsdtool.data.base import coerce_options, parse_option_pairs
+    from dsdtool.models.train_mde import TrainMDEConfig
     from dsdtool.models.train_mde import train_mde as run
 
     options = coerce_options(dataset, parse_option_pairs(option)) if option else {}
@@ -286,9 +288,11 @@ def extract(
     quiet: Quiet = False,
 ):
     """Run the depth network over a split and cache X0..X4 and the disparity to HDF5."""
-    from dsdtool.config import ExtractConfig, parse_extract_layers, parse_shard
+    from dsdtool.configio import parse_shard
     from dsdtool.data.base import coerce_options, parse_option_pairs
+    from dsdtool.extract import ExtractConfig
     from dsdtool.extract import extract as run
+    from dsdtool.features import parse_extract_layers
 
     options = coerce_options(dataset, parse_option_pairs(option)) if option else {}
     cfg = ExtractConfig(dataset_options=tuple(sorted(options.items())), dataset=dataset, root=root, mde=mde, out=out, split=split,
@@ -322,7 +326,7 @@ def _set(options: dict, **values) -> dict:
 
 
 def _parse_hw(text: str | None, field: str):
-    from dsdtool.config import ConfigError
+    from dsdtool.errors import ConfigError
 
     if text is None:
         return None, None
@@ -366,14 +370,11 @@ def train_i2i(
     quiet: Quiet = False,
 ):
     """Fit one pix2pix image-to-image translator per chosen layer from a cache."""
-    from dsdtool.config import (
-        I2IConfig,
-        TrainI2IConfig,
-        apply_options,
-        parse_layers,
-        parse_opt_pairs,
-    )
+    from dsdtool.configio import apply_options, parse_opt_pairs
+    from dsdtool.detectors.fitting import TrainI2IConfig
     from dsdtool.detectors.fitting import train_i2i as run
+    from dsdtool.detectors.i2i import I2IConfig
+    from dsdtool.features import parse_layers
 
     options = _set(parse_opt_pairs(opt), epochs=epochs, decay_epochs=decay_epochs, batch_size=batch_size,
                    lr=lr, lambda_l1=lambda_l1, num_downs=num_downs)
@@ -413,9 +414,9 @@ def baselines_fit(
     quiet: Quiet = False,
 ):
     """Fit a baseline detector on an ID training cache."""
-    from dsdtool.config import BaselineFitConfig, apply_options, parse_opt_pairs
+    from dsdtool.configio import apply_options, parse_opt_pairs
     from dsdtool.detectors.base import get_detector
-    from dsdtool.detectors.fitting import fit_baseline
+    from dsdtool.detectors.fitting import BaselineFitConfig, fit_baseline
 
     h, w = _parse_hw(image_size, "--image-size")
     specific = {"kl_weight": ("--kl-weight", kl_weight), "latent_dim": ("--latent-dim", latent_dim),
@@ -462,8 +463,8 @@ def baselines_score(
     quiet: Quiet = False,
 ):
     """Score a cache with a fitted baseline detector (appends to scores.csv)."""
-    from dsdtool.config import ScoreConfig, parse_opt_pairs, parse_split_ref
-    from dsdtool.scoring import run_score
+    from dsdtool.configio import parse_opt_pairs, parse_split_ref
+    from dsdtool.scoring import ScoreConfig, run_score
 
     options = _set(parse_opt_pairs(opt), **_score_options(steps=steps, step_lr=step_lr, importance_samples=importance_samples))
     if options and name.value != "lr" and any(k in options for k in ("steps", "step_lr", "importance_samples")):
@@ -496,8 +497,8 @@ def score(
     quiet: Quiet = False,
 ):
     """Per-image OOD scores (and optional uncertainty maps) for a cache."""
-    from dsdtool.config import ScoreConfig, parse_opt_pairs, parse_split_ref
-    from dsdtool.scoring import run_score
+    from dsdtool.configio import parse_opt_pairs, parse_split_ref
+    from dsdtool.scoring import ScoreConfig, run_score
 
     options = _set(parse_opt_pairs(opt), test_mode=test_mode)
     cfg = ScoreConfig(cache=cache, detector=detector.value, model=model, out=out, maps=maps, maps_png=maps_png,
@@ -521,7 +522,8 @@ def eval_ood(
     out: Annotated[Path | None, typer.Option("--out", help="CSV file or folder for the table.")] = None,
 ):
     """OOD metrics (FPR95, DERR, AUROC, AUIN, AUOUT in %) per detector and variant."""
-    from dsdtool.config import EvalOODConfig, parse_split_ref
+    from dsdtool.configio import parse_split_ref
+    from dsdtool.evaluate import EvalOODConfig
     from dsdtool.evaluate import eval_ood as run
     from dsdtool.metrics.ood import CONVENTIONS, OOD_KEYS
 
@@ -558,7 +560,7 @@ def eval_depth(
     out: Annotated[Path | None, typer.Option("--out", help="CSV file (or folder) for per-image rows + the mean row.")] = None,
 ):
     """Depth metrics of a cached prediction against the cached ground truth."""
-    from dsdtool.config import DEPTH_SCALINGS, EvalDepthConfig
+    from dsdtool.evaluate import DEPTH_SCALINGS, EvalDepthConfig
     from dsdtool.evaluate import eval_depth as run
 
     factor = 1.0
@@ -601,7 +603,7 @@ def eval_stereo(
     quiet: Quiet = False,
 ):
     """Stereo metrics (EPE, D1 all/bg/fg, Thres1-3) of a matcher on a stereo dataset."""
-    from dsdtool.config import EvalStereoConfig
+    from dsdtool.stereo.evaluate import EvalStereoConfig
     from dsdtool.stereo.evaluate import eval_stereo as run
 
     if root is None:
@@ -658,8 +660,7 @@ def stereo(
     quiet: Quiet = False,
 ):
     """Disparity, depth, PLY point cloud, voxel grid and density from a rectified pair."""
-    from dsdtool.config import StereoConfig
-    from dsdtool.stereo.pipeline import run_stereo
+    from dsdtool.stereo.pipeline import StereoConfig, run_stereo
 
     cfg = StereoConfig(out=out, left=left, right=right, calib=calib, calib_format=calib_format, cameras=cameras,
                        fx=fx, fy=fy, cx=cx, cy=cy, baseline_m=baseline, dataset=dataset, root=root, split=split,
@@ -723,8 +724,8 @@ def uav_scale(
     quiet: Quiet = False,
 ):
     """Per-frame scale recovery from navigation data and matched features."""
-    from dsdtool.config import UAVScaleConfig
     from dsdtool.data.base import coerce_options, parse_option_pairs
+    from dsdtool.uav.config import UAVScaleConfig
     from dsdtool.uav.run import run_scale
 
     options = coerce_options(dataset, parse_option_pairs(option or [])) if option else {}
@@ -762,8 +763,8 @@ def uav_eval(
     quiet: Quiet = False,
 ):
     """Absolute-depth metrics and per-stage timing of the scale recovery."""
-    from dsdtool.config import UAVEvalConfig
     from dsdtool.metrics import DEPTH_KEYS
+    from dsdtool.uav.config import UAVEvalConfig
     from dsdtool.uav.evaluate import run_eval
 
     mode_list = tuple(m.strip() for m in modes.split(",") if m.strip()) if modes else ()
@@ -830,8 +831,8 @@ def report_tables(
     quiet: Quiet = False,
 ):
     """Per-layer (Table S1) and per-method (Table S2) tables, plus depth, stereo and scale."""
-    from dsdtool.config import ReportTablesConfig, parse_split_ref
-    from dsdtool.report.tables import write_tables
+    from dsdtool.configio import parse_split_ref
+    from dsdtool.report.tables import ReportTablesConfig, write_tables
 
     cfg = ReportTablesConfig(
         out=out, scores=scores, runs=tuple(Path(p) for p in _report_items(runs)),
@@ -865,8 +866,8 @@ def report_plots(
     quiet: Quiet = False,
 ):
     """ROC curves, score histograms, severity curves and example-map strips."""
-    from dsdtool.config import ReportPlotsConfig, parse_split_ref
-    from dsdtool.report.plots import write_plots
+    from dsdtool.configio import parse_split_ref
+    from dsdtool.report.plots import ReportPlotsConfig, write_plots
 
     cfg = ReportPlotsConfig(
         out=out, scores=scores, id_ref=parse_split_ref(id_, "--id") if id_ else None,
@@ -893,8 +894,7 @@ def demo(
     quiet: Quiet = False,
 ):
     """The whole DSD evaluation on the built-in synthetic data, one command (resumes on rerun)."""
-    from dsdtool.config import DemoConfig
-    from dsdtool.demo import run_demo
+    from dsdtool.demo import DemoConfig, run_demo
 
     cfg = DemoConfig(out=out, world=world, size=size, detectors=tuple(d.strip() for d in detectors.split(",") if d.strip()),
                      table_layer=layer, device=device, seed=seed, workers=workers)

@@ -23,10 +23,61 @@ import json
 import logging
 import shutil
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
-from dsdtool.config import DemoConfig, write_config
+from dsdtool.configio import write_config
+from dsdtool.detectors.base import DETECTORS, SEED_DETECTORS
 from dsdtool.errors import ConfigError
+from dsdtool.features import LAYER_NAMES
+
+DEMO_WORLDS = ("driving", "drone")
+DEMO_SIZES = ("tiny", "small", "paper")
+
+
+@dataclass(frozen=True)
+class DemoConfig:
+    """`dsdtool demo`: the whole DSD evaluation on the built-in synthetic data.
+
+    size: ``small`` (default; 320x96 driving / 128x128 drone, CPU budget <= 10 min on 2 cores),
+    ``paper`` (640x192 and the seed's epochs, for a machine with a GPU), ``tiny`` (seconds; the
+    test suite's smoke run). The per-size numbers live in ``dsdtool.demo.PRESETS``.
+    detectors: which detectors to run; the default is the seed's comparison (i2i and the four
+    baselines of Table S2), ``imgdec``, ``post``, ``drop`` and ``log`` can be added (each costs
+    minutes of CPU at size small). layers: the I2I inputs.
+    """
+
+    out: Path = Path("demo_out")
+    world: str = "driving"
+    size: str = "small"
+    detectors: tuple[str, ...] = SEED_DETECTORS
+    layers: tuple[str, ...] = ("X0", "X1", "X2", "X3", "X4")
+    table_layer: int = 3
+    device: str = "cpu"
+    seed: int = 0
+    workers: int = 2
+
+    def __post_init__(self):
+        if self.world not in DEMO_WORLDS:
+            raise ConfigError(f"--world: expected one of {', '.join(DEMO_WORLDS)}, got {self.world!r}")
+        if self.size not in DEMO_SIZES:
+            raise ConfigError(f"--size: expected one of {', '.join(DEMO_SIZES)}, got {self.size!r}")
+        if not self.detectors:
+            raise ConfigError("--detectors: give at least one detector")
+        unknown = [d for d in self.detectors if d not in DETECTORS]
+        if unknown:
+            raise ConfigError(f"--detectors: unknown detector(s) {', '.join(map(repr, unknown))}; choose from {', '.join(DETECTORS)}")
+        if len(set(self.detectors)) != len(self.detectors):
+            raise ConfigError(f"--detectors: a detector is named twice in {','.join(self.detectors)}")
+        bad = [x for x in self.layers if x not in LAYER_NAMES]
+        if bad or not self.layers:
+            raise ConfigError(f"layers: expected some of {', '.join(LAYER_NAMES)}, got {list(self.layers)}")
+        if not 0 <= self.table_layer <= 4:
+            raise ConfigError(f"--layer: expected 0..4, got {self.table_layer}")
+        if self.workers < 1:
+            raise ConfigError(f"--workers: expected >= 1, got {self.workers}")
+
+
 
 log = logging.getLogger(__name__)
 
@@ -156,26 +207,15 @@ def _detector_config(name: str, overrides: dict):
 def run_demo(cfg: DemoConfig, *, quiet: bool = False) -> dict:
     """Run the demo into ``cfg.out``; returns a summary with the table paths and Markdown."""
     from dsdtool.cache import FeatureCache
-    from dsdtool.config import (
-        BaselineFitConfig,
-        EvalDepthConfig,
-        ExtractConfig,
-        I2IConfig,
-        ReportPlotsConfig,
-        ReportTablesConfig,
-        ScoreConfig,
-        SynthConfig,
-        TrainI2IConfig,
-        TrainMDEConfig,
-    )
-    from dsdtool.data.synth.build import synthesize
-    from dsdtool.detectors.fitting import fit_baseline, train_i2i
-    from dsdtool.evaluate import eval_depth
-    from dsdtool.extract import extract
-    from dsdtool.models.train_mde import train_mde
-    from dsdtool.report.plots import write_plots
-    from dsdtool.report.tables import write_tables
-    from dsdtool.scoring import run_score
+    from dsdtool.data.synth.build import SynthConfig, synthesize
+    from dsdtool.detectors.fitting import BaselineFitConfig, TrainI2IConfig, fit_baseline, train_i2i
+    from dsdtool.detectors.i2i import I2IConfig
+    from dsdtool.evaluate import EvalDepthConfig, eval_depth
+    from dsdtool.extract import ExtractConfig, extract
+    from dsdtool.models.train_mde import TrainMDEConfig, train_mde
+    from dsdtool.report.plots import ReportPlotsConfig, write_plots
+    from dsdtool.report.tables import ReportTablesConfig, write_tables
+    from dsdtool.scoring import ScoreConfig, run_score
 
     p = PRESETS[cfg.size]
     out = Path(cfg.out)

@@ -3,14 +3,69 @@
 from __future__ import annotations
 
 import logging
+from dataclasses import dataclass
 from pathlib import Path
 
 import pandas as pd
 
-from dsdtool.config import EvalOODConfig, write_config
-from dsdtool.errors import ScoresError
+from dsdtool.configio import write_config
+from dsdtool.errors import ConfigError, ScoresError
 from dsdtool.metrics.ood import OOD_KEYS, ood_metrics
 from dsdtool.scores import read_scores, select
+
+
+@dataclass(frozen=True)
+class EvalOODConfig:
+    """`dsdtool eval ood`: OOD metrics per (detector, variant) from a scores file."""
+
+    scores: Path
+    id_ref: tuple[str, str]
+    ood_refs: tuple[tuple[str, str], ...]
+    convention: str = "dsdtool"
+    out: Path | None = None
+    detector: str | None = None
+
+
+DEPTH_SCALINGS = ("median", "none", "stereo")
+DEPTH_GT_SOURCES = ("cache", "native")
+
+
+@dataclass(frozen=True)
+class EvalDepthConfig:
+    """`dsdtool eval depth`: Monodepth2's depth metrics of a cached prediction.
+
+    scaling: "median" (per-image median ratio, monocular models), "none" (metric models),
+    "stereo" (x5.4, Monodepth2 stereo-trained weights) or a fixed factor. gt: "cache" (the
+    cached ground truth at the model resolution) or "native" (re-read from the dataset at
+    ``gt_root`` at its own resolution, the disparity resized to it as Monodepth2 does).
+    """
+
+    cache: Path
+    out: Path | None = None
+    scaling: str = "median"
+    factor: float = 1.0
+    crop: str | None = None
+    min_depth: float = 1e-3
+    max_depth: float = 80.0
+    gt: str = "cache"
+    gt_root: Path | None = None
+    dataset_options: tuple[tuple[str, object], ...] = ()  # with gt native: overrides the cached ones
+
+    def __post_init__(self):
+        if self.scaling not in (*DEPTH_SCALINGS, "factor"):
+            raise ConfigError(f"--scaling: expected median, none, stereo or a number, got {self.scaling!r}")
+        if not self.factor > 0:
+            raise ConfigError(f"--scaling: a fixed factor must be > 0, got {self.factor}")
+        if self.crop not in (None, "garg", "eigen"):
+            raise ConfigError(f"--crop: expected garg or eigen, got {self.crop!r}")
+        if not 0 <= self.min_depth < self.max_depth:
+            raise ConfigError(f"--min-depth/--max-depth: need 0 <= min < max, got {self.min_depth}, {self.max_depth}")
+        if self.gt not in DEPTH_GT_SOURCES:
+            raise ConfigError(f"--gt: expected one of {', '.join(DEPTH_GT_SOURCES)}, got {self.gt!r}")
+        if self.gt == "native" and self.gt_root is None:
+            raise ConfigError("--gt native needs --gt-root DIR (the dataset root the cache was extracted from)")
+
+
 
 log = logging.getLogger(__name__)
 

@@ -25,6 +25,7 @@ import numpy as np
 import torch
 
 from dsdtool.cache import (
+    LAYER_DTYPES,
     CacheSpec,
     CacheWriter,
     cache_path,
@@ -32,9 +33,9 @@ from dsdtool.cache import (
     shard_path,
     shard_rows,
 )
-from dsdtool.config import ExtractConfig
 from dsdtool.data.base import split_name
-from dsdtool.errors import CacheError, DatasetError
+from dsdtool.errors import CacheError, ConfigError, DatasetError
+from dsdtool.features import FEATURE_NAMES
 from dsdtool.models.monodepth2 import (
     GT_RESIZE,
     IMAGE_RESIZE,
@@ -46,6 +47,43 @@ from dsdtool.models.monodepth2 import (
 )
 from dsdtool.prefetch import prefetch
 from dsdtool.progress import bar
+
+
+@dataclass(frozen=True)
+class ExtractConfig:
+    """`dsdtool extract`: run the MDE over a split and cache the chosen layers to HDF5."""
+
+    dataset: str
+    root: Path
+    out: Path
+    mde: Path | None = None
+    split: str | None = None
+    layers: tuple[str, ...] = ("X0", "X1", "X2", "X3", "X4")
+    dtype: str = "float16"
+    batch_size: int = 8
+    workers: int = 0
+    device: str = "cpu"
+    shard: tuple[int, int] | None = None
+    merge: bool = False
+    overwrite: bool = False
+    dataset_options: tuple[tuple[str, object], ...] = ()  # loader options (-o KEY=VALUE), typed
+
+    def __post_init__(self):
+        bad = [x for x in self.layers if x not in FEATURE_NAMES]
+        if bad or not self.layers:
+            raise ConfigError(f"--layers: expected names among {', '.join(FEATURE_NAMES)}, got {list(self.layers)}")
+        if self.dtype not in LAYER_DTYPES:
+            raise ConfigError(f"--dtype: expected one of {', '.join(LAYER_DTYPES)}, got {self.dtype!r}")
+        if self.batch_size < 1:
+            raise ConfigError(f"--batch-size: expected >= 1, got {self.batch_size}")
+        if self.workers < 0:
+            raise ConfigError(f"--workers: expected >= 0, got {self.workers}")
+        if self.merge and self.shard is not None:
+            raise ConfigError("--merge and --shard: merge joins finished shards; run it without --shard")
+        if self.mde is None and not self.merge:
+            raise ConfigError("--mde: required; pass a Monodepth2 weights folder (encoder.pth + depth.pth) or a `dsdtool train-mde` output")
+
+
 
 log = logging.getLogger(__name__)
 

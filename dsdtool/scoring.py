@@ -20,19 +20,58 @@ flagged OOD when its score is above the threshold. With ``threshold_from`` the r
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import re
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
 
-from dsdtool.config import ScoreConfig, to_dict
+from dsdtool.configio import to_dict
 from dsdtool.errors import CheckpointError, ConfigError, ScoresError
 from dsdtool.metrics import threshold_at_tpr
 from dsdtool.scores import append_scores, read_scores
+
+
+@dataclass(frozen=True)
+class ScoreConfig:
+    """`dsdtool score` / `dsdtool baselines score`: per-image OOD scores of one cache.
+
+    ``options``: score-time overrides of the detector's config (e.g. LR ``steps``);
+    ``maps``: folder for per-pixel maps (i2i, ts); ``threshold_from``: an ID validation
+    scores.csv or a thresholds JSON, giving the 95 %-TPR operating point per variant.
+    """
+
+    cache: Path
+    detector: str
+    model: Path
+    out: Path
+    maps: Path | None = None
+    maps_png: int = 8
+    maps_vmax: float = 0.0
+    threshold_from: Path | None = None
+    threshold_split: tuple[str, str] | None = None
+    tpr: float = 0.95
+    options: dict = dataclasses.field(default_factory=dict)
+    device: str = "cpu"
+    batch_size: int = 16
+    seed: int = 0
+
+    def __post_init__(self):
+        if self.batch_size < 1:
+            raise ConfigError(f"--batch-size: expected >= 1, got {self.batch_size}")
+        if self.maps_png < 0:
+            raise ConfigError(f"--maps-png: expected >= 0, got {self.maps_png}")
+        if self.maps_vmax < 0:
+            raise ConfigError(f"--maps-vmax: expected >= 0 (0 = per-run 99th percentile), got {self.maps_vmax}")
+        if not 0.0 < self.tpr <= 1.0:
+            raise ConfigError(f"--tpr: expected (0, 1], got {self.tpr}")
+
+
 
 log = logging.getLogger(__name__)
 

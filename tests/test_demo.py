@@ -9,8 +9,7 @@ import pytest
 from typer.testing import CliRunner
 
 from dsdtool.cli import app
-from dsdtool.config import DemoConfig
-from dsdtool.demo import CONDITIONS, PRESETS
+from dsdtool.demo import CONDITIONS, PRESETS, DemoConfig
 from dsdtool.errors import ConfigError
 
 runner = CliRunner()
@@ -126,7 +125,7 @@ def test_reproduction_report_from_finished_runs(demo_run, tmp_path):
 
     import numpy as np
 
-    from dsdtool.report.reproduction import BEGIN, END, generate, main
+    from dsdtool.reproduction import BEGIN, END, generate, main
 
     out, _, _, _ = demo_run
     runs = tmp_path / "runs"
@@ -176,8 +175,9 @@ def test_every_preset_builds_valid_configs(size, world):
     """A preset that only a GPU runs (paper) must not fail on a config error hours in."""
     import dataclasses
 
-    from dsdtool.config import I2IConfig, TrainMDEConfig
     from dsdtool.demo import _detector_config
+    from dsdtool.detectors.i2i import I2IConfig
+    from dsdtool.models.train_mde import TrainMDEConfig
 
     p = PRESETS[size]
     height, width = p[f"{world}_hw"]

@@ -18,10 +18,9 @@ from typer.testing import CliRunner
 
 from dsdtool.cache import CacheSpec, CacheWriter, FeatureCache, cache_path
 from dsdtool.cli import app
-from dsdtool.config import EvalDepthConfig
 from dsdtool.data.base import split_name
 from dsdtool.errors import CacheError
-from dsdtool.evaluate import depth_table
+from dsdtool.evaluate import EvalDepthConfig, depth_table
 from dsdtool.extract import write_features
 from dsdtool.metrics.depth import DepthAccumulator
 from dsdtool.models import Monodepth2, load_mde, save_monodepth2

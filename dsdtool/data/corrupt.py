@@ -22,6 +22,7 @@ Everything is deterministic given the seed; no global random state is used.
 from __future__ import annotations
 
 import csv
+import dataclasses
 import errno
 import functools
 import hashlib
@@ -41,6 +42,55 @@ import numpy as np
 from scipy import ndimage
 
 from dsdtool.errors import ConfigError, DatasetError
+
+
+@dataclass(frozen=True)
+class DatasetsCorruptConfig:
+    """`dsdtool datasets corrupt`: corrupted copies of a dataset (ImageNet-C / KITTI-C families).
+
+    corruptions / severities: resolved names and levels (1..5); one pair writes ``out`` itself,
+    several write ``out/<corruption>/s<k>/``. options: typed loader options. fog_model: auto
+    (depth fog where ground truth exists), depth, or image (plasma fog). link: how the dataset
+    tree is mirrored (hard links falling back to copies, symlinks, or copies). workers: 0 =
+    corrupt in this process.
+    """
+
+    name: str
+    root: Path
+    out: Path
+    corruptions: tuple[str, ...]
+    severities: tuple[int, ...]
+    split: str | None = None
+    seed: int = 0
+    options: dict = dataclasses.field(default_factory=dict)
+    fog_model: str = "auto"
+    link: str = "hard"
+    jpeg_quality: int = 95
+    workers: int = 0
+
+    def __post_init__(self):
+        from dsdtool.data.corrupt import FOG_MODELS, LINK_MODES, check_corruption, check_severity
+
+        if not self.corruptions:
+            raise ConfigError("--corruption: expected at least one corruption (or all)")
+        for c in self.corruptions:
+            check_corruption(c)
+        if not self.severities:
+            raise ConfigError("--severity: expected at least one of 1..5 (or all)")
+        for s in self.severities:
+            check_severity(s)
+        if self.fog_model not in FOG_MODELS:
+            raise ConfigError(f"--fog-model: expected one of {', '.join(FOG_MODELS)}, got {self.fog_model!r}")
+        if self.link not in LINK_MODES:
+            raise ConfigError(f"--link: expected one of {', '.join(LINK_MODES)}, got {self.link!r}")
+        if not 1 <= self.jpeg_quality <= 100:
+            raise ConfigError(f"--jpeg-quality: expected 1..100, got {self.jpeg_quality}")
+        if self.workers < 0:
+            raise ConfigError(f"--workers: expected >= 0 (0 = in this process), got {self.workers}")
+        if self.seed < 0:
+            raise ConfigError(f"--seed: expected >= 0, got {self.seed}")
+
+
 
 log = logging.getLogger(__name__)
 
@@ -1036,7 +1086,7 @@ def corrupt_dataset(name: str, root, split, corruption, severity, out, seed: int
     "image" (plasma fog, as KITTI-C). ``workers`` > 0 corrupts in that many processes.
     Returns a :class:`CorruptResult`; the source is never modified.
     """
-    from dsdtool.config import DatasetsCorruptConfig, to_dict, write_config
+    from dsdtool.configio import to_dict, write_config
     from dsdtool.data.base import open_dataset, split_name
     from dsdtool.progress import bar
 

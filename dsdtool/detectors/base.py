@@ -28,7 +28,7 @@ from typing import Any, ClassVar, Protocol, runtime_checkable
 import numpy as np
 
 from dsdtool import __version__
-from dsdtool.config import to_dict
+from dsdtool.configio import to_dict
 from dsdtool.errors import CacheError, CheckpointError, ConfigError, ScoresError
 
 log = logging.getLogger(__name__)
@@ -50,6 +50,8 @@ DETECTORS: dict[str, str] = {
     "drop": "dsdtool.detectors.drop:DropDetector",
     "log": "dsdtool.detectors.log:LogDetector",
 }
+# The seed's Table S2 comparison: its method (i2i) and the four baselines it compares against.
+SEED_DETECTORS: tuple[str, ...] = ("i2i", "vae", "lr", "ssd", "ts")
 BASELINES: tuple[str, ...] = ("vae", "lr", "ssd", "ts", "imgdec", "post", "drop", "log")
 
 
@@ -218,7 +220,7 @@ class Detector:
         """This detector with score-time config fields replaced (only ``score_options``)."""
         if not options:
             return self
-        from dsdtool.config import apply_options
+        from dsdtool.configio import apply_options
 
         self.cfg = apply_options(self.cfg, options, allowed=self.score_options,
                                  what=f"score option for {self.name}:")

@@ -21,11 +21,55 @@ image pairs are in a feature cache).
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import torch
 
-from dsdtool.config import DropConfig
-from dsdtool.detectors.imgdec import FeatureDecoderDetector, upsampled
+from dsdtool.detectors.imgdec import (
+    DECODER_INITS,
+    WIDER_AGGREGATIONS,
+    FeatureDecoderDetector,
+    check_decoder_common,
+    upsampled,
+)
+from dsdtool.errors import ConfigError
 from dsdtool.models.imgdec import DropoutDepthDecoder
+
+
+@dataclass(frozen=True)
+class DropConfig:
+    """MC dropout (Gal & Ghahramani 2016) on a Monodepth2 decoder over frozen encoder features.
+
+    A DepthDecoder with Dropout2d(p) after every upconv (mono-uncertainty's Drop, p = 0.2),
+    trained with the L1 to the cached disparity at each scale in ``scales`` (upsampled); score =
+    per-pixel variance (unbiased) of the scale-0 disparity over ``passes`` stochastic passes
+    (reference 8), aggregated by ``mean`` and ``minmax-mean`` (the reference normalises each
+    map). ``init``: ``random`` or ``mde`` (start from the MDE's own depth.pth).
+    """
+
+    epochs: int = 20
+    batch_size: int = 12
+    lr: float = 1e-4
+    step_epochs: int = 15
+    gamma: float = 0.1
+    scales: tuple[int, ...] = (0, 1, 2, 3)
+    p: float = 0.2
+    passes: int = 8
+    init: str = "random"
+    stem: str = "auto"
+    mde: str = ""
+    aggregations: tuple[str, ...] = WIDER_AGGREGATIONS
+
+    def __post_init__(self):
+        check_decoder_common(self)
+        if not 0.0 < self.p < 1.0:
+            raise ConfigError(f"p: expected a dropout probability in (0, 1), got {self.p}")
+        if self.passes < 2:
+            raise ConfigError(f"passes: a variance needs at least 2 stochastic passes, got {self.passes}")
+        if self.init not in DECODER_INITS:
+            raise ConfigError(f"init: expected one of {', '.join(DECODER_INITS)}, got {self.init!r}")
+
+
 
 
 class DropDetector(FeatureDecoderDetector):

@@ -12,14 +12,62 @@ from __future__ import annotations
 import dataclasses
 import json
 import logging
+from dataclasses import dataclass
 from pathlib import Path
 
 import pandas as pd
 
-from dsdtool.config import BaselineFitConfig, TrainI2IConfig, to_dict, write_config
+from dsdtool.configio import to_dict, write_config
 from dsdtool.detectors.base import BASELINES, DETECTOR_FILE, get_detector, read_detector_meta
+from dsdtool.detectors.i2i import I2IConfig
 from dsdtool.detectors.training import fingerprint, remove_checkpoint
 from dsdtool.errors import CheckpointError, ConfigError
+from dsdtool.features import LAYER_NAMES
+
+
+@dataclass(frozen=True)
+class TrainI2IConfig:
+    """`dsdtool train-i2i`: one I2I per layer in ``layers`` from a training cache."""
+
+    cache: Path
+    out: Path
+    layers: tuple[str, ...] = ("X3",)
+    i2i: I2IConfig = dataclasses.field(default_factory=I2IConfig)
+    val_cache: Path | None = None
+    init_from: Path | None = None
+    tpr: float = 0.95
+    device: str = "cpu"
+    seed: int = 0
+    restart: bool = False
+
+    def __post_init__(self):
+        if not self.layers or any(x not in LAYER_NAMES for x in self.layers):
+            raise ConfigError(f"--layer: expected some of {', '.join(LAYER_NAMES)}, got {list(self.layers)}")
+        if self.init_from is not None and self.layers != ("X0",):
+            raise ConfigError("--init-from: a published pix2pix generator takes the 3-channel image: use it with --layer 0 only")
+        if not 0.0 < self.tpr <= 1.0:
+            raise ConfigError(f"--tpr: expected (0, 1], got {self.tpr}")
+
+
+@dataclass(frozen=True)
+class BaselineFitConfig:
+    """`dsdtool baselines fit NAME`: fit one baseline detector on an ID training cache."""
+
+    name: str
+    cache: Path
+    out: Path
+    detector: object = None
+    val_cache: Path | None = None
+    tpr: float = 0.95
+    device: str = "cpu"
+    seed: int = 0
+    restart: bool = False
+
+    def __post_init__(self):
+        if not 0.0 < self.tpr <= 1.0:
+            raise ConfigError(f"--tpr: expected (0, 1], got {self.tpr}")
+
+
 
 log = logging.getLogger(__name__)
 

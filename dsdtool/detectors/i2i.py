@@ -26,16 +26,18 @@ from __future__ import annotations
 
 import copy
 import logging
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
 import torch.nn.functional as F
 
-from dsdtool.config import I2IConfig
+from dsdtool.configio import check_positive
 from dsdtool.detectors.base import Detector
 from dsdtool.detectors.training import CacheBatches, TrainTask, fingerprint, run_training
-from dsdtool.errors import CheckpointError
+from dsdtool.errors import CheckpointError, ConfigError
+from dsdtool.features import LAYER_NAMES
 from dsdtool.models.pix2pix import (
     ConditionalDiscriminator,
     I2IGenerator,
@@ -44,6 +46,59 @@ from dsdtool.models.pix2pix import (
     read_pix2pix_generator,
 )
 from dsdtool.progress import bar
+
+I2I_AGGREGATIONS = ("mean", "median", "p95")
+I2I_TEST_MODES = ("eval", "pix2pix")
+I2I_DISP_SCALES = ("auto", "none")
+
+
+@dataclass(frozen=True)
+class I2IConfig:
+    """The seed method's translator (pix2pix cGAN) for one layer X_i -> X_N (disparity).
+
+    Defaults follow pix2pix / the seed: 200 epochs (100 constant + 100 linear decay), Adam
+    2e-4 beta1 0.5, lambda_L1 100, vanilla GAN, unet + basic PatchGAN, BatchNorm, dropout.
+    Deviation: batch 8 (pix2pix: 1) so the BatchNorm running statistics used at scoring
+    (test_mode "eval") match the training-time batch statistics. num_downs 0 = auto.
+    """
+
+    layer: str = "X3"
+    epochs: int = 200
+    decay_epochs: int = 100
+    batch_size: int = 8
+    lr: float = 2e-4
+    beta1: float = 0.5
+    lambda_l1: float = 100.0
+    ngf: int = 64
+    ndf: int = 64
+    n_layers_d: int = 3
+    num_downs: int = 0
+    adapter_channels: int = 64
+    dropout: bool = True
+    test_mode: str = "eval"
+    aggregations: tuple[str, ...] = I2I_AGGREGATIONS
+    disp_scale: str = "auto"  # target B = 2·clip(X_N / s, 0, 1) − 1; auto: s = p99.9 of the ID disparity
+
+    def __post_init__(self):
+        if self.layer not in LAYER_NAMES:
+            raise ConfigError(f"layer: expected one of {', '.join(LAYER_NAMES)}, got {self.layer!r}")
+        check_positive(self, "epochs", "batch_size", "lr", "ngf", "ndf", "n_layers_d", "adapter_channels")
+        check_positive(self, "decay_epochs", "lambda_l1", "num_downs", allow_zero=("decay_epochs", "lambda_l1", "num_downs"))
+        if self.decay_epochs > self.epochs:
+            raise ConfigError(f"decay_epochs: {self.decay_epochs} exceeds epochs {self.epochs}")
+        if self.num_downs and not 2 <= self.num_downs <= 8:
+            raise ConfigError(f"num_downs: expected 2..8 or 0 (auto), got {self.num_downs}")
+        if not 0.0 <= self.beta1 < 1.0:
+            raise ConfigError(f"beta1: expected [0, 1), got {self.beta1}")
+        if self.test_mode not in I2I_TEST_MODES:
+            raise ConfigError(f"test_mode: expected one of {', '.join(I2I_TEST_MODES)}, got {self.test_mode!r}")
+        if self.disp_scale not in I2I_DISP_SCALES:
+            raise ConfigError(f"disp_scale: expected one of {', '.join(I2I_DISP_SCALES)}, got {self.disp_scale!r}")
+        bad = [a for a in self.aggregations if a not in I2I_AGGREGATIONS]
+        if bad or not self.aggregations:
+            raise ConfigError(f"aggregations: expected some of {', '.join(I2I_AGGREGATIONS)}, got {list(self.aggregations)}")
+
+
 
 log = logging.getLogger(__name__)
 

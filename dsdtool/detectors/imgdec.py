@@ -21,18 +21,70 @@ the cache's ``model`` attribute, and must have the cache's sha256.
 from __future__ import annotations
 
 import logging
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
 import torch.nn.functional as F
 
-from dsdtool.config import ImgDecConfig
+from dsdtool.configio import check_positive
 from dsdtool.detectors.base import Detector
 from dsdtool.detectors.training import CacheBatches, TrainTask, fingerprint, run_training
 from dsdtool.errors import CacheError, CheckpointError, ConfigError
 from dsdtool.models.imgdec import EncoderStem, image_decoder
 from dsdtool.progress import bar
+
+WIDER_AGGREGATIONS = ("mean", "minmax-mean")
+STEM_SOURCES = ("auto", "cache", "image")
+DECODER_INITS = ("random", "mde")
+
+
+def check_decoder_common(cfg) -> None:
+    """Checks shared by the decoders trained on frozen encoder features (imgdec, drop, log)."""
+    check_positive(cfg, "epochs", "batch_size", "lr", "step_epochs", "gamma")
+    if not cfg.scales or any(s not in (0, 1, 2, 3) for s in cfg.scales) or len(set(cfg.scales)) != len(cfg.scales):
+        raise ConfigError(f"scales: expected distinct values of 0, 1, 2, 3, got {list(cfg.scales)}")
+    if 0 not in cfg.scales:
+        raise ConfigError(f"scales: must include 0 (the full-resolution output is what is scored), got {list(cfg.scales)}")
+    if cfg.stem not in STEM_SOURCES:
+        raise ConfigError(f"stem: expected one of {', '.join(STEM_SOURCES)}, got {cfg.stem!r}")
+    check_aggregations(cfg)
+
+
+def check_aggregations(cfg) -> None:
+    bad = [a for a in cfg.aggregations if a not in WIDER_AGGREGATIONS]
+    if bad or not cfg.aggregations:
+        raise ConfigError(f"aggregations: expected some of {', '.join(WIDER_AGGREGATIONS)}, got {list(cfg.aggregations)}")
+
+
+@dataclass(frozen=True)
+class ImgDecConfig:
+    """Image decoder (Hornauer et al., ICCV 2023): reconstruct the input from frozen features.
+
+    A Monodepth2-shaped decoder with a 3-channel sigmoid head per scale, fed the frozen
+    encoder's stem and X1..X4, trained with the L1 to X0 (each scale upsampled to full size, as
+    Monodepth2 does its losses). Optimiser as Monodepth2 (the paper's weights_19 = 20 epochs):
+    Adam 1e-4, batch 12, step x0.1 after 15. Score: per pixel max over RGB of |I - I^|;
+    ``mean`` over the image, ``minmax-mean`` = mean after min-max normalising each map (the
+    reference). ``stem``: the H/2 skip from the cache (``cache``), recomputed from X0 with
+    the MDE's conv1/bn1 (``image``; needs ``mde`` or the cache's model path), or ``auto``.
+    """
+
+    epochs: int = 20
+    batch_size: int = 12
+    lr: float = 1e-4
+    step_epochs: int = 15
+    gamma: float = 0.1
+    scales: tuple[int, ...] = (0, 1, 2, 3)
+    stem: str = "auto"
+    mde: str = ""
+    aggregations: tuple[str, ...] = WIDER_AGGREGATIONS
+
+    def __post_init__(self):
+        check_decoder_common(self)
+
+
 
 log = logging.getLogger(__name__)
 

@@ -22,13 +22,56 @@ MDE's own features, so it measures the MDE encoder's view of the input.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import torch
 
-from dsdtool.config import LogConfig
-from dsdtool.detectors.imgdec import FeatureDecoderDetector, upsampled
+from dsdtool.detectors.imgdec import (
+    DECODER_INITS,
+    WIDER_AGGREGATIONS,
+    FeatureDecoderDetector,
+    check_decoder_common,
+    upsampled,
+)
 from dsdtool.detectors.ts import self_teaching_loss
-from dsdtool.errors import CacheError
+from dsdtool.errors import CacheError, ConfigError
 from dsdtool.models.monodepth2 import MAX_DEPTH, MIN_DEPTH, DepthDecoder, depth_to_disp
+
+LOG_TARGETS = ("disp", "gt_depth")
+
+
+@dataclass(frozen=True)
+class LogConfig:
+    """Log-likelihood uncertainty (Poggi et al. 2020 'Log', Kendall & Gal 2017).
+
+    A Monodepth2 decoder over the frozen encoder features with two heads per scale, mu
+    (sigmoid disparity) and log b; loss |mu - target| / b + log b (Laplacian NLL) at each scale
+    in ``scales`` (upsampled). ``target``: ``disp`` (the cached MDE disparity, the self-teaching
+    signal; default) or ``gt_depth`` (ground truth converted to sigmoid disparity with the MDE's
+    depth range, valid pixels only). Score: b = exp(log b) at scale 0, ``mean`` and
+    ``minmax-mean`` (the reference).
+    """
+
+    epochs: int = 20
+    batch_size: int = 12
+    lr: float = 1e-4
+    step_epochs: int = 15
+    gamma: float = 0.1
+    scales: tuple[int, ...] = (0, 1, 2, 3)
+    target: str = "disp"
+    init: str = "random"
+    stem: str = "auto"
+    mde: str = ""
+    aggregations: tuple[str, ...] = WIDER_AGGREGATIONS
+
+    def __post_init__(self):
+        check_decoder_common(self)
+        if self.target not in LOG_TARGETS:
+            raise ConfigError(f"target: expected one of {', '.join(LOG_TARGETS)}, got {self.target!r}")
+        if self.init not in DECODER_INITS:
+            raise ConfigError(f"init: expected one of {', '.join(DECODER_INITS)}, got {self.init!r}")
+
+
 
 
 def gt_disparity(gt_depth: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

@@ -28,16 +28,17 @@ from __future__ import annotations
 import logging
 import math
 import time
+from dataclasses import dataclass
 
 import numpy as np
 import torch
 from torch.func import functional_call, vmap
 
-from dsdtool.config import LRConfig
+from dsdtool.configio import check_positive
 from dsdtool.detectors.base import Detector
 from dsdtool.detectors.training import CacheBatches, TrainTask, fingerprint, run_training
 from dsdtool.detectors.vae import resize_images
-from dsdtool.errors import CheckpointError
+from dsdtool.errors import CheckpointError, ConfigError
 from dsdtool.models.vae import (
     DCGANDecoder,
     DCGANEncoder,
@@ -47,6 +48,48 @@ from dsdtool.models.vae import (
     to_levels,
 )
 from dsdtool.progress import bar
+
+
+@dataclass(frozen=True)
+class LRConfig:
+    """Likelihood regret (Xiao et al. 2020): DCGAN VAE with a 256-way per-pixel decoder.
+
+    Training defaults are the reference's (train_pixel.py: Adam 3e-4, wd 3e-5, 200 epochs,
+    batch 128, nz 100, ngf 32, beta 1); the image is X0 resized to image_height x image_width
+    (32x32, the reference's CIFAR setting). Score-time: ``steps`` Adam steps (lr 2e-4, wd 5e-5)
+    on a copy of the encoder per image, NLL by importance weighting with
+    ``importance_samples`` samples (reference: 1000 = 200 x 5) decoded ``sample_chunk`` at a time
+    (memory only; the reference decodes 200 at a time).
+    ``parallel_images`` images are optimised at once (independent encoder copies).
+    """
+
+    image_height: int = 32
+    image_width: int = 32
+    nz: int = 100
+    ngf: int = 32
+    epochs: int = 200
+    batch_size: int = 128
+    lr: float = 3e-4
+    weight_decay: float = 3e-5
+    beta: float = 1.0
+    steps: int = 100
+    step_lr: float = 2e-4
+    step_weight_decay: float = 5e-5
+    importance_samples: int = 1000
+    sample_chunk: int = 50
+    parallel_images: int = 16
+
+    def __post_init__(self):
+        short, long_ = sorted((self.image_height, self.image_width))
+        k = max(short.bit_length() - 3, 0)
+        if short < 8 or short & (short - 1) or long_ % (2 ** k):
+            raise ConfigError(f"image_height x image_width: the short side must be a power of two >= 8 and the "
+                              f"long side a multiple of short/4 (DCGAN VAE), got {self.image_height}x{self.image_width}")
+        check_positive(self, "nz", "ngf", "epochs", "batch_size", "lr", "importance_samples", "sample_chunk", "parallel_images")
+        check_positive(self, "weight_decay", "beta", "steps", "step_lr", "step_weight_decay",
+                  allow_zero=("weight_decay", "beta", "steps", "step_weight_decay"))
+
+
 
 log = logging.getLogger(__name__)
 

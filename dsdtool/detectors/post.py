@@ -17,16 +17,34 @@ rather than read from the cache so both terms see the same (float16-stored) inpu
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
 
-from dsdtool.config import PostConfig
 from dsdtool.detectors.base import Detector
-from dsdtool.detectors.imgdec import aggregate_maps, resolve_mde
+from dsdtool.detectors.imgdec import aggregate_maps, check_aggregations, resolve_mde
 from dsdtool.errors import CheckpointError
 from dsdtool.progress import bar
+
+
+@dataclass(frozen=True)
+class PostConfig:
+    """Post-processing disagreement (Godard et al. 2017): |d(x) - flip(d(flip(x)))| per pixel.
+
+    Needs the MDE that made the caches: ``mde`` (a Monodepth2 weights folder) or, empty, the
+    path the cache records in its ``model`` attribute. Sigmoid-disparity units; aggregated by
+    ``mean`` (the reference) and optionally ``minmax-mean``.
+    """
+
+    mde: str = ""
+    aggregations: tuple[str, ...] = ("mean",)
+
+    def __post_init__(self):
+        check_aggregations(self)
+
+
 
 
 def flip_disagreement(mde, x: torch.Tensor) -> torch.Tensor:

@@ -20,17 +20,69 @@ from __future__ import annotations
 
 import logging
 import warnings
+from dataclasses import dataclass
 
 import numpy as np
 import torch
 
-from dsdtool.config import SSDConfig
+from dsdtool.configio import check_positive, check_size
 from dsdtool.detectors.base import Detector
 from dsdtool.detectors.training import CacheBatches, TrainTask, fingerprint, run_training
 from dsdtool.detectors.vae import resize_images
-from dsdtool.errors import CheckpointError
+from dsdtool.errors import CheckpointError, ConfigError
+from dsdtool.features import LAYER_NAMES
 from dsdtool.models.contrastive import ProjectionHead, augment, build_encoder, nt_xent
 from dsdtool.progress import bar
+
+SSD_VARIANTS = ("contrastive", "pooled")
+SSD_COVARIANCES = ("ledoit_wolf", "empirical")
+SSD_BACKBONES = ("resnet18", "convnet")
+
+
+@dataclass(frozen=True)
+class SSDConfig:
+    """SSD (Sehwag et al. 2021): Mahalanobis distance in a self-supervised feature space.
+
+    ``contrastive``: a SimCLR encoder trained on the ID predicted disparity maps (resized to
+    image_height x image_width), features L2-normalised then standardised, k-means ``clusters``
+    (1 as the reference), squared Mahalanobis distance to the nearest cluster with a
+    Ledoit-Wolf covariance (``empirical`` = the reference's biased covariance + pinv).
+    ``pooled``: the same statistics on the MDE's global-average-pooled ``pooled_layers``.
+    """
+
+    variants: tuple[str, ...] = SSD_VARIANTS
+    image_height: int = 96
+    image_width: int = 320
+    backbone: str = "resnet18"
+    width: int = 32
+    proj_dim: int = 128
+    temperature: float = 0.5
+    epochs: int = 100
+    batch_size: int = 128
+    lr: float = 1e-3
+    weight_decay: float = 1e-6
+    clusters: int = 1
+    covariance: str = "ledoit_wolf"
+    pooled_layers: tuple[str, ...] = ("X4",)
+
+    def __post_init__(self):
+        bad = [v for v in self.variants if v not in SSD_VARIANTS]
+        if bad or not self.variants:
+            raise ConfigError(f"variants: expected some of {', '.join(SSD_VARIANTS)}, got {list(self.variants)}")
+        check_size(self, "image_height", "image_width", 16, "the encoder downsamples 16x")
+        check_positive(self, "width", "proj_dim", "temperature", "epochs", "lr", "clusters")
+        check_positive(self, "weight_decay", allow_zero=("weight_decay",))
+        if self.batch_size < 2:
+            raise ConfigError(f"batch_size: SimCLR needs >= 2 images a batch (negatives), got {self.batch_size}")
+        if self.backbone not in SSD_BACKBONES:
+            raise ConfigError(f"backbone: expected one of {', '.join(SSD_BACKBONES)}, got {self.backbone!r}")
+        if self.covariance not in SSD_COVARIANCES:
+            raise ConfigError(f"covariance: expected one of {', '.join(SSD_COVARIANCES)}, got {self.covariance!r}")
+        bad = [x for x in self.pooled_layers if x not in LAYER_NAMES[1:]]
+        if bad or not self.pooled_layers:
+            raise ConfigError(f"pooled_layers: expected some of X1..X4, got {list(self.pooled_layers)}")
+
+
 
 log = logging.getLogger(__name__)
 

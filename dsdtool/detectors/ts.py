@@ -18,15 +18,45 @@ needs, so the raw sigma is used.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 import torch
 import torch.nn.functional as F
 
-from dsdtool.config import TSConfig
+from dsdtool.configio import check_positive
 from dsdtool.detectors.base import Detector
 from dsdtool.detectors.training import CacheBatches, TrainTask, fingerprint, run_training
-from dsdtool.errors import CacheError, CheckpointError
+from dsdtool.errors import CacheError, CheckpointError, ConfigError
 from dsdtool.progress import bar
+
+
+@dataclass(frozen=True)
+class TSConfig:
+    """Self-teaching (Poggi et al. 2020): a Monodepth2 student with a log-sigma head.
+
+    Trained on the teacher's disparity (the cached X_N) from X0 with
+    L = |mu - d_T| / sigma + log sigma at each decoder scale in ``scales`` (upsampled to the
+    full resolution); score = mean sigma over the image. Optimiser as Monodepth2: Adam 1e-4,
+    batch 12, 20 epochs, step decay x0.1 after 15.
+    """
+
+    epochs: int = 20
+    batch_size: int = 12
+    lr: float = 1e-4
+    step_epochs: int = 15
+    gamma: float = 0.1
+    scales: tuple[int, ...] = (0, 1, 2, 3)
+    num_layers: int = 18
+
+    def __post_init__(self):
+        check_positive(self, "epochs", "batch_size", "lr", "step_epochs", "gamma")
+        if not self.scales or any(s not in (0, 1, 2, 3) for s in self.scales):
+            raise ConfigError(f"scales: expected some of 0, 1, 2, 3, got {list(self.scales)}")
+        if self.num_layers != 18:
+            raise ConfigError(f"num_layers: the Monodepth2 student is ResNet-18 here, got {self.num_layers}")
+
+
 
 
 def self_teaching_loss(mu: torch.Tensor, log_sigma: torch.Tensor, target: torch.Tensor) -> torch.Tensor:

@@ -13,16 +13,43 @@ Optional: Gamma-fit thresholds of the training scores (``gamma_thresholds``).
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 import torch
 import torch.nn.functional as F
 
-from dsdtool.config import VAEConfig
+from dsdtool.configio import check_positive
 from dsdtool.detectors.base import Detector
 from dsdtool.detectors.training import CacheBatches, TrainTask, fingerprint, run_training
 from dsdtool.errors import CheckpointError
 from dsdtool.models.vae import MLPVAE, kl_normal
 from dsdtool.progress import bar
+
+
+@dataclass(frozen=True)
+class VAEConfig:
+    """Self-Oracle (Stocco et al. 2020): MLP VAE on the downscaled image, score = ||x - x^||_2.
+
+    Defaults are the reference's (testingautomated-usi/selforacle): 80x160x3 input, one
+    512-unit hidden layer, latent 2, Adam (Keras default lr 1e-3), batch 32, 2 epochs, and
+    NO KL term (kl_weight 0: the reference trains on reconstruction MSE only).
+    """
+
+    image_height: int = 80
+    image_width: int = 160
+    hidden: int = 512
+    latent_dim: int = 2
+    kl_weight: float = 0.0
+    epochs: int = 2
+    batch_size: int = 32
+    lr: float = 1e-3
+
+    def __post_init__(self):
+        check_positive(self, "image_height", "image_width", "hidden", "latent_dim", "epochs", "batch_size", "lr")
+        check_positive(self, "kl_weight", allow_zero=("kl_weight",))
+
+
 
 GAMMA_QUANTILES = (0.68, 0.90, 0.95, 0.99, 0.999, 0.9999, 0.99999)  # selforacle utils_thresholds.py
 

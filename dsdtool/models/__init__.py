@@ -4,7 +4,7 @@
 """
 
 from dsdtool.models.monodepth2 import (
-    LAYER_NAMES,
+    FEATURE_NAMES,
     MDE,
     DepthDecoder,
     Monodepth2,
@@ -15,7 +15,7 @@ from dsdtool.models.monodepth2 import (
 )
 
 __all__ = [
-    "LAYER_NAMES",
+    "FEATURE_NAMES",
     "MDE",
     "DepthDecoder",
     "Monodepth2",

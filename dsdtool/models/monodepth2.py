@@ -29,6 +29,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from dsdtool.errors import CheckpointError
+from dsdtool.features import FEATURE_NAMES
 from dsdtool.models.resnet import RESNET_LAYOUTS, ResNet
 
 log = logging.getLogger(__name__)
@@ -39,7 +40,6 @@ MIN_DEPTH = 0.1  # disp_to_depth range used for training and evaluation by Monod
 MAX_DEPTH = 100.0
 NUM_CH_DEC = (16, 32, 64, 128, 256)
 ENCODER_EXTRA_KEYS = ("height", "width", "use_stereo")
-LAYER_NAMES = ("X0", "stem", "X1", "X2", "X3", "X4")
 LAYER_STRIDES = {"X0": 1, "stem": 2, "X1": 4, "X2": 8, "X3": 16, "X4": 32}
 ENCODER_FILE, DEPTH_FILE = "encoder.pth", "depth.pth"
 CONFIG_FILE = "mde_config.json"  # written by `dsdtool train-mde` next to the two .pth files
@@ -436,7 +436,7 @@ class MDE:
     device: str = "cpu"
     config: dict = field(default_factory=dict)
     normalisation: tuple[float, float] = (MD2_MEAN, MD2_STD)  # applied inside the encoder
-    layer_names: tuple[str, ...] = LAYER_NAMES
+    layer_names: tuple[str, ...] = FEATURE_NAMES
     min_depth: float = MIN_DEPTH
     max_depth: float = MAX_DEPTH
 
@@ -444,7 +444,7 @@ class MDE:
         """(C, H, W) of every tap at this model's resolution."""
         ch = dict(zip(("stem", "X1", "X2", "X3", "X4"), (int(c) for c in self.net.encoder.num_ch_enc), strict=True))
         ch["X0"] = 3
-        return {n: (ch[n], self.height // LAYER_STRIDES[n], self.width // LAYER_STRIDES[n]) for n in LAYER_NAMES}
+        return {n: (ch[n], self.height // LAYER_STRIDES[n], self.width // LAYER_STRIDES[n]) for n in FEATURE_NAMES}
 
     def _input(self, x) -> torch.Tensor:
         x = torch.as_tensor(x, dtype=torch.float32, device=self.device)

@@ -20,6 +20,7 @@ import logging
 import math
 import os
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -27,7 +28,7 @@ import torch
 import torch.nn.functional as F
 
 from dsdtool import __version__
-from dsdtool.config import TrainMDEConfig, to_dict, write_config
+from dsdtool.configio import to_dict, write_config
 from dsdtool.errors import CheckpointError, ConfigError, DatasetError
 from dsdtool.models.losses import (
     DEPTH_LOSSES,
@@ -46,6 +47,88 @@ from dsdtool.models.monodepth2 import (
     save_monodepth2,
 )
 from dsdtool.progress import bar
+
+MDE_SUPERVISIONS = ("depth", "stereo")
+MDE_DEPTH_LOSSES = ("silog", "berhu", "l1_log")
+MDE_SCHEDULES = ("onecycle", "step", "constant")
+
+
+@dataclass(frozen=True)
+class TrainMDEConfig:
+    """`dsdtool train-mde`: the Monodepth2 architecture (ResNet encoder + depth decoder).
+
+    supervision "depth": ``depth_loss`` against depth_m where valid (silog: Eigen's
+    scale-invariant log loss with variance weight ``silog_lambda``, x10 as in BTS/AdaBins;
+    berhu; l1_log: L1 on log depth), every decoder scale upsampled to full resolution.
+    supervision "stereo": Monodepth2's photometric loss between the left image and the right
+    image warped by the predicted depth (SSIM 0.85 + L1 0.15, per-pixel auto-masking,
+    edge-aware smoothness ``smoothness`` / 2**scale, all scales at full resolution), using the
+    true ``baseline_m`` and K, so the model is metric (evaluate with --scaling none).
+    Defaults: Adam, ``lr`` with a one-cycle schedule (``step``: Monodepth2's x0.1 at 3/4 of the
+    epochs), Monodepth2's augmentation (flip, colour jitter, p=0.5 each).
+    """
+
+    dataset: str
+    root: Path
+    out: Path
+    split: str | None = None
+    val_split: str | None = None
+    supervision: str = "depth"
+    depth_loss: str = "silog"
+    silog_lambda: float = 0.85
+    epochs: int = 20
+    lr: float = 1e-4
+    schedule: str = "onecycle"
+    warmup: float = 0.3  # one-cycle: fraction of the steps spent rising to lr
+    weight_decay: float = 0.0
+    height: int = 192
+    width: int = 640
+    batch_size: int = 12
+    num_layers: int = 18
+    scales: int = 4
+    smoothness: float = 1e-3
+    ssim_weight: float = 0.85
+    automask: bool = True
+    augment: bool = True
+    min_depth: float = 0.1
+    max_depth: float = 100.0
+    max_samples: int | None = None
+    crop_width: int | None = None  # train on random full-height crops this wide (multiple of 32)
+    dataset_options: tuple[tuple[str, object], ...] = ()  # loader options (-o KEY=VALUE), typed
+    device: str = "cpu"
+    seed: int = 0
+    workers: int = 0
+
+    def __post_init__(self):
+        if self.supervision not in MDE_SUPERVISIONS:
+            raise ConfigError(f"--supervision: expected one of {', '.join(MDE_SUPERVISIONS)}, got {self.supervision!r}")
+        if self.depth_loss not in MDE_DEPTH_LOSSES:
+            raise ConfigError(f"--depth-loss: expected one of {', '.join(MDE_DEPTH_LOSSES)}, got {self.depth_loss!r}")
+        if self.schedule not in MDE_SCHEDULES:
+            raise ConfigError(f"--schedule: expected one of {', '.join(MDE_SCHEDULES)}, got {self.schedule!r}")
+        if self.height < 64 or self.width < 64 or self.height % 32 or self.width % 32:
+            raise ConfigError(f"--height/--width: expected multiples of 32, at least 64 (5 stride-2 stages, then a reflection pad), got {self.height}x{self.width}")
+        if self.num_layers not in (18, 34, 50):
+            raise ConfigError(f"--num-layers: expected 18, 34 or 50, got {self.num_layers}")
+        if not 1 <= self.scales <= 4:
+            raise ConfigError(f"--scales: expected 1..4, got {self.scales}")
+        for name in ("epochs", "batch_size"):
+            if getattr(self, name) < 1:
+                raise ConfigError(f"--{name.replace('_', '-')}: expected >= 1, got {getattr(self, name)}")
+        if not self.lr > 0:
+            raise ConfigError(f"--lr: expected > 0, got {self.lr}")
+        if self.workers < 0:
+            raise ConfigError(f"--workers: expected >= 0, got {self.workers}")
+        if not 0 < self.min_depth < self.max_depth:
+            raise ConfigError(f"--min-depth/--max-depth: need 0 < min < max, got {self.min_depth}, {self.max_depth}")
+        if self.max_samples is not None and self.max_samples < 1:
+            raise ConfigError(f"--max-samples: expected >= 1, got {self.max_samples}")
+        if not 0.0 < self.warmup < 1.0:
+            raise ConfigError(f"--warmup: expected a fraction of the steps in (0, 1), got {self.warmup}")
+        if self.crop_width is not None and (self.crop_width < 64 or self.crop_width % 32 or self.crop_width > self.width):
+            raise ConfigError(f"--crop-width: expected a multiple of 32 in [64, --width={self.width}], got {self.crop_width}")
+
+
 
 log = logging.getLogger(__name__)
 

@@ -16,8 +16,8 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from dsdtool.config import ReportPlotsConfig, write_config
-from dsdtool.errors import ScoresError
+from dsdtool.configio import write_config
+from dsdtool.errors import ConfigError, ScoresError
 from dsdtool.progress import track
 from dsdtool.report.figures import colour, new_figure, save_png
 from dsdtool.report.staging import StagedFolder
@@ -27,6 +27,7 @@ from dsdtool.report.tables import (
     OOD_COLUMNS,
     RowSpec,
     check_both_classes,
+    check_report_common,
     layer_rows,
     layer_table,
     method_rows,
@@ -38,6 +39,32 @@ from dsdtool.report.tables import (
     to_percent,
 )
 from dsdtool.scores import read_scores
+
+
+@dataclass(frozen=True)
+class ReportPlotsConfig:
+    """`dsdtool report plots`: ROC, histogram, severity and example-map figures."""
+
+    out: Path
+    scores: Path
+    id_ref: tuple[str, str] | None = None
+    ood_refs: tuple[tuple[str, str], ...] = ()
+    layer: int = 3
+    aggregate: str = "mean"
+    convention: str = "dsdtool"
+    variants: tuple[tuple[str, str], ...] = ()
+    examples: Path | None = None
+    n_examples: int = 4
+    dpi: int = 110
+
+    def __post_init__(self):
+        check_report_common(self, "report plots")
+        if self.n_examples < 1:
+            raise ConfigError(f"--n-examples: expected >= 1, got {self.n_examples}")
+        if not 30 <= self.dpi <= 600:
+            raise ConfigError(f"--dpi: expected 30..600, got {self.dpi}")
+
+
 
 log = logging.getLogger(__name__)
 

@@ -23,8 +23,8 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from dsdtool.config import ReportTablesConfig, write_config
-from dsdtool.errors import ScoresError
+from dsdtool.configio import write_config
+from dsdtool.errors import ConfigError, ScoresError
 from dsdtool.evaluate import ood_table
 from dsdtool.metrics.depth import DEPTH_KEYS
 from dsdtool.metrics.ood import OOD_KEYS
@@ -33,6 +33,65 @@ from dsdtool.progress import track
 from dsdtool.report.bootstrap import bootstrap_ood_metrics
 from dsdtool.report.staging import StagedFolder
 from dsdtool.scores import read_scores, select
+
+
+def check_report_common(cfg, command: str) -> None:
+    """Option checks shared by the report configs (ConfigError naming the option)."""
+    from dsdtool.metrics.ood import CONVENTIONS
+
+    if not 0 <= cfg.layer <= 4:
+        raise ConfigError(f"--layer: expected 0..4 (the I2I input X0..X4), got {cfg.layer}")
+    if not cfg.aggregate or "-" in cfg.aggregate:
+        raise ConfigError(f"--aggregate: expected a name such as mean (the variant suffix of X3-mean), got {cfg.aggregate!r}")
+    if cfg.convention not in CONVENTIONS:
+        raise ConfigError(f"--convention: {cfg.convention!r} is not one of {', '.join(CONVENTIONS)}")
+    seen = set()
+    for det, var in cfg.variants:
+        if not det or not var or det in seen:
+            raise ConfigError(f"--variant: expected DETECTOR=VARIANT once per detector (e.g. ssd=X4), got {det}={var}")
+        seen.add(det)
+    if (cfg.scores is not None or getattr(cfg, "runs", ())) and (cfg.id_ref is None or not cfg.ood_refs):
+        raise ConfigError(f"`dsdtool {command}`: --id DATASET:SPLIT and at least one --ood DATASET:SPLIT are needed with scores")
+
+
+@dataclass(frozen=True)
+class ReportTablesConfig:
+    """`dsdtool report tables`: per-layer / per-method OOD tables and metric-CSV tables."""
+
+    out: Path
+    scores: Path | None = None
+    runs: tuple[Path, ...] = ()
+    id_ref: tuple[str, str] | None = None
+    ood_refs: tuple[tuple[str, str], ...] = ()
+    layer: int = 3
+    aggregate: str = "mean"
+    convention: str = "dsdtool"
+    variants: tuple[tuple[str, str], ...] = ()
+    bootstrap: int = 0
+    ci: float = 0.95
+    seed: int = 0
+    depth: tuple[Path, ...] = ()
+    stereo: tuple[Path, ...] = ()
+    scale: tuple[Path, ...] = ()
+
+    def __post_init__(self):
+        check_report_common(self, "report tables")
+        if self.scores is not None and self.runs:
+            raise ConfigError("--scores and --runs: give one scores file, or several with --runs, not both")
+        if len(self.runs) == 1:
+            raise ConfigError("--runs: mean ± std needs at least two scores files; use --scores for one")
+        if len(set(self.runs)) != len(self.runs):
+            raise ConfigError("--runs: the same file is listed twice; each run must be its own scores file")
+        if self.bootstrap < 0:
+            raise ConfigError(f"--bootstrap: expected a number of resamples >= 0, got {self.bootstrap}")
+        if self.bootstrap and self.runs:
+            raise ConfigError("--bootstrap and --runs: choose one kind of spread (CI of one run, or std over runs)")
+        if not 0.0 < self.ci < 1.0:
+            raise ConfigError(f"--ci: expected a coverage in (0, 1) such as 0.95, got {self.ci}")
+        if self.scores is None and not self.runs and not (self.depth or self.stereo or self.scale):
+            raise ConfigError("`dsdtool report tables`: nothing to tabulate; give --scores (or --runs) and/or --depth, --stereo, --scale CSVs")
+
+
 
 log = logging.getLogger(__name__)
 

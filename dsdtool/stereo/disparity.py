@@ -28,6 +28,21 @@ import numpy as np
 
 from dsdtool.errors import ConfigError, DatasetError
 
+STEREO_FILL_MODES = ("none", "background")
+
+
+def check_matcher_options(matcher: str, max_disp: int, fill: str, device: str) -> None:
+    if matcher not in ("sgbm", "msnet2d"):
+        raise ConfigError(f"--matcher: expected sgbm or msnet2d, got {matcher!r}")
+    if max_disp < 16:
+        raise ConfigError(f"--max-disp: expected at least 16 px, got {max_disp}")
+    if fill not in STEREO_FILL_MODES:
+        raise ConfigError(f"--fill: expected one of {', '.join(STEREO_FILL_MODES)}, got {fill!r}")
+    if not (device == "cpu" or device.startswith("cuda")):
+        raise ConfigError(f"--device: expected cpu or cuda[:N], got {device!r}")
+
+
+
 log = logging.getLogger(__name__)
 
 SGBM_MODES = {"sgbm": 0, "hh": 1, "3way": 2, "hh4": 3}  # cv2.STEREO_SGBM_MODE_* values

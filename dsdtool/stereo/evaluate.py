@@ -18,18 +18,62 @@ from __future__ import annotations
 import json
 import logging
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
 
-from dsdtool.config import EvalStereoConfig, write_config
-from dsdtool.errors import DatasetError
+from dsdtool.configio import write_config
+from dsdtool.errors import ConfigError, DatasetError
 from dsdtool.metrics import STEREO_KEYS, StereoAccumulator
 from dsdtool.progress import bar
-from dsdtool.stereo.disparity import fill_background, make_matcher
+from dsdtool.stereo.disparity import check_matcher_options, fill_background, make_matcher
 from dsdtool.stereo.pipeline import _jsonable, matcher_options
 from dsdtool.stereo.reproject import write_disparity_png
+
+STEREO_GT = ("occ", "noc")
+
+
+@dataclass(frozen=True)
+class EvalStereoConfig:
+    """`dsdtool eval stereo`: EPE, D1 (all/bg/fg), Thres1-3 and run time of a matcher on a dataset.
+
+    gt: ``occ`` (disp_occ_0, all pixels with ground truth: the KITTI ranking) or ``noc``.
+    fill: ``background`` interpolates missing estimates as the KITTI devkit does before
+    scoring (and reports the density of valid estimates); ``none`` scores holes as 0.
+    max_gt_disp: exclude gt >= this (GwcNet/MobileStereoNet evaluate gt < 192); None = devkit.
+    """
+
+    dataset: str
+    root: Path
+    out: Path
+    split: str | None = None
+    matcher: str = "sgbm"
+    preset: str = "kitti"
+    weights: Path | None = None
+    max_disp: int = 192
+    lr_check: bool = False
+    gt: str = "occ"
+    fill: str = "background"
+    max_gt_disp: float | None = None
+    limit: int | None = None
+    save_disp: bool = False
+    device: str = "cpu"
+    quiet: bool = False
+
+    def __post_init__(self):
+        check_matcher_options(self.matcher, self.max_disp, self.fill, self.device)
+        if self.gt not in STEREO_GT:
+            raise ConfigError(f"--gt: expected occ or noc, got {self.gt!r}")
+        if self.matcher == "msnet2d" and self.weights is None:
+            raise ConfigError("--matcher msnet2d needs --weights PATH (a released MobileStereoNet MSNet2D checkpoint)")
+        if self.max_gt_disp is not None and not self.max_gt_disp > 0:
+            raise ConfigError(f"--max-gt-disp: expected a positive number of px, got {self.max_gt_disp}")
+        if self.limit is not None and self.limit < 1:
+            raise ConfigError(f"--limit: expected >= 1, got {self.limit}")
+
+
 
 log = logging.getLogger(__name__)
 

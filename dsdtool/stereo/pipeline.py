@@ -19,17 +19,22 @@ from pathlib import Path
 
 import numpy as np
 
-from dsdtool.config import StereoConfig, write_config
-from dsdtool.errors import DatasetError
+from dsdtool.configio import write_config
+from dsdtool.errors import ConfigError, DatasetError
 from dsdtool.progress import bar
-from dsdtool.stereo.calib import StereoCalibration, calib_from_intrinsics, load_calibration
+from dsdtool.stereo.calib import (
+    CALIB_FORMATS,
+    StereoCalibration,
+    calib_from_intrinsics,
+    load_calibration,
+)
 from dsdtool.stereo.density import (
     density_colors,
     plot_density_histograms,
     point_density,
     write_density_csv,
 )
-from dsdtool.stereo.disparity import check_pair, make_matcher
+from dsdtool.stereo.disparity import check_matcher_options, check_pair, make_matcher
 from dsdtool.stereo.ply import write_ply
 from dsdtool.stereo.reproject import (
     disparity_to_cloud,
@@ -38,6 +43,92 @@ from dsdtool.stereo.reproject import (
     write_disparity_png,
 )
 from dsdtool.stereo.voxel import voxelize, write_voxel_ply, write_voxel_ply_open3d
+
+STEREO_CONVENTIONS = ("opencv", "opengl")
+STEREO_VOXEL_FORMATS = ("centers", "open3d", "both")
+
+
+@dataclass(frozen=True)
+class StereoConfig:
+    """`dsdtool stereo`: one rectified pair -> disparity, depth, PLY cloud, voxel grid, density.
+
+    The pair is ``left``/``right`` image files with a calibration (``calib`` file of
+    ``calib_format``, or explicit ``fx``/``cx``/``cy``/``baseline_m``), or sample ``index`` of
+    ``dataset`` at ``root`` (K and baseline from the dataset). ``voxel_size_m`` 0 and
+    ``density`` False skip those steps; ``density_radius_m`` None = CloudCompare's default.
+    """
+
+    out: Path
+    left: Path | None = None
+    right: Path | None = None
+    calib: Path | None = None
+    calib_format: str = "kitti"
+    cameras: str = "color"
+    fx: float | None = None
+    fy: float | None = None
+    cx: float | None = None
+    cy: float | None = None
+    baseline_m: float | None = None
+    dataset: str | None = None
+    root: Path | None = None
+    split: str | None = None
+    index: int = 0
+    matcher: str = "sgbm"
+    preset: str = "kitti"
+    weights: Path | None = None
+    max_disp: int = 192
+    lr_check: bool = False
+    fill: str = "none"
+    max_depth_m: float | None = 80.0
+    convention: str = "opencv"
+    ply_ascii: bool = False
+    voxel_size_m: float = 0.05
+    voxel_format: str = "centers"
+    density: bool = True
+    density_radius_m: float | None = None
+    device: str = "cpu"
+    quiet: bool = False
+
+    def __post_init__(self):
+        check_matcher_options(self.matcher, self.max_disp, self.fill, self.device)
+        from_files = self.left is not None or self.right is not None
+        if from_files and self.dataset is not None:
+            raise ConfigError("give either --left/--right (with a calibration) or --dataset/--root/--index, not both")
+        if not from_files and self.dataset is None:
+            raise ConfigError("no input pair: pass --left L.png --right R.png with --calib (or --fx --cx --cy "
+                              "--baseline), or --dataset NAME --root DIR --index I")
+        if from_files:
+            if self.left is None or self.right is None:
+                raise ConfigError("--left and --right go together: pass both images of the rectified pair")
+            explicit = [self.fx, self.cx, self.cy, self.baseline_m]
+            if self.calib is None and any(v is None for v in explicit):
+                missing = [n for n, v in zip(("--fx", "--cx", "--cy", "--baseline"), explicit, strict=True) if v is None]
+                raise ConfigError(f"no calibration: pass --calib FILE --calib-format {'|'.join(CALIB_FORMATS)}, "
+                                  f"or explicit --fx --cx --cy --baseline (missing {' '.join(missing)})")
+            if self.calib is not None and any(v is not None for v in explicit):
+                raise ConfigError("give either --calib or explicit --fx/--cx/--cy/--baseline, not both")
+        elif self.root is None:
+            raise ConfigError("--dataset needs --root DIR (the dataset folder)")
+        if self.calib_format not in CALIB_FORMATS:
+            raise ConfigError(f"--calib-format: expected one of {', '.join(CALIB_FORMATS)}, got {self.calib_format!r}")
+        if self.cameras not in ("color", "gray"):
+            raise ConfigError(f"--cameras: expected color or gray, got {self.cameras!r}")
+        if self.matcher == "msnet2d" and self.weights is None:
+            raise ConfigError("--matcher msnet2d needs --weights PATH (a released MobileStereoNet MSNet2D checkpoint)")
+        if self.max_depth_m is not None and not self.max_depth_m > 0:
+            raise ConfigError(f"--max-depth: expected a positive number of metres (or 0 for no cut), got {self.max_depth_m}")
+        if self.convention not in STEREO_CONVENTIONS:
+            raise ConfigError(f"--convention: expected one of {', '.join(STEREO_CONVENTIONS)}, got {self.convention!r}")
+        if self.voxel_size_m < 0:
+            raise ConfigError(f"--voxel-size: expected >= 0 m (0 = no voxel grid), got {self.voxel_size_m}")
+        if self.voxel_format not in STEREO_VOXEL_FORMATS:
+            raise ConfigError(f"--voxel-format: expected one of {', '.join(STEREO_VOXEL_FORMATS)}, got {self.voxel_format!r}")
+        if self.density_radius_m is not None and not self.density_radius_m > 0:
+            raise ConfigError(f"--density-radius: expected a positive number of metres, got {self.density_radius_m}")
+        if self.index < 0:
+            raise ConfigError(f"--index: expected >= 0, got {self.index}")
+
+
 
 log = logging.getLogger(__name__)
 

@@ -25,11 +25,12 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from dsdtool.config import UAV_CROP, UAV_MAX_DEPTH_M, UAVEvalConfig, write_config
+from dsdtool.configio import write_config
 from dsdtool.data import open_dataset
 from dsdtool.errors import ConfigError, DatasetError, ScoresError
 from dsdtool.metrics import DEPTH_KEYS, crop_mask, depth_metrics
 from dsdtool.progress import track
+from dsdtool.uav.config import UAV_CROP, UAV_MAX_DEPTH_M, UAVEvalConfig
 from dsdtool.uav.geometry import MAD_TO_SIGMA, STATUSES
 from dsdtool.uav.reldepth import make_source
 from dsdtool.uav.run import FRAME_COLUMNS, FRAMES_CSV

@@ -17,10 +17,11 @@ import cv2
 import numpy as np
 import pandas as pd
 
-from dsdtool.config import UAV_MAX_DEPTH_M, UAVScaleConfig, write_config
+from dsdtool.configio import write_config
 from dsdtool.data import open_dataset
 from dsdtool.errors import DatasetError
 from dsdtool.progress import track
+from dsdtool.uav.config import UAV_MAX_DEPTH_M, UAVScaleConfig
 from dsdtool.uav.geometry import STATUSES, ScaleResult, estimate_scale, failed
 from dsdtool.uav.matching import FeatureMatcher, Features
 from dsdtool.uav.navigation import MissingNavigation, Navigation

@@ -147,17 +147,15 @@ def caches(tmp_path_factory, mde):
 
 def tiny_configs():
     """Per detector: (config, training cache name) small enough for a few seconds of CPU."""
-    from dsdtool.config import (
-        DropConfig,
-        I2IConfig,
-        ImgDecConfig,
-        LogConfig,
-        LRConfig,
-        PostConfig,
-        SSDConfig,
-        TSConfig,
-        VAEConfig,
-    )
+    from dsdtool.detectors.drop import DropConfig
+    from dsdtool.detectors.i2i import I2IConfig
+    from dsdtool.detectors.imgdec import ImgDecConfig
+    from dsdtool.detectors.log import LogConfig
+    from dsdtool.detectors.lr import LRConfig
+    from dsdtool.detectors.post import PostConfig
+    from dsdtool.detectors.ssd import SSDConfig
+    from dsdtool.detectors.ts import TSConfig
+    from dsdtool.detectors.vae import VAEConfig
 
     return {
         "i2i": (I2IConfig(layer="X3", epochs=6, decay_epochs=3, batch_size=8, ngf=16, ndf=16, adapter_channels=16), "train"),

@@ -7,8 +7,7 @@ import pandas as pd
 import pytest
 import torch
 
-from dsdtool.config import I2IConfig
-from dsdtool.detectors.i2i import I2IDetector, aggregate, linear_decay
+from dsdtool.detectors.i2i import I2IConfig, I2IDetector, aggregate, linear_decay
 from dsdtool.metrics import ood_metrics
 from dsdtool.models.pix2pix import I2IGenerator, auto_num_downs
 from dsdtool.scoring import MapWriter

@@ -5,8 +5,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from dsdtool.config import LRConfig
-from dsdtool.detectors.lr import LRDetector, iwae_nll
+from dsdtool.detectors.lr import LRConfig, LRDetector, iwae_nll
 from dsdtool.models.vae import DCGANDecoder, dcgan_init, log_px_z, to_levels
 
 

@@ -9,8 +9,7 @@ import numpy as np
 import pytest
 import torch
 
-from dsdtool.config import I2IConfig
-from dsdtool.detectors.i2i import I2IDetector
+from dsdtool.detectors.i2i import I2IConfig, I2IDetector
 from dsdtool.errors import CheckpointError
 from dsdtool.models.pix2pix import (
     NLayerDiscriminator,

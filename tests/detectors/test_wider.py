@@ -20,12 +20,11 @@ from typer.testing import CliRunner
 
 from dsdtool.cache import CacheSpec, CacheWriter, FeatureCache
 from dsdtool.cli import app
-from dsdtool.config import DropConfig, ImgDecConfig, LogConfig, PostConfig
 from dsdtool.detectors.base import DETECTOR_FILE, WEIGHTS_FILE, DetectorProtocol
-from dsdtool.detectors.drop import DropDetector
-from dsdtool.detectors.imgdec import ImgDecDetector, aggregate_maps, resolve_mde
-from dsdtool.detectors.log import LogDetector, gt_disparity, masked_laplace_nll
-from dsdtool.detectors.post import PostDetector, flip_disagreement
+from dsdtool.detectors.drop import DropConfig, DropDetector
+from dsdtool.detectors.imgdec import ImgDecConfig, ImgDecDetector, aggregate_maps, resolve_mde
+from dsdtool.detectors.log import LogConfig, LogDetector, gt_disparity, masked_laplace_nll
+from dsdtool.detectors.post import PostConfig, PostDetector, flip_disagreement
 from dsdtool.detectors.ts import self_teaching_loss
 from dsdtool.errors import CacheError, CheckpointError, ConfigError
 from dsdtool.metrics import ood_metrics

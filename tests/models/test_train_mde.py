@@ -11,7 +11,6 @@ import torch
 from typer.testing import CliRunner
 
 from dsdtool.cli import app
-from dsdtool.config import TrainMDEConfig
 from dsdtool.data.base import Sample
 from dsdtool.errors import ConfigError, DatasetError
 from dsdtool.models import load_mde
@@ -23,7 +22,7 @@ from dsdtool.models.losses import (
     silog_loss,
     warp_from_right,
 )
-from dsdtool.models.train_mde import color_jitter, fit_mde
+from dsdtool.models.train_mde import TrainMDEConfig, color_jitter, fit_mde
 
 
 class StereoWorld:

@@ -8,10 +8,9 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from dsdtool.config import ReportTablesConfig
 from dsdtool.metrics import CONVENTIONS, OOD_KEYS, ood_metrics
 from dsdtool.report.bootstrap import bootstrap_ood_metrics, group_counts, metrics_from_counts
-from dsdtool.report.tables import OOD_COLUMNS, method_table, write_tables
+from dsdtool.report.tables import OOD_COLUMNS, ReportTablesConfig, method_table, write_tables
 from dsdtool.scores import read_scores
 from tests.report.conftest import FOG, ID_REF
 

@@ -12,8 +12,8 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from dsdtool.config import ReportTablesConfig
 from dsdtool.report import write_tables
+from dsdtool.report.tables import ReportTablesConfig
 
 GOLDEN = Path(__file__).parent / "golden"
 ID_REF = ("golden", "test_clear")

@@ -10,9 +10,14 @@ import pandas as pd
 import pytest
 
 from dsdtool.cache import CacheSpec, CacheWriter
-from dsdtool.config import ReportPlotsConfig
 from dsdtool.errors import ScoresError
-from dsdtool.report.plots import roc_points, severity_families, split_severity, write_plots
+from dsdtool.report.plots import (
+    ReportPlotsConfig,
+    roc_points,
+    severity_families,
+    split_severity,
+    write_plots,
+)
 from dsdtool.scores import append_scores
 from dsdtool.scoring import MapWriter
 from tests.report.conftest import FOG, ID_REF, NIGHT, scores_frame

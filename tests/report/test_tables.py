@@ -9,11 +9,11 @@ import pandas as pd
 import pytest
 from sklearn.metrics import average_precision_score, roc_auc_score
 
-from dsdtool.config import ReportTablesConfig
 from dsdtool.errors import ConfigError, ScoresError
 from dsdtool.report.tables import (
     OOD_COLUMNS,
     ROW_COLUMNS,
+    ReportTablesConfig,
     _marks,
     layer_table,
     method_table,

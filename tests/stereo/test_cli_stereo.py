@@ -11,10 +11,9 @@ import pytest
 from typer.testing import CliRunner
 
 from dsdtool.cli import app
-from dsdtool.config import EvalStereoConfig
 from dsdtool.metrics import StereoAccumulator
 from dsdtool.stereo import fill_background, read_disparity_png, read_ply, read_voxel_ply
-from dsdtool.stereo.evaluate import eval_stereo
+from dsdtool.stereo.evaluate import EvalStereoConfig, eval_stereo
 from dsdtool.stereo.scene import render_pair
 from tests.stereo.conftest import SMALL, SMALL_MAX_DISP, kitti_cam_to_cam_text
 

@@ -8,9 +8,9 @@ import pytest
 from typer.testing import CliRunner
 
 from dsdtool.cli import app
-from dsdtool.config import UAVScaleConfig
 from dsdtool.errors import DatasetError
 from dsdtool.uav.ahrs import mahony_attitudes
+from dsdtool.uav.config import UAVScaleConfig
 from dsdtool.uav.navigation import quat_to_rot
 from dsdtool.uav.run import run_scale
 from tests.data.test_kitti import make_drive

@@ -7,11 +7,61 @@ import json
 import logging
 import shutil
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
-from dsdtool.config import SynthConfig, write_config
+from dsdtool.configio import write_config
 from dsdtool.data.synth.pipeline import plan_sequences, resolve, run, write_manifest
 from dsdtool.errors import ConfigError
+
+SYNTH_WORLDS = ("driving", "drone")
+
+
+@dataclass(frozen=True)
+class SynthConfig:
+    """`dsdtool datasets synth`: the synthetic world written in a real dataset format.
+
+    frames: rendered training frames (val_frames / test_frames default to frames // 10 and
+    frames // 5, at least 1); every test frame is rendered once per condition (paired splits).
+    seq_frames: frames per drive / snippet / flight. height, width: None = the format's default
+    (kitti, kitti2015 96x320; cityscapes 128x256; ddad 128x204; midair 128x128).
+    conditions: test conditions besides clear (clear, fog, rain, night, dusk, noise, blur,
+    domain; NAME:SEVERITY, fog_bBETA); fog_betas adds one fog split per beta (1/m).
+    rig: camera rig (kitti, cityscapes, ddad, domain); None = the format's own.
+    stereo: also render the right view; lidar: write LiDAR scans (kitti, ddad).
+    """
+
+    out: Path
+    world: str = "driving"
+    fmt: str = "kitti"
+    frames: int = 200
+    val_frames: int | None = None
+    test_frames: int | None = None
+    seq_frames: int = 50
+    height: int | None = None
+    width: int | None = None
+    conditions: tuple[str, ...] = ("clear", "fog", "night", "rain", "domain")
+    fog_betas: tuple[float, ...] = ()
+    rig: str | None = None
+    stereo: bool = True
+    lidar: bool = True
+    seed: int = 0
+    workers: int = 1
+    quiet: bool = False
+
+    def __post_init__(self):
+        if self.world not in SYNTH_WORLDS:
+            raise ConfigError(f"--world: expected one of {', '.join(SYNTH_WORLDS)}, got {self.world!r}")
+        if self.fmt not in FORMATS:
+            raise ConfigError(f"--format: expected one of {', '.join(FORMATS)}, got {self.fmt!r}")
+        if self.frames < 0:
+            raise ConfigError(f"--frames: expected >= 0, got {self.frames}")
+        if self.seq_frames < 1:
+            raise ConfigError(f"--seq-frames: expected >= 1, got {self.seq_frames}")
+        if self.workers < 1:
+            raise ConfigError(f"--workers: expected >= 1, got {self.workers}")
+
+
 
 log = logging.getLogger(__name__)
 
@@ -118,7 +168,6 @@ class Replay:
     """
 
     def __init__(self, root):
-        from dsdtool.config import SynthConfig
         from dsdtool.data.synth.pipeline import plan_sequences, resolve
 
         self.root = Path(root)

@@ -42,8 +42,8 @@ def draw_scores(seed: int = 20240901) -> pd.DataFrame:
 
 
 def write_expected() -> None:
-    from dsdtool.config import ReportTablesConfig
     from dsdtool.report import write_tables
+    from dsdtool.report.tables import ReportTablesConfig
 
     tmp = Path(tempfile.mkdtemp())
     try:

@@ -1,6 +1,6 @@
 """The reproduction report: seed 000's Tables S1/S2 beside the demo's, over several seeds.
 
-``python -m dsdtool.report.reproduction --out repro --seeds 0,1,2`` (``make reproduction``)
+``python -m dsdtool.reproduction --out repro --seeds 0,1,2`` (``make reproduction``)
 runs ``dsdtool demo`` once per seed (each run resumes), computes the per-layer and per-method
 tables as mean ± sample std over the runs (``report tables --runs``), and rewrites the block
 between the GENERATED markers of ``docs/reproduction.md``; the prose outside the markers (the
@@ -22,6 +22,7 @@ import pandas as pd
 from dsdtool.errors import DsdError
 from dsdtool.report.tables import (
     LOWER_IS_BETTER,
+    METHOD_ORDER,
     OOD_COLUMNS,
     _marks,
     _wrap,
@@ -31,7 +32,7 @@ from dsdtool.report.tables import (
 
 log = logging.getLogger(__name__)
 
-BEGIN = "<!-- BEGIN GENERATED: python -m dsdtool.report.reproduction -->"
+BEGIN = "<!-- BEGIN GENERATED: python -m dsdtool.reproduction -->"
 END = "<!-- END GENERATED -->"
 METRICS = OOD_COLUMNS
 
@@ -70,14 +71,12 @@ PUBLISHED_S2 = {
         "i2i": (46.34, 18.29, 89.84, 90.21, 88.77),
     },
 }
-SEED_METHODS = ("ts", "lr", "ssd", "vae", "i2i")
 METHOD_LABEL = {"ts": "ts ([29])", "lr": "lr ([35])", "ssd": "ssd ([32])", "vae": "vae ([33])", "i2i": "i2i X3 (Ours)"}
 
 
 def run_seeds(out: Path, seeds: list[int], size: str, world: str = "driving", quiet: bool = True) -> list[Path]:
     """One demo per seed under ``out/seed<S>`` (each resumes); returns the run folders."""
-    from dsdtool.config import DemoConfig
-    from dsdtool.demo import run_demo
+    from dsdtool.demo import DemoConfig, run_demo
 
     runs = []
     for s in seeds:
@@ -109,7 +108,7 @@ def _grid(labels: list[str], cells: list[list[float | None]], stds: list[list[fl
 def published_tables() -> str:
     parts = []
     for title, table, rows in (("Table S1 (per layer, i2i)", PUBLISHED_S1, [f"X{i}" for i in range(5)]),
-                               ("Table S2 (per method)", PUBLISHED_S2, list(SEED_METHODS))):
+                               ("Table S2 (per method)", PUBLISHED_S2, list(METHOD_ORDER))):
         for ood, values in table.items():
             labels = rows if table is PUBLISHED_S1 else [METHOD_LABEL[r] for r in rows]
             cells = [list(values[r]) if values[r] is not None else [None] * 5 for r in rows]
@@ -138,11 +137,11 @@ def measured_tables(tables: Path, id_ref: str, ood_refs: list[str]) -> tuple[str
                      f"n_id = {int(lt['n_id'].iloc[0])}, n_ood = {int(lt['n_ood'].iloc[0])} per seed\n\n"
                      + _grid(list(lt["row"]), [[float(r[m]) for m in METRICS] for _, r in lt.iterrows()], stds))
         rows = []
-        for det in SEED_METHODS:
+        for det in METHOD_ORDER:
             sel = mt[(mt["detector"] == det) & ~mt["variant"].isin(["nll"])] if det == "lr" else mt[mt["detector"] == det]
             if len(sel):
                 rows.append((det, sel.iloc[0]))
-        others = mt[~mt["detector"].isin(SEED_METHODS)]
+        others = mt[~mt["detector"].isin(METHOD_ORDER)]
         rows += [(f"{r['detector']} ({r['variant']})", r) for _, r in others.iterrows()]
         nll = mt[(mt["detector"] == "lr") & (mt["variant"] == "nll")]
         if len(nll):
@@ -151,7 +150,7 @@ def measured_tables(tables: Path, id_ref: str, ood_refs: list[str]) -> tuple[str
         parts.append(f"**Per method: ID {id_ref}, OOD {ood}** — mean ± std over {n_runs} seeds\n\n"
                      + _grid(labels, [[float(r[m]) for m in METRICS] for _, r in rows],
                              [[float(r.get(f"{m}_std", 0.0)) for m in METRICS] for _, r in rows]))
-        seed_rows = {k: r for k, r in rows if k in SEED_METHODS}
+        seed_rows = {k: r for k, r in rows if k in METHOD_ORDER}
         base = {k: r for k, r in seed_rows.items() if k != "i2i"}
         best_base = min(base, key=lambda k: base[k]["FPR"]) if base else None
         facts[ood] = {
@@ -210,8 +209,7 @@ def stage_table(runs: list[Path]) -> str:
 
 def generate(out: Path, seeds: list[int], size: str, doc: Path, *, run: bool = True, quiet: bool = True) -> dict:
     """Run (or reuse) the seeds, write the runs tables and the generated block of ``doc``."""
-    from dsdtool.config import ReportTablesConfig
-    from dsdtool.report.tables import write_tables
+    from dsdtool.report.tables import ReportTablesConfig, write_tables
 
     runs = run_seeds(out, seeds, size, quiet=quiet) if run else [out / f"seed{s}" for s in seeds]
     summary = json.loads((runs[0] / "summary.json").read_text())
@@ -225,7 +223,7 @@ def generate(out: Path, seeds: list[int], size: str, doc: Path, *, run: bool = T
     seeds_txt = ",".join(str(s) for s in seeds)
     block = "\n\n".join([
         BEGIN,
-        f"Generated from `{out}` by `python -m dsdtool.report.reproduction --out {out} --seeds {seeds_txt} "
+        f"Generated from `{out}` by `python -m dsdtool.reproduction --out {out} --seeds {seeds_txt} "
         f"--size {size}` (`make reproduction`); demo config of seed {seeds[0]}: detectors "
         f"{', '.join(cfg['detectors'])}, layers {', '.join(cfg['layers'])}.",
         "### Published (seed 000)",
@@ -252,7 +250,7 @@ def generate(out: Path, seeds: list[int], size: str, doc: Path, *, run: bool = T
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m dsdtool.report.reproduction", description=__doc__.split("\n\n")[0])
+    p = argparse.ArgumentParser(prog="python -m dsdtool.reproduction", description=__doc__.split("\n\n")[0])
     p.add_argument("--out", type=Path, default=Path("repro_out"), help="folder of the per-seed demo runs")
     p.add_argument("--seeds", default="0,1,2", help="comma list of seeds")
     p.add_argument("--size", default="small", help="demo size (tiny, small, paper)")

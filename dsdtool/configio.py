@@ -1,0 +1,136 @@
+"""Config plumbing shared by every command, a leaf module (it imports only ``errors``).
+
+Each command's frozen config dataclass lives beside the code that owns its choices
+(``VAEConfig`` in ``detectors/vae.py``, the UAV configs in ``uav/config.py``, ...). This module
+holds what they share: :func:`to_dict` / :func:`write_config` (every output folder gets the
+resolved config as ``config.json``), the one ``KEY=VALUE`` option system
+(:func:`parse_opt_pairs`, :func:`parse_value`, :func:`apply_options`), ``DATASET:SPLIT`` and
+``K/N`` parsing, and the small checks configs raise ConfigError with.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+from pathlib import Path
+
+from dsdtool.errors import ConfigError
+
+
+def to_dict(cfg) -> dict:
+    """A JSON-ready dict of a config dataclass (paths as strings)."""
+
+    def conv(v):
+        if isinstance(v, Path):
+            return str(v)
+        if isinstance(v, tuple | list):
+            return [conv(x) for x in v]
+        if isinstance(v, dict):
+            return {k: conv(x) for k, x in v.items()}
+        if dataclasses.is_dataclass(v) and not isinstance(v, type):  # nested configs (detectors)
+            return to_dict(v)
+        return v
+
+    return {f.name: conv(getattr(cfg, f.name)) for f in dataclasses.fields(cfg)}
+
+
+def write_config(cfg, folder: Path, name: str = "config.json") -> Path:
+    """Write the resolved ``cfg`` as JSON into ``folder`` (atomically) and return the path."""
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    path = folder / name
+    tmp = path.with_name(f"{path.name}.tmp{os.getpid()}")  # per process: two writers never share it
+    payload = {"command": type(cfg).__name__, **to_dict(cfg)}
+    tmp.write_text(json.dumps(payload, indent=2, sort_keys=True) + "\n")
+    tmp.replace(path)
+    return path
+
+
+def parse_split_ref(text: str, field: str) -> tuple[str, str]:
+    """Parse ``DATASET:SPLIT`` (e.g. ``kitti:eigen``) into its two parts."""
+    parts = text.split(":")
+    if len(parts) != 2 or not all(parts):
+        raise ConfigError(f"{field}: expected DATASET:SPLIT (e.g. synth_kitti:test_clear), got {text!r}")
+    return parts[0], parts[1]
+
+
+def parse_shard(text: str | None, field: str = "--shard") -> tuple[int, int] | None:
+    """``K/N`` (1-based) -> (K, N); None stays None."""
+    if text is None:
+        return None
+    try:
+        k, n = (int(p) for p in str(text).split("/"))
+    except ValueError:
+        raise ConfigError(f"{field}: expected K/N such as 2/4 (shard K of N, 1-based), got {text!r}") from None
+    if not 1 <= k <= n:
+        raise ConfigError(f"{field}: expected 1 <= K <= N, got {text!r}")
+    return k, n
+
+
+def parse_value(text: str, default, field: str):
+    """Parse one ``--opt`` value to the type of the field's default."""
+    try:
+        if isinstance(default, bool):
+            low = text.strip().lower()
+            if low not in ("1", "0", "true", "false", "yes", "no"):
+                raise ValueError(text)
+            return low in ("1", "true", "yes")
+        if isinstance(default, int):
+            return int(text)
+        if isinstance(default, float):
+            return float(text)
+        if isinstance(default, tuple):
+            items = [x.strip() for x in text.split(",") if x.strip()]
+            if default and isinstance(default[0], int):
+                return tuple(int(x) for x in items)
+            return tuple(items)
+        return text
+    except ValueError:
+        raise ConfigError(f"--opt {field}: cannot read {text!r} as {type(default).__name__}") from None
+
+
+def apply_options(cfg, options: dict, *, allowed: tuple[str, ...] | None = None, what: str = "--opt"):
+    """A copy of config ``cfg`` with ``options`` (field -> str or typed value) applied.
+
+    Unknown fields (or fields outside ``allowed``) raise ConfigError listing the valid ones.
+    """
+    fields = {f.name: f for f in dataclasses.fields(cfg)}
+    valid = tuple(allowed) if allowed is not None else tuple(fields)
+    changes = {}
+    for key, value in options.items():
+        name = key.replace("-", "_")
+        if name not in fields or name not in valid:
+            raise ConfigError(f"{what} {key}: not an option of {type(cfg).__name__}; valid: {', '.join(valid) or 'none'}")
+        default = getattr(cfg, name)
+        changes[name] = parse_value(value, default, name) if isinstance(value, str) else value
+    return dataclasses.replace(cfg, **changes) if changes else cfg
+
+
+def parse_opt_pairs(pairs, field: str = "--opt") -> dict:
+    """``["steps=10", "clusters=3"]`` -> {"steps": "10", "clusters": "3"}."""
+    out = {}
+    for item in pairs or ():
+        if "=" not in item:
+            raise ConfigError(f"{field}: expected KEY=VALUE, got {item!r}")
+        k, v = item.split("=", 1)
+        out[k.strip()] = v.strip()
+    return out
+
+
+def check_positive(cfg, *names: str, allow_zero: tuple[str, ...] = ()) -> None:
+    for n in names:
+        v = getattr(cfg, n)
+        if v < 0 or (v == 0 and n not in allow_zero):
+            raise ConfigError(f"{n}: expected a positive value, got {v}")
+
+
+def check_size(cfg, h: str, w: str, multiple: int, why: str) -> None:
+    hv, wv = getattr(cfg, h), getattr(cfg, w)
+    if hv < multiple or wv < multiple or hv % multiple or wv % multiple:
+        raise ConfigError(f"{h}x{w}: expected multiples of {multiple} ({why}), got {hv}x{wv}")
+
+
+def check_choice(value, choices, option: str) -> None:
+    if value not in choices:
+        raise ConfigError(f"{option}: expected one of {', '.join(choices)}, got {value!r}")
