@@ -23,6 +23,7 @@ import numpy as np
 import torch
 
 from dsdtool.cache import FeatureCache
+from dsdtool.data.base import DatasetRef
 from dsdtool.extract import ExtractConfig, extract
 from dsdtool.models import Monodepth2, load_mde, save_monodepth2
 
@@ -46,7 +47,7 @@ def bench_extract(tmp: Path, height: int, width: int, n: int, batch: int, worker
     root = tmp / "images"
     make_images(root, n)
     mde = load_mde(weights)
-    cfg = ExtractConfig(dataset="folder", root=root, mde=weights, out=tmp / "cache", batch_size=batch, workers=workers)
+    cfg = ExtractConfig(data=DatasetRef("folder", root), mde=weights, out=tmp / "cache", batch_size=batch, workers=workers)
     # warm-up (allocator, oneDNN kernels); the bare forward is timed before and after the
     # extraction and the faster run kept, so a load change on a shared machine favours the baseline
     x = torch.rand(batch, 3, height, width)

@@ -163,15 +163,13 @@ def datasets_inspect(
     quiet: Quiet = False,
 ):
     """Check a dataset root + split: counts, resolution, ground truth present, what is missing."""
-    from dsdtool.data.base import coerce_options, parse_option_pairs
+    from dsdtool.data.base import DatasetRef
     from dsdtool.data.inspect import DatasetsInspectConfig, inspect_dataset
     from dsdtool.errors import DatasetError
 
-    raw = parse_option_pairs(option or [])
-    if gt is not None:
-        raw["gt"] = gt
-    cfg = DatasetsInspectConfig(name=name, root=root, split=split, options=coerce_options(name, raw), samples=samples)
-    rep = inspect_dataset(cfg.name, cfg.root, cfg.split, samples=cfg.samples, quiet=_quiet(quiet), **cfg.options)
+    cfg = DatasetsInspectConfig(data=DatasetRef.parse(name, root, split, [*(option or []), *([f"gt={gt}"] if gt is not None else [])]),
+                                samples=samples)
+    rep = inspect_dataset(cfg.data.name, cfg.data.root, cfg.data.split, samples=cfg.samples, quiet=_quiet(quiet), **cfg.data.option_dict)
     for line in rep.lines():
         typer.echo(line)
     if not rep.ok:
@@ -197,7 +195,7 @@ def datasets_corrupt(
     quiet: Quiet = False,
 ):
     """Write corrupted copies of a dataset (ImageNet-C / KITTI-C families, severities 1..5) in its own format."""
-    from dsdtool.data.base import coerce_options, parse_option_pairs
+    from dsdtool.data.base import DatasetRef
     from dsdtool.data.corrupt import (
         DatasetsCorruptConfig,
         corrupt_dataset,
@@ -207,7 +205,7 @@ def datasets_corrupt(
 
     cfg = DatasetsCorruptConfig(
         name=name, root=root, out=out, corruptions=parse_corruptions(corruption), severities=parse_severities(severity),
-        split=split, seed=seed, options=coerce_options(name, parse_option_pairs(option or [])),
+        split=split, seed=seed, options=DatasetRef.parse(name, root, split, option or []).option_dict,
         fog_model=fog_model, link=link, jpeg_quality=jpeg_quality, workers=workers,
     )
     res = corrupt_dataset(
@@ -249,12 +247,11 @@ def train_mde(
     quiet: Quiet = False,
 ):
     """Train the Monodepth2-architecture depth network (ResNet-18 encoder)."""
-    from dsdtool.data.base import coerce_options, parse_option_pairs
+    from dsdtool.data.base import DatasetRef
     from dsdtool.models.train_mde import TrainMDEConfig
     from dsdtool.models.train_mde import train_mde as run
 
-    options = coerce_options(dataset, parse_option_pairs(option)) if option else {}
-    cfg = TrainMDEConfig(dataset_options=tuple(sorted(options.items())), dataset=dataset, root=root, out=out, split=split, val_split=val_split,
+    cfg = TrainMDEConfig(data=DatasetRef.parse(dataset, root, split, option or []), out=out, val_split=val_split,
                          supervision=supervision, depth_loss=depth_loss, epochs=epochs, lr=lr,
                          schedule=schedule, warmup=warmup, crop_width=crop_width, height=height, width=width, batch_size=batch_size,
                          num_layers=num_layers, augment=augment, max_samples=max_samples,
@@ -289,13 +286,12 @@ def extract(
 ):
     """Run the depth network over a split and cache X0..X4 and the disparity to HDF5."""
     from dsdtool.configio import parse_shard
-    from dsdtool.data.base import coerce_options, parse_option_pairs
+    from dsdtool.data.base import DatasetRef
     from dsdtool.extract import ExtractConfig
     from dsdtool.extract import extract as run
     from dsdtool.features import parse_extract_layers
 
-    options = coerce_options(dataset, parse_option_pairs(option)) if option else {}
-    cfg = ExtractConfig(dataset_options=tuple(sorted(options.items())), dataset=dataset, root=root, mde=mde, out=out, split=split,
+    cfg = ExtractConfig(data=DatasetRef.parse(dataset, root, split, option or []), mde=mde, out=out,
                         layers=parse_extract_layers(layers), dtype=dtype, batch_size=batch_size,
                         workers=workers, device=device, shard=parse_shard(shard), merge=merge,
                         overwrite=overwrite)
@@ -570,11 +566,11 @@ def eval_depth(
         except ValueError:
             raise DsdError_(f"--scaling: expected median, none, stereo or a positive number, got {scaling!r}") from None
         scaling = "factor"
-    from dsdtool.data.base import parse_option_pairs
+    from dsdtool.configio import parse_opt_pairs
 
     cfg = EvalDepthConfig(cache=cache, out=out, scaling=scaling, factor=factor, crop=crop,
                           min_depth=min_depth, max_depth=max_depth, gt=gt, gt_root=gt_root,
-                          dataset_options=tuple(sorted(parse_option_pairs(option or []).items())))
+                          dataset_options=tuple(sorted(parse_opt_pairs(option, "--option").items())))
     table = run(cfg)
     mean = table[table["key"] == "mean"].iloc[0]
     n = len(table) - 1
@@ -603,12 +599,13 @@ def eval_stereo(
     quiet: Quiet = False,
 ):
     """Stereo metrics (EPE, D1 all/bg/fg, Thres1-3) of a matcher on a stereo dataset."""
+    from dsdtool.data.base import DatasetRef
     from dsdtool.stereo.evaluate import EvalStereoConfig
     from dsdtool.stereo.evaluate import eval_stereo as run
 
     if root is None:
         raise DsdError_("--root: missing; pass the dataset folder (e.g. the unpacked data_scene_flow with training/)")
-    cfg = EvalStereoConfig(dataset=dataset, root=root, out=out, split=split, matcher=matcher, preset=preset,
+    cfg = EvalStereoConfig(data=DatasetRef(dataset, root, split), out=out, matcher=matcher, preset=preset,
                            weights=weights, max_disp=max_disp, lr_check=lr_check, gt=gt, fill=fill,
                            max_gt_disp=max_gt_disp, limit=limit, save_disp=save_disp, device=device,
                            quiet=_quiet(quiet))
@@ -660,10 +657,12 @@ def stereo(
     quiet: Quiet = False,
 ):
     """Disparity, depth, PLY point cloud, voxel grid and density from a rectified pair."""
+    from dsdtool.data.base import DatasetRef
     from dsdtool.stereo.pipeline import StereoConfig, run_stereo
 
     cfg = StereoConfig(out=out, left=left, right=right, calib=calib, calib_format=calib_format, cameras=cameras,
-                       fx=fx, fy=fy, cx=cx, cy=cy, baseline_m=baseline, dataset=dataset, root=root, split=split,
+                       fx=fx, fy=fy, cx=cx, cy=cy, baseline_m=baseline,
+                       data=None if dataset is None else DatasetRef.parse(dataset, root, split),
                        index=index, matcher=matcher, preset=preset, weights=weights, max_disp=max_disp,
                        lr_check=lr_check, fill=fill, max_depth_m=max_depth if max_depth > 0 else None,
                        convention=convention, ply_ascii=ascii_ply, voxel_size_m=voxel_size,
@@ -724,13 +723,12 @@ def uav_scale(
     quiet: Quiet = False,
 ):
     """Per-frame scale recovery from navigation data and matched features."""
-    from dsdtool.data.base import coerce_options, parse_option_pairs
+    from dsdtool.data.base import DatasetRef
     from dsdtool.uav.config import UAVScaleConfig
     from dsdtool.uav.run import run_scale
 
-    options = coerce_options(dataset, parse_option_pairs(option or [])) if option else {}
     cfg = UAVScaleConfig(
-        dataset=dataset, root=root, out=out, split=split, dataset_options=tuple(options.items()), depth=depth, mde=mde, oracle_scale=oracle_scale,
+        data=DatasetRef.parse(dataset, root, split, option or []), out=out, depth=depth, mde=mde, oracle_scale=oracle_scale,
         disp_mode=disp_mode, position=position, attitude=attitude, use_attitude=not no_attitude,
         matcher=matcher, n_features=n_features, ratio=ratio, ransac=ransac, ransac_px=ransac_px,
         interval=interval, estimator=estimator, weighting=weighting, outlier_k=outlier_k,

@@ -68,26 +68,46 @@ def parse_shard(text: str | None, field: str = "--shard") -> tuple[int, int] | N
     return k, n
 
 
-def parse_value(text: str, default, field: str):
-    """Parse one ``--opt`` value to the type of the field's default."""
+TRUE_WORDS = ("1", "true", "yes", "on")
+FALSE_WORDS = ("0", "false", "no", "off")
+
+
+def parse_value(text: str, default, field: str, annotation: str = ""):
+    """Parse one ``KEY=VALUE`` value to the type of the field (its default, or its annotation).
+
+    The one rule for config ``--opt`` values and dataset ``-o`` options: ``none``/``null`` for a
+    field that may be None; booleans as 1/0, true/false, yes/no, on/off; int, float, Path; a
+    tuple as a comma (or space) list, of ints or floats when the default or annotation says so.
+    """
+    ann = str(annotation)
+    low = text.strip().lower()
+    if low in ("none", "null") and (default is None or "None" in ann):
+        return None
     try:
-        if isinstance(default, bool):
-            low = text.strip().lower()
-            if low not in ("1", "0", "true", "false", "yes", "no"):
-                raise ValueError(text)
-            return low in ("1", "true", "yes")
-        if isinstance(default, int):
+        if isinstance(default, bool) or ann.startswith("bool"):
+            if low in TRUE_WORDS:
+                return True
+            if low in FALSE_WORDS:
+                return False
+            raise ValueError(text)
+        if isinstance(default, int) or ann.startswith("int"):
             return int(text)
-        if isinstance(default, float):
+        if isinstance(default, float) or ann.startswith("float"):
             return float(text)
-        if isinstance(default, tuple):
-            items = [x.strip() for x in text.split(",") if x.strip()]
-            if default and isinstance(default[0], int):
+        if isinstance(default, tuple) or ann.startswith("tuple"):
+            items = [x for x in text.replace(",", " ").split() if x]
+            kind = type(default[0]) if isinstance(default, tuple) and default else None
+            if kind is int or ann.startswith("tuple[int"):
                 return tuple(int(x) for x in items)
+            if kind is float or ann.startswith("tuple[float"):
+                return tuple(float(x) for x in items)
             return tuple(items)
-        return text
+        if isinstance(default, Path) or "Path" in ann:
+            return Path(text)
     except ValueError:
-        raise ConfigError(f"--opt {field}: cannot read {text!r} as {type(default).__name__}") from None
+        what = ann or type(default).__name__
+        raise ConfigError(f"{field}={text!r} is not a valid {what}") from None
+    return text
 
 
 def apply_options(cfg, options: dict, *, allowed: tuple[str, ...] | None = None, what: str = "--opt"):
@@ -103,7 +123,8 @@ def apply_options(cfg, options: dict, *, allowed: tuple[str, ...] | None = None,
         if name not in fields or name not in valid:
             raise ConfigError(f"{what} {key}: not an option of {type(cfg).__name__}; valid: {', '.join(valid) or 'none'}")
         default = getattr(cfg, name)
-        changes[name] = parse_value(value, default, name) if isinstance(value, str) else value
+        changes[name] = (parse_value(value, default, f"{what} {name}", str(fields[name].type))
+                         if isinstance(value, str) else value)
     return dataclasses.replace(cfg, **changes) if changes else cfg
 
 

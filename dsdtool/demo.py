@@ -27,6 +27,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from dsdtool.configio import write_config
+from dsdtool.data.base import DatasetRef
 from dsdtool.detectors.base import DETECTORS, SEED_DETECTORS
 from dsdtool.errors import ConfigError
 from dsdtool.features import LAYER_NAMES
@@ -250,7 +251,7 @@ def run_demo(cfg: DemoConfig, *, quiet: bool = False) -> dict:
 
     def stage_mde():
         res = train_mde(TrainMDEConfig(
-            dataset=fmt, root=data_root, out=mde_dir, split=splits["train"], val_split=splits["val"],
+            data=DatasetRef(fmt, data_root, splits["train"]), out=mde_dir, val_split=splits["val"],
             epochs=p["mde_epochs"], lr=p["mde_lr"], height=height, width=width, batch_size=p["mde_batch"],
             crop_width=crop if crop and crop < width else None,
             device=cfg.device, seed=cfg.seed, workers=0), quiet=quiet)
@@ -266,7 +267,7 @@ def run_demo(cfg: DemoConfig, *, quiet: bool = False) -> dict:
         done = {}
         for name in ("train", "val", *test_splits):
             path = extract(ExtractConfig(
-                dataset=fmt, root=data_root, out=cache_dir, mde=mde_dir, split=splits[name],
+                data=DatasetRef(fmt, data_root, splits[name]), out=cache_dir, mde=mde_dir,
                 layers=tuple(cfg.layers), batch_size=16, device=cfg.device), quiet=quiet)
             done[name] = str(path)
         return done

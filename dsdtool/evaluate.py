@@ -10,6 +10,7 @@ import pandas as pd
 
 from dsdtool.configio import write_config
 from dsdtool.errors import ConfigError, ScoresError
+from dsdtool.metrics.depth import MAX_DEPTH_M
 from dsdtool.metrics.ood import OOD_KEYS, ood_metrics
 from dsdtool.scores import read_scores, select
 
@@ -46,7 +47,7 @@ class EvalDepthConfig:
     factor: float = 1.0
     crop: str | None = None
     min_depth: float = 1e-3
-    max_depth: float = 80.0
+    max_depth: float = MAX_DEPTH_M
     gt: str = "cache"
     gt_root: Path | None = None
     dataset_options: tuple[tuple[str, object], ...] = ()  # with gt native: overrides the cached ones

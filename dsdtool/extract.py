@@ -33,7 +33,7 @@ from dsdtool.cache import (
     shard_path,
     shard_rows,
 )
-from dsdtool.data.base import split_name
+from dsdtool.data.base import DatasetRef, split_name
 from dsdtool.errors import CacheError, ConfigError, DatasetError
 from dsdtool.features import FEATURE_NAMES
 from dsdtool.models.monodepth2 import (
@@ -53,11 +53,9 @@ from dsdtool.progress import bar
 class ExtractConfig:
     """`dsdtool extract`: run the MDE over a split and cache the chosen layers to HDF5."""
 
-    dataset: str
-    root: Path
+    data: DatasetRef
     out: Path
     mde: Path | None = None
-    split: str | None = None
     layers: tuple[str, ...] = ("X0", "X1", "X2", "X3", "X4")
     dtype: str = "float16"
     batch_size: int = 8
@@ -66,7 +64,6 @@ class ExtractConfig:
     shard: tuple[int, int] | None = None
     merge: bool = False
     overwrite: bool = False
-    dataset_options: tuple[tuple[str, object], ...] = ()  # loader options (-o KEY=VALUE), typed
 
     def __post_init__(self):
         bad = [x for x in self.layers if x not in FEATURE_NAMES]
@@ -187,10 +184,10 @@ def _spec_for(mde: MDE, cfg: ExtractConfig, ds, name: str, split: str, rows: tup
         height=mde.height, width=mde.width, layer_shapes={n: shapes[n] for n in cfg.layers},
         has_gt=has_gt, dtype=cfg.dtype, row_start=rows[0], row_stop=rows[1], n_total=len(ds),
         shard="" if k is None else f"{k[0]}/{k[1]}",
-        dataset_options=json.dumps(dict(cfg.dataset_options), sort_keys=True, default=str),
+        dataset_options=json.dumps(cfg.data.option_dict, sort_keys=True, default=str),
         provenance={
             "image_resize": IMAGE_RESIZE, "gt_resize": GT_RESIZE if has_gt else "",
-            "gt_source": gt_kind, "split_ref": "" if cfg.split is None else str(cfg.split), "x0": "the encoder input, RGB in [0, 1] (normalised inside the encoder)",
+            "gt_source": gt_kind, "split_ref": "" if cfg.data.split is None else str(cfg.data.split), "x0": "the encoder input, RGB in [0, 1] (normalised inside the encoder)",
             "model_num_layers": int(mde.num_layers),
             "model_use_stereo": "" if mde.use_stereo is None else str(bool(mde.use_stereo)).lower(),
         },
@@ -238,11 +235,10 @@ def write_features(ds, mde: MDE, writer: CacheWriter, layers: tuple[str, ...], *
 
 def extract(cfg: ExtractConfig, *, quiet: bool = False) -> Path:
     """Run ``dsdtool extract``; returns the path of the finished cache (or of the shard file)."""
-    from dsdtool.data import open_dataset
 
-    ds = open_dataset(cfg.dataset, cfg.root, cfg.split, **dict(cfg.dataset_options))
-    split = split_name(cfg.split if cfg.split is not None else getattr(ds, "split", None))
-    final = cache_path(cfg.out, cfg.dataset, split)
+    ds = cfg.data.open()
+    split = split_name(cfg.data.split if cfg.data.split is not None else getattr(ds, "split", None))
+    final = cache_path(cfg.out, cfg.data.name, split)
     if cfg.merge:
         merged = merge_shards(final, batch_size=max(cfg.batch_size, 16))
         if merged is None:
@@ -250,7 +246,7 @@ def extract(cfg: ExtractConfig, *, quiet: bool = False) -> Path:
         return merged
     n = len(ds)
     if n == 0:
-        raise DatasetError(f"{cfg.root}: split {cfg.split!r} of {cfg.dataset} has no samples; check the split file and the root")
+        raise DatasetError(f"{cfg.data.root}: split {cfg.data.split!r} of {cfg.data.name} has no samples; check the split file and the root")
     mde = load_mde(cfg.mde, cfg.device)
     first = ds[0]
     has_gt = first.depth_m is not None
@@ -261,7 +257,7 @@ def extract(cfg: ExtractConfig, *, quiet: bool = False) -> Path:
     else:
         rows = shard_rows(n, cfg.batch_size, *cfg.shard)
         target = shard_path(final, *cfg.shard)
-    spec = _spec_for(mde, cfg, ds, cfg.dataset, split, rows, has_gt, gt_kind)
+    spec = _spec_for(mde, cfg, ds, cfg.data.name, split, rows, has_gt, gt_kind)
     if cfg.shard is not None and final.exists() and not cfg.overwrite:
         full = dataclasses.replace(spec, row_start=0, row_stop=n, shard="")
         CacheWriter.open(final, full, keys).close()  # refuses a mismatch; a match is done already

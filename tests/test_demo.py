@@ -9,6 +9,7 @@ import pytest
 from typer.testing import CliRunner
 
 from dsdtool.cli import app
+from dsdtool.data.base import DatasetRef
 from dsdtool.demo import CONDITIONS, PRESETS, DemoConfig
 from dsdtool.errors import ConfigError
 
@@ -182,7 +183,7 @@ def test_every_preset_builds_valid_configs(size, world):
     p = PRESETS[size]
     height, width = p[f"{world}_hw"]
     crop = p.get("mde_crop_width")
-    TrainMDEConfig(dataset="kitti", root=".", out=".", epochs=p["mde_epochs"], lr=p["mde_lr"], height=height,
+    TrainMDEConfig(data=DatasetRef("kitti", "."), out=".", epochs=p["mde_epochs"], lr=p["mde_lr"], height=height,
                    width=width, batch_size=p["mde_batch"], crop_width=crop if crop and crop < width else None)
     dataclasses.replace(I2IConfig(), **p["i2i"])
     for name in ("vae", "lr", "ssd", "ts", "imgdec", "post", "drop", "log"):

@@ -20,7 +20,9 @@ from typing import ClassVar, Protocol, runtime_checkable
 
 import numpy as np
 
+from dsdtool.configio import parse_opt_pairs, parse_value
 from dsdtool.errors import ConfigError, DatasetError
+from dsdtool.metrics.depth import MAX_DEPTH_M
 
 log = logging.getLogger(__name__)
 
@@ -94,12 +96,23 @@ def _load_registry() -> None:
                 raise
 
 
-def dataset_options(name: str) -> dict[str, inspect.Parameter]:
-    """The keyword options dataset ``name`` accepts (name -> Parameter, with defaults)."""
+def dataset_class(name: str) -> type:
+    """The class registered under ``name``; DatasetError listing the names otherwise."""
     _load_registry()
     if name not in DATASETS:
         raise DatasetError(f"unknown dataset {name!r}; choose one of {', '.join(sorted(DATASETS))}")
-    params = inspect.signature(DATASETS[name]).parameters
+    return DATASETS[name]
+
+
+def dataset_fact(name: str, fact: str):
+    """One evaluation fact of dataset ``name`` (``max_depth_m``, ``eval_crop``), its default if the
+    class does not say (a dataset registered from outside need not derive from IndexedDataset)."""
+    return getattr(dataset_class(name), fact, getattr(IndexedDataset, fact))
+
+
+def dataset_options(name: str) -> dict[str, inspect.Parameter]:
+    """The keyword options dataset ``name`` accepts (name -> Parameter, with defaults)."""
+    params = inspect.signature(dataset_class(name)).parameters
     return {
         k: p
         for k, p in params.items()
@@ -131,34 +144,11 @@ def open_dataset(name: str, root, split: str | None = None, **options) -> Datase
     return DATASETS[name](root, split=split, **options)
 
 
-def _coerce(name: str, key: str, text: str, param: inspect.Parameter):
-    default = param.default
-    ann = str(param.annotation)
-    low = text.strip().lower()
-    if low in ("none", "null") and (default is None or "None" in ann):
-        return None
-    try:
-        if isinstance(default, bool) or ann.startswith("bool"):
-            if low in ("1", "true", "yes", "on"):
-                return True
-            if low in ("0", "false", "no", "off"):
-                return False
-            raise ValueError(text)
-        if isinstance(default, int) or ann.startswith("int"):
-            return int(text)
-        if isinstance(default, float) or ann.startswith("float"):
-            return float(text)
-        if isinstance(default, tuple) or ann.startswith("tuple"):
-            return tuple(float(x) for x in text.replace(",", " ").split())
-        if "Path" in ann:
-            return Path(text)
-    except ValueError:
-        raise ConfigError(f"{name}: option {key}={text!r} is not a valid {ann or type(default).__name__}") from None
-    return text
-
-
 def coerce_options(name: str, raw: dict[str, str]) -> dict:
-    """Turn ``KEY=VALUE`` strings from the command line into typed options for dataset ``name``."""
+    """Turn ``KEY=VALUE`` strings from the command line into typed options for dataset ``name``.
+
+    The values are read by :func:`dsdtool.configio.parse_value`, the one rule for every option.
+    """
     accepted = dataset_options(name)
     out = {}
     for key, text in raw.items():
@@ -167,19 +157,51 @@ def coerce_options(name: str, raw: dict[str, str]) -> dict:
             raise ConfigError(
                 f"{name}: unknown option {key!r}; valid options: {', '.join(sorted(accepted)) or 'none'}"
             )
-        out[key] = _coerce(name, key, text, accepted[key])
+        param = accepted[key]
+        default = None if param.default is inspect.Parameter.empty else param.default
+        out[key] = parse_value(text, default, f"{name}: option {key}", str(param.annotation))
     return out
 
 
-def parse_option_pairs(pairs: list[str] | tuple[str, ...]) -> dict[str, str]:
-    """``["gt=annotated", "vel_depth=false"]`` -> ``{"gt": "annotated", "vel_depth": "false"}``."""
-    out = {}
-    for p in pairs:
-        if "=" not in p:
-            raise ConfigError(f"--option {p!r}: expected KEY=VALUE (e.g. gt=annotated)")
-        k, v = p.split("=", 1)
-        out[k.strip()] = v.strip()
-    return out
+@dataclass(frozen=True)
+class DatasetRef:
+    """One dataset as a command reads it: registry name, root folder, split, typed loader options.
+
+    ``split``: a bundled split name, a split-file path, or None (every sample found).
+    ``options``: typed keyword options of the dataset class, as sorted (key, value) pairs so the
+    reference is hashable and prints the same in every ``config.json``.
+    """
+
+    name: str
+    root: Path
+    split: str | None = None
+    options: tuple[tuple[str, object], ...] = ()
+
+    def __post_init__(self):
+        object.__setattr__(self, "root", Path(self.root))
+        if isinstance(self.split, os.PathLike):
+            object.__setattr__(self, "split", os.fspath(self.split))
+        if isinstance(self.options, dict):
+            object.__setattr__(self, "options", tuple(sorted(self.options.items())))
+
+    @classmethod
+    def parse(cls, name: str, root, split: str | None = None, pairs=()) -> DatasetRef:
+        """A reference from command-line text: ``-o KEY=VALUE`` pairs typed for dataset ``name``."""
+        if root is None:
+            raise ConfigError(f"--root: missing; dataset {name} needs the folder that holds it (see datasets/README.md)")
+        raw = parse_opt_pairs(pairs, field="--option")
+        return cls(name, Path(root), split, coerce_options(name, raw) if raw else {})
+
+    @property
+    def option_dict(self) -> dict:
+        return dict(self.options)
+
+    def open(self, **overrides) -> Dataset:
+        """The dataset (:func:`open_dataset`), with ``overrides`` over the stored options."""
+        return open_dataset(self.name, self.root, self.split, **{**self.option_dict, **overrides})
+
+    def with_split(self, split: str | None) -> DatasetRef:
+        return DatasetRef(self.name, self.root, split, self.options)
 
 
 # --- split files --------------------------------------------------------------------------
@@ -236,6 +258,9 @@ class IndexedDataset:
     """
 
     name: ClassVar[str] = ""
+    # Per-dataset evaluation facts (a format module overrides what differs):
+    max_depth_m: ClassVar[float] = MAX_DEPTH_M  # ground-truth cap of its depth evaluation
+    eval_crop: ClassVar[str | None] = None  # image crop of its depth evaluation (KITTI: garg)
 
     def __init__(self, root: Path, split: str | None, *, skip_missing: bool = False):
         self.root = Path(root)

@@ -171,6 +171,7 @@ class DDAD(IndexedDataset):
     """DDAD (any DGP scene dataset): one camera, LiDAR-projected depth, datum poses."""
 
     name = "ddad"
+    max_depth_m = 200.0  # DDAD's evaluation range (packnet-sfm, 200 m)
 
     def __init__(
         self,

@@ -7,13 +7,11 @@ resolution, intrinsics, ground-truth coverage and which optional fields exist.
 
 from __future__ import annotations
 
-import dataclasses
 from dataclasses import dataclass, field
-from pathlib import Path
 
 import numpy as np
 
-from dsdtool.data.base import dataset_options, open_dataset
+from dsdtool.data.base import DatasetRef, dataset_options, open_dataset
 from dsdtool.errors import ConfigError, DsdError
 from dsdtool.progress import track
 
@@ -22,14 +20,10 @@ from dsdtool.progress import track
 class DatasetsInspectConfig:
     """`dsdtool datasets inspect`: counts, resolution, ground truth present, what is missing.
 
-    options: dataset-specific loader options (``open_dataset(name, root, split, **options)``),
-    already typed. samples: how many samples to read (evenly spaced); 0 reads every sample.
+    data: the dataset, split and typed loader options. samples: how many samples to read (evenly spaced); 0 reads every sample.
     """
 
-    name: str
-    root: Path
-    split: str | None = None
-    options: dict = dataclasses.field(default_factory=dict)
+    data: DatasetRef
     samples: int = 3
 
     def __post_init__(self):

@@ -293,6 +293,7 @@ class KITTIRaw(IndexedDataset):
     """KITTI raw frames named by Monodepth2 split lines (or every frame of a side when split=None)."""
 
     name = "kitti"
+    eval_crop = "garg"  # Eigen split evaluation (Garg crop), 80 m cap
 
     def __init__(
         self,

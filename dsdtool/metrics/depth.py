@@ -16,6 +16,8 @@ import numpy as np
 from dsdtool.metrics._checks import as_finite_map, same_shape
 
 DEPTH_KEYS = ("abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3")
+MIN_DEPTH_M = 1e-3  # Monodepth2 evaluate_depth.py MIN_DEPTH
+MAX_DEPTH_M = 80.0  # Monodepth2 / Eigen KITTI evaluation cap (MAX_DEPTH)
 STEREO_SCALE_FACTOR = 5.4  # Monodepth2: nominal training baseline 0.1 vs the 0.54 m KITTI rig
 
 # Crop windows as fractions (top, bottom, left, right) of the ground-truth size.
@@ -60,8 +62,8 @@ def prepare_depth(
     gt,
     pred,
     *,
-    min_depth: float = 1e-3,
-    max_depth: float = 80.0,
+    min_depth: float = MIN_DEPTH_M,
+    max_depth: float = MAX_DEPTH_M,
     crop: str | None = None,
     median_scaling: bool = False,
     scale_factor: float = 1.0,
@@ -108,8 +110,8 @@ def depth_metrics(
     gt,
     pred,
     *,
-    min_depth: float = 1e-3,
-    max_depth: float = 80.0,
+    min_depth: float = MIN_DEPTH_M,
+    max_depth: float = MAX_DEPTH_M,
     crop: str | None = None,
     median_scaling: bool = False,
     scale_factor: float = 1.0,

@@ -29,7 +29,9 @@ import torch.nn.functional as F
 
 from dsdtool import __version__
 from dsdtool.configio import to_dict, write_config
+from dsdtool.data.base import DatasetRef
 from dsdtool.errors import CheckpointError, ConfigError, DatasetError
+from dsdtool.metrics.depth import MAX_DEPTH_M, MIN_DEPTH_M
 from dsdtool.models.losses import (
     DEPTH_LOSSES,
     SSIM,
@@ -68,10 +70,8 @@ class TrainMDEConfig:
     epochs), Monodepth2's augmentation (flip, colour jitter, p=0.5 each).
     """
 
-    dataset: str
-    root: Path
+    data: DatasetRef  # the training split (and loader options); val_split is of the same dataset
     out: Path
-    split: str | None = None
     val_split: str | None = None
     supervision: str = "depth"
     depth_loss: str = "silog"
@@ -94,7 +94,6 @@ class TrainMDEConfig:
     max_depth: float = 100.0
     max_samples: int | None = None
     crop_width: int | None = None  # train on random full-height crops this wide (multiple of 32)
-    dataset_options: tuple[tuple[str, object], ...] = ()  # loader options (-o KEY=VALUE), typed
     device: str = "cpu"
     seed: int = 0
     workers: int = 0
@@ -313,13 +312,13 @@ def validate(net: Monodepth2, ds, cfg: TrainMDEConfig, *, device, batch_size: in
     rows = _TrainRows(ds, range(len(ds) if max_images is None else min(len(ds), max_images)),
                       dataclasses.replace(cfg, supervision="depth"), augment=False)
     loader = torch.utils.data.DataLoader(rows, batch_size=batch_size, shuffle=False, num_workers=0)
-    acc_none = DepthAccumulator(options={"min_depth": 1e-3, "max_depth": 80.0})
-    acc_med = DepthAccumulator(options={"min_depth": 1e-3, "max_depth": 80.0, "median_scaling": True})
+    acc_none = DepthAccumulator(options={"min_depth": MIN_DEPTH_M, "max_depth": MAX_DEPTH_M})
+    acc_med = DepthAccumulator(options={"min_depth": MIN_DEPTH_M, "max_depth": MAX_DEPTH_M, "median_scaling": True})
     for batch in loader:
         disp = net(batch["color"].to(device))[("disp", 0)]
         depth = disp_to_depth(disp, cfg.min_depth, cfg.max_depth)[1].cpu().numpy()
         for gt, pred in zip(batch["gt"].numpy(), depth, strict=True):
-            if not ((gt[0] > 1e-3) & (gt[0] < 80.0)).any():
+            if not ((gt[0] > MIN_DEPTH_M) & (gt[0] < MAX_DEPTH_M)).any():
                 continue
             acc_none.update(gt[0], pred[0])
             acc_med.update(gt[0], pred[0])
@@ -338,7 +337,7 @@ def _median_depth(ds, indices, cfg: TrainMDEConfig, n: int = 16) -> float:
     for i in idx[:: max(1, len(idx) // n)][:n]:
         d = ds[i].depth_m
         if d is not None:
-            v = d[(d > cfg.min_depth) & (d < min(cfg.max_depth, 80.0))]
+            v = d[(d > cfg.min_depth) & (d < min(cfg.max_depth, MAX_DEPTH_M))]
             if v.size:
                 values.append(float(np.median(v)))
     return float(np.median(values)) if values else DEFAULT_PRIOR_DEPTH_M
@@ -360,10 +359,10 @@ def init_depth_prior(net: Monodepth2, depth_m: float, min_depth: float, max_dept
 def _check_supervision(ds, cfg: TrainMDEConfig, what: str) -> None:
     s = ds[0]
     if cfg.supervision == "depth" and s.depth_m is None:
-        raise DatasetError(f"{ds.root}: {what} split {ds.split!r} of {cfg.dataset} has no depth ground truth; "
+        raise DatasetError(f"{ds.root}: {what} split {ds.split!r} of {cfg.data.name} has no depth ground truth; "
                            "use --supervision stereo (rectified pairs) or a split with ground truth")
     if cfg.supervision == "stereo" and (s.right is None or s.baseline_m is None):
-        raise DatasetError(f"{ds.root}: {what} split {ds.split!r} of {cfg.dataset} has no right image/baseline_m; "
+        raise DatasetError(f"{ds.root}: {what} split {ds.split!r} of {cfg.data.name} has no right image/baseline_m; "
                            "--supervision stereo needs rectified stereo pairs (use --supervision depth)")
 
 
@@ -373,7 +372,7 @@ def fit_mde(train_ds, val_ds, cfg: TrainMDEConfig, *, quiet: bool = False) -> di
     if device.type == "cuda" and not torch.cuda.is_available():
         raise ConfigError(f"--device {cfg.device}: CUDA is not available on this machine; use --device cpu")
     if len(train_ds) == 0:
-        raise DatasetError(f"{cfg.root}: the training split {cfg.split!r} is empty")
+        raise DatasetError(f"{cfg.data.root}: the training split {cfg.data.split!r} is empty")
     _check_supervision(train_ds, cfg, "training")
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -465,9 +464,6 @@ def fit_mde(train_ds, val_ds, cfg: TrainMDEConfig, *, quiet: bool = False) -> di
 
 def train_mde(cfg: TrainMDEConfig, *, quiet: bool = False) -> dict:
     """Run ``dsdtool train-mde``: open the splits, train, write the checkpoint folder."""
-    from dsdtool.data import open_dataset
-
-    options = dict(cfg.dataset_options)
-    train_ds = open_dataset(cfg.dataset, cfg.root, cfg.split, **options)
-    val_ds = open_dataset(cfg.dataset, cfg.root, cfg.val_split, **options) if cfg.val_split else None
+    train_ds = cfg.data.open()
+    val_ds = cfg.data.with_split(cfg.val_split).open() if cfg.val_split else None
     return fit_mde(train_ds, val_ds, cfg, quiet=quiet)

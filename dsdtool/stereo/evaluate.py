@@ -25,6 +25,7 @@ import numpy as np
 import pandas as pd
 
 from dsdtool.configio import write_config
+from dsdtool.data.base import DatasetRef
 from dsdtool.errors import ConfigError, DatasetError
 from dsdtool.metrics import STEREO_KEYS, StereoAccumulator
 from dsdtool.progress import bar
@@ -45,10 +46,8 @@ class EvalStereoConfig:
     max_gt_disp: exclude gt >= this (GwcNet/MobileStereoNet evaluate gt < 192); None = devkit.
     """
 
-    dataset: str
-    root: Path
+    data: DatasetRef
     out: Path
-    split: str | None = None
     matcher: str = "sgbm"
     preset: str = "kitti"
     weights: Path | None = None
@@ -82,39 +81,37 @@ CSV_COLUMNS = ("dataset", "split", "matcher", "gt", "row", "key", *METRIC_COLUMN
 
 
 def _open(cfg: EvalStereoConfig):
-    from dsdtool.data import open_dataset
-
     options = {}
-    if cfg.dataset == "kitti2015":
+    if cfg.data.name == "kitti2015":
         # Disparity is scored in pixels: the calibration archive is not needed here.
         options.update(disp=cfg.gt, allow_no_calib=True)
     elif cfg.gt != "occ":
-        raise DatasetError(f"--gt {cfg.gt}: only KITTI 2015 has separate occ/noc ground truth; drop --gt for {cfg.dataset}")
-    return open_dataset(cfg.dataset, cfg.root, cfg.split, **options)
+        raise DatasetError(f"--gt {cfg.gt}: only KITTI 2015 has separate occ/noc ground truth; drop --gt for {cfg.data.name}")
+    return cfg.data.open(**options)
 
 
 def eval_stereo(cfg: EvalStereoConfig) -> pd.DataFrame:
-    """Evaluate ``cfg.matcher`` on ``cfg.dataset``; writes the CSV and returns it as a DataFrame."""
+    """Evaluate ``cfg.matcher`` on ``cfg.data.name``; writes the CSV and returns it as a DataFrame."""
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
     write_config(cfg, out)
     ds = _open(cfg)
     n = len(ds) if cfg.limit is None else min(cfg.limit, len(ds))
     if n == 0:
-        raise DatasetError(f"{cfg.root}: the {cfg.dataset} split {cfg.split or '(all)'} has no sample")
+        raise DatasetError(f"{cfg.data.root}: the {cfg.data.name} split {cfg.data.split or '(all)'} has no sample")
     matcher = make_matcher(cfg.matcher, cfg.max_disp, **matcher_options(cfg))
     acc = StereoAccumulator(options={"max_disp": cfg.max_gt_disp} if cfg.max_gt_disp else {})
     rows, densities, runtimes, n_px = [], [], [], []
-    split = cfg.split or "all"
+    split = cfg.data.split or "all"
     if cfg.save_disp:
         (out / "disp_0").mkdir(exist_ok=True)
     with bar(f"eval stereo {cfg.matcher}", total=n, quiet=cfg.quiet) as b:
         for i in range(n):
             s = ds[i]
             if s.right is None:
-                raise DatasetError(f"{cfg.dataset} sample {s.key}: no right image; eval stereo needs stereo pairs")
+                raise DatasetError(f"{cfg.data.name} sample {s.key}: no right image; eval stereo needs stereo pairs")
             if s.disp_px is None:
-                raise DatasetError(f"{cfg.dataset} sample {s.key}: no ground-truth disparity "
+                raise DatasetError(f"{cfg.data.name} sample {s.key}: no ground-truth disparity "
                                    "(testing part or disparity folder missing); evaluate the training part")
             t0 = time.perf_counter()
             pred = matcher(s.image, s.right)
@@ -132,7 +129,7 @@ def eval_stereo(cfg: EvalStereoConfig) -> pd.DataFrame:
             try:
                 m = acc.update(gt, scored, fg_mask=s.fg_mask)
             except ValueError as exc:
-                raise DatasetError(f"{cfg.dataset} sample {s.key}: {exc}") from None
+                raise DatasetError(f"{cfg.data.name} sample {s.key}: {exc}") from None
             c = acc.counts[-1]
             densities.append(density)
             runtimes.append(runtime)
@@ -148,17 +145,17 @@ def eval_stereo(cfg: EvalStereoConfig) -> pd.DataFrame:
     rows.append({"row": "pooled", "key": "pooled", **pooled, "density": pooled_density,
                  "runtime_s": float(np.mean(runtimes)), "n_gt_px": total_px})
     df = pd.DataFrame(rows)
-    df.insert(0, "gt", f"disp_{cfg.gt}_0" if cfg.dataset == "kitti2015" else "disparity")
+    df.insert(0, "gt", f"disp_{cfg.gt}_0" if cfg.data.name == "kitti2015" else "disparity")
     df.insert(0, "matcher", cfg.matcher if cfg.matcher != "sgbm" else f"sgbm_{cfg.preset}")
     df.insert(0, "split", split)
-    df.insert(0, "dataset", cfg.dataset)
+    df.insert(0, "dataset", cfg.data.name)
     for col in CSV_COLUMNS:
         if col not in df:
             df[col] = np.nan
     df = df[list(CSV_COLUMNS)]
     df.to_csv(out / "stereo_metrics.csv", index=False, float_format="%.6g")
     summary = {
-        "dataset": cfg.dataset, "root": str(cfg.root), "split": split, "images": n,
+        "dataset": cfg.data.name, "root": str(cfg.data.root), "split": split, "images": n,
         "matcher": matcher.describe(), "gt": cfg.gt, "fill": cfg.fill, "max_gt_disp": cfg.max_gt_disp,
         "per_image_mean": mean, "pooled": pooled,
         "runtime_s": {"mean": float(np.mean(runtimes)), "median": float(np.median(runtimes)),

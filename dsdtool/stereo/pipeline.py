@@ -20,7 +20,9 @@ from pathlib import Path
 import numpy as np
 
 from dsdtool.configio import write_config
+from dsdtool.data.base import DatasetRef
 from dsdtool.errors import ConfigError, DatasetError
+from dsdtool.metrics.depth import MAX_DEPTH_M
 from dsdtool.progress import bar
 from dsdtool.stereo.calib import (
     CALIB_FORMATS,
@@ -69,9 +71,7 @@ class StereoConfig:
     cx: float | None = None
     cy: float | None = None
     baseline_m: float | None = None
-    dataset: str | None = None
-    root: Path | None = None
-    split: str | None = None
+    data: DatasetRef | None = None  # a stereo dataset instead of --left/--right: sample ``index``
     index: int = 0
     matcher: str = "sgbm"
     preset: str = "kitti"
@@ -79,7 +79,7 @@ class StereoConfig:
     max_disp: int = 192
     lr_check: bool = False
     fill: str = "none"
-    max_depth_m: float | None = 80.0
+    max_depth_m: float | None = MAX_DEPTH_M
     convention: str = "opencv"
     ply_ascii: bool = False
     voxel_size_m: float = 0.05
@@ -92,9 +92,9 @@ class StereoConfig:
     def __post_init__(self):
         check_matcher_options(self.matcher, self.max_disp, self.fill, self.device)
         from_files = self.left is not None or self.right is not None
-        if from_files and self.dataset is not None:
+        if from_files and self.data is not None:
             raise ConfigError("give either --left/--right (with a calibration) or --dataset/--root/--index, not both")
-        if not from_files and self.dataset is None:
+        if not from_files and self.data is None:
             raise ConfigError("no input pair: pass --left L.png --right R.png with --calib (or --fx --cx --cy "
                               "--baseline), or --dataset NAME --root DIR --index I")
         if from_files:
@@ -107,8 +107,6 @@ class StereoConfig:
                                   f"or explicit --fx --cx --cy --baseline (missing {' '.join(missing)})")
             if self.calib is not None and any(v is not None for v in explicit):
                 raise ConfigError("give either --calib or explicit --fx/--cx/--cy/--baseline, not both")
-        elif self.root is None:
-            raise ConfigError("--dataset needs --root DIR (the dataset folder)")
         if self.calib_format not in CALIB_FORMATS:
             raise ConfigError(f"--calib-format: expected one of {', '.join(CALIB_FORMATS)}, got {self.calib_format!r}")
         if self.cameras not in ("color", "gray"):
@@ -172,22 +170,20 @@ def _read_pair(cfg: StereoConfig):
     """(left, right, calibration, ground truth sample or None, description of the input)."""
     from dsdtool.data.io import read_rgb
 
-    if cfg.dataset is not None:
-        from dsdtool.data import open_dataset
-
-        ds = open_dataset(cfg.dataset, cfg.root, cfg.split)
+    if cfg.data is not None:
+        ds = cfg.data.open()
         if cfg.index >= len(ds):
-            raise DatasetError(f"--index {cfg.index}: {cfg.dataset} at {cfg.root} has {len(ds)} samples (0..{len(ds) - 1})")
+            raise DatasetError(f"--index {cfg.index}: {cfg.data.name} at {cfg.data.root} has {len(ds)} samples (0..{len(ds) - 1})")
         s = ds[cfg.index]
         if s.right is None:
-            raise DatasetError(f"{cfg.dataset} sample {s.key}: no right image; this dataset/loader gives no stereo pair")
+            raise DatasetError(f"{cfg.data.name} sample {s.key}: no right image; this dataset/loader gives no stereo pair")
         if s.baseline_m is None or not np.isfinite(s.K).all():
-            raise DatasetError(f"{cfg.dataset} sample {s.key}: no calibration (K or baseline missing); "
+            raise DatasetError(f"{cfg.data.name} sample {s.key}: no calibration (K or baseline missing); "
                                "unpack the dataset's calibration files next to the images")
         K = s.K
         calib = calib_from_intrinsics(float(K[0, 0]), float(K[0, 2]), float(K[1, 2]), float(s.baseline_m),
-                                      fy_px=float(K[1, 1]), source=f"{cfg.dataset} sample {s.key}")
-        return s.image, s.right, calib, s, {"dataset": cfg.dataset, "root": str(cfg.root), "key": s.key}
+                                      fy_px=float(K[1, 1]), source=f"{cfg.data.name} sample {s.key}")
+        return s.image, s.right, calib, s, {"dataset": cfg.data.name, "root": str(cfg.data.root), "key": s.key}
     left, right = read_rgb(cfg.left), read_rgb(cfg.right)
     if left.shape != right.shape:
         raise DatasetError(f"{cfg.right}: right image is {right.shape[1]}x{right.shape[0]} but the left image {cfg.left} "

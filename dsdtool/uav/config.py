@@ -10,6 +10,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from dsdtool.configio import check_choice
+from dsdtool.data.base import DatasetRef
 from dsdtool.errors import ConfigError
 
 UAV_DEPTH_SOURCES = ("oracle", "mde")
@@ -18,20 +19,14 @@ UAV_ATTITUDES = ("gt", "imu")
 UAV_SMOOTHERS = ("none", "median", "ema")
 UAV_DISP_MODES = ("monodepth2", "inverse")
 UAV_EVAL_MODES = ("raw", "smooth", "sequence", "gt_median")
-# Ground-truth depth caps for `uav eval` per dataset (the seed evaluates Mid-Air on 0-500 m).
-UAV_MAX_DEPTH_M = {"midair": 500.0, "kitti": 80.0}
-UAV_CROP = {"kitti": "garg"}
 
 
 @dataclass(frozen=True)
 class UAVScaleConfig:
     """`dsdtool uav scale`: per-frame metric scale of relative depth from navigation data."""
 
-    dataset: str
-    root: Path
+    data: DatasetRef
     out: Path
-    split: str | None = None
-    dataset_options: tuple[tuple[str, object], ...] = ()  # loader options (-o KEY=VALUE), typed
     depth: str = "oracle"  # oracle = ground truth / oracle_scale (isolates the scale step); mde
     mde: Path | None = None
     oracle_scale: float = 10.0
@@ -117,8 +112,8 @@ class UAVEvalConfig:
     root: Path | None = None  # override the dataset root recorded in the run's config.json
     modes: tuple[str, ...] = ()  # () = raw, sequence, gt_median, and smooth where the run smoothed
     min_depth: float = 1e-3
-    max_depth: float | None = None  # None = UAV_MAX_DEPTH_M of the dataset
-    crop: str | None = "auto"  # auto = UAV_CROP of the dataset (garg for KITTI), else none
+    max_depth: float | None = None  # None = the dataset's max_depth_m (midair 500, kitti 80)
+    crop: str | None = "auto"  # auto = the dataset's eval_crop (garg for KITTI), else none
     device: str = "cpu"
     quiet: bool = False
 

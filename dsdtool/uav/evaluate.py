@@ -26,11 +26,11 @@ import numpy as np
 import pandas as pd
 
 from dsdtool.configio import write_config
-from dsdtool.data import open_dataset
+from dsdtool.data.base import DatasetRef, dataset_fact
 from dsdtool.errors import ConfigError, DatasetError, ScoresError
 from dsdtool.metrics import DEPTH_KEYS, crop_mask, depth_metrics
 from dsdtool.progress import track
-from dsdtool.uav.config import UAV_CROP, UAV_MAX_DEPTH_M, UAVEvalConfig
+from dsdtool.uav.config import UAVEvalConfig
 from dsdtool.uav.geometry import MAD_TO_SIGMA, STATUSES
 from dsdtool.uav.reldepth import make_source
 from dsdtool.uav.run import FRAME_COLUMNS, FRAMES_CSV
@@ -50,7 +50,7 @@ STAGES = {
     "total": ("t_total_ms",),
 }
 # Settings of a run that fix its relative depth: runs that agree share one pass.
-_DEPTH_FIELDS = ("dataset", "root", "split", "dataset_options", "depth", "mde", "oracle_scale", "disp_mode")
+_DEPTH_FIELDS = ("data", "depth", "mde", "oracle_scale", "disp_mode")
 
 
 @dataclass
@@ -90,10 +90,21 @@ def _load_run(path: Path, root_override: Path | None) -> _Run:
     sc = frames.loc[ok, "scale"].to_numpy(dtype=float)
     if not np.all(np.isfinite(sc) & (sc > 0)):
         raise ScoresError(f"{csv}: a frame with status ok has no positive finite scale; the file is damaged, rerun `dsdtool uav scale`")
+    if "data" not in config and "dataset" in config:  # written before DatasetRef: flat fields
+        config["data"] = {"name": config.pop("dataset"), "root": config.pop("root"),
+                          "split": config.pop("split", None), "options": config.pop("dataset_options", [])}
+    if not isinstance(config.get("data"), dict) or not {"name", "root"} <= set(config["data"]):
+        raise ScoresError(f"{cfg_path}: no dataset reference (data.name, data.root); rerun `dsdtool uav scale`")
     if root_override is not None:
-        config["root"] = str(root_override)
+        config["data"]["root"] = str(root_override)
     label = csv.parent.name if csv.name == FRAMES_CSV else csv.stem
     return _Run(label, csv.parent, config, frames, ())
+
+
+def run_dataset(config: dict) -> DatasetRef:
+    """The dataset a `uav scale` run read, from its (normalised) config.json."""
+    d = config["data"]
+    return DatasetRef(d["name"], Path(d["root"]), d.get("split"), tuple(tuple(kv) for kv in d.get("options") or ()))
 
 
 def _modes(run: _Run, requested: tuple[str, ...]) -> tuple[str, ...]:
@@ -172,10 +183,10 @@ def run_eval(cfg: UAVEvalConfig) -> dict[str, pd.DataFrame]:
     skipped_eval: dict[tuple[str, str, str], int] = defaultdict(int)  # (run, mode, sequence)
     for group in groups.values():
         c = group[0].config
-        dataset = c["dataset"]
-        max_depth = cfg.max_depth if cfg.max_depth is not None else UAV_MAX_DEPTH_M.get(dataset, 80.0)
-        crop = UAV_CROP.get(dataset) if cfg.crop == "auto" else cfg.crop
-        ds = open_dataset(dataset, c["root"], c.get("split"), **dict(c.get("dataset_options") or ()))
+        data = run_dataset(c)
+        max_depth = cfg.max_depth if cfg.max_depth is not None else dataset_fact(data.name, "max_depth_m")
+        crop = dataset_fact(data.name, "eval_crop") if cfg.crop == "auto" else cfg.crop
+        ds = data.open()
         index = {k: i for i, k in enumerate(ds.keys)}
         source = make_source(c["depth"], mde=c.get("mde"), oracle_scale=float(c.get("oracle_scale", 10.0)),
                              device=cfg.device, disp_mode=c.get("disp_mode", "monodepth2"))
@@ -189,10 +200,10 @@ def run_eval(cfg: UAVEvalConfig) -> dict[str, pd.DataFrame]:
                     keys.append(k)
         for key in track(keys, total=len(keys), description="uav eval", quiet=cfg.quiet):
             if key not in index:
-                raise DatasetError(f"{c['root']}: frame {key!r} of the run is not in the {dataset} split {c.get('split')!r}; pass the --root the run used")
+                raise DatasetError(f"{data.root}: frame {key!r} of the run is not in the {data.name} split {data.split!r}; pass the --root the run used")
             sample = ds[index[key]]
             if sample.depth_m is None:
-                raise DatasetError(f"{sample.key}: no ground-truth depth in {c['root']}; `uav eval` needs depth_m")
+                raise DatasetError(f"{sample.key}: no ground-truth depth in {data.root}; `uav eval` needs depth_m")
             gt = np.asarray(sample.depth_m, dtype=np.float32)
             rel = source(sample).at(gt.shape)
             opts = dict(min_depth=cfg.min_depth, max_depth=max_depth, crop=crop, valid=rel > 0)

@@ -18,10 +18,10 @@ import numpy as np
 import pandas as pd
 
 from dsdtool.configio import write_config
-from dsdtool.data import open_dataset
+from dsdtool.data.base import dataset_fact
 from dsdtool.errors import DatasetError
 from dsdtool.progress import track
-from dsdtool.uav.config import UAV_MAX_DEPTH_M, UAVScaleConfig
+from dsdtool.uav.config import UAVScaleConfig
 from dsdtool.uav.geometry import STATUSES, ScaleResult, estimate_scale, failed
 from dsdtool.uav.matching import FeatureMatcher, Features
 from dsdtool.uav.navigation import MissingNavigation, Navigation
@@ -81,8 +81,8 @@ class _Pipeline:
                                   device=cfg.device, disp_mode=cfg.disp_mode)
         self.matcher = FeatureMatcher(cfg.matcher, n_features=cfg.n_features, ratio=cfg.ratio,
                                       ransac=cfg.ransac, ransac_px=cfg.ransac_px, seed=cfg.seed)
-        self.nav = Navigation(cfg.position, cfg.attitude, dataset=dataset, dataset_name=cfg.dataset)
-        self.max_depth = UAV_MAX_DEPTH_M.get(cfg.dataset, float("inf"))
+        self.nav = Navigation(cfg.position, cfg.attitude, dataset=dataset, dataset_name=cfg.data.name)
+        self.max_depth = dataset_fact(cfg.data.name, "max_depth_m")
 
     def frame(self, sample, *, with_gt: bool) -> _Frame:
         self.nav.check(sample)
@@ -135,11 +135,10 @@ def run_scale(cfg: UAVScaleConfig) -> pd.DataFrame:
     """
     if cfg.threads is not None:
         cv2.setNumThreads(cfg.threads)
-    options = dict(cfg.dataset_options)
-    ds = open_dataset(cfg.dataset, cfg.root, cfg.split, **options)
+    ds = cfg.data.open()
     keys = list(ds.keys)
     if not keys:
-        raise DatasetError(f"{cfg.root}: the {cfg.dataset} split {cfg.split!r} has no samples; check --root and --split")
+        raise DatasetError(f"{cfg.data.root}: the {cfg.data.name} split {cfg.data.split!r} has no samples; check --root and --split")
     index = {k: i for i, k in enumerate(keys)}
     groups = group_sequences(keys)
     by_frame = {(fk.sequence, fk.frame): fk.key for seq in groups.values() for fk in seq}
@@ -153,12 +152,12 @@ def run_scale(cfg: UAVScaleConfig) -> pd.DataFrame:
         key = by_frame.get((sequence, frame))
         if key is not None:
             return ds[index[key]]
-        if cfg.split is None:
+        if cfg.data.split is None:
             return None
         if not full:
             # The split skips the reference frame: look it up among all frames of the dataset
             # (by sequence and frame number, so padded and unpadded frame numbers agree).
-            fds = open_dataset(cfg.dataset, cfg.root, None, **options)
+            fds = cfg.data.with_split(None).open()
             full["ds"] = fds
             full["index"] = {(f.sequence, f.frame): i for i, f in enumerate(map(parse_key, fds.keys))}
         j = full["index"].get((sequence, frame))

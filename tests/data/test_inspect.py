@@ -10,7 +10,8 @@ import pytest
 from typer.testing import CliRunner
 
 from dsdtool.cli import app
-from dsdtool.data.base import DATASETS, coerce_options, dataset_options, parse_option_pairs
+from dsdtool.configio import parse_opt_pairs
+from dsdtool.data.base import DATASETS, coerce_options, dataset_options
 from dsdtool.data.inspect import inspect_dataset
 from dsdtool.errors import ConfigError
 
@@ -71,7 +72,7 @@ def test_cli_inspect_bad_input(tmp_path):
 
 
 def test_coerce_options_types():
-    got = coerce_options("kitti", parse_option_pairs(["vel_depth=false", "gt_npz=/x/gt_depths.npz", "dup-rule=nearest"]))
+    got = coerce_options("kitti", parse_opt_pairs(["vel_depth=false", "gt_npz=/x/gt_depths.npz", "dup-rule=nearest"]))
     assert got == {"vel_depth": False, "gt_npz": Path("/x/gt_depths.npz"), "dup_rule": "nearest"}
     assert coerce_options("midair", {"frame_step": "4", "camera_offset_m": "0.5,0,0"}) == {"frame_step": 4, "camera_offset_m": (0.5, 0.0, 0.0)}
     assert coerce_options("folder", {"fov_deg": "60", "normalized": "none"}) == {"fov_deg": 60.0, "normalized": None}

@@ -11,7 +11,7 @@ import torch
 from typer.testing import CliRunner
 
 from dsdtool.cli import app
-from dsdtool.data.base import Sample
+from dsdtool.data.base import DatasetRef, Sample
 from dsdtool.errors import ConfigError, DatasetError
 from dsdtool.models import load_mde
 from dsdtool.models.losses import (
@@ -61,7 +61,9 @@ class StereoWorld:
 def cfg_for(tmp_path, **kw) -> TrainMDEConfig:
     base = dict(dataset="stereo_world", root=tmp_path, out=tmp_path / "mde", height=64, width=96,
                 batch_size=2, epochs=1, lr=1e-3)
-    return TrainMDEConfig(**{**base, **kw})
+    kw = {**base, **kw}
+    data = DatasetRef(kw.pop("dataset"), kw.pop("root"), kw.pop("split", None), kw.pop("dataset_options", ()))
+    return TrainMDEConfig(data=data, **kw)
 
 
 def test_ssim_and_photometric_error():
@@ -187,7 +189,7 @@ def test_cli_train_mde(tmp_path):
     assert res.exit_code == 0, res.output
     assert "1 epochs, val abs_rel" in res.output
     meta = json.loads((tmp_path / "m" / "mde_config.json").read_text())
-    assert meta["epochs_done"] == 1 and meta["config"]["dataset"] == "memtest"
+    assert meta["epochs_done"] == 1 and meta["config"]["data"]["name"] == "memtest"
     res = CliRunner().invoke(app, [*args, "--supervision", "stereo", "--out", str(tmp_path / "s")])
     assert res.exit_code == 2 and "no right image" in res.output
     res = CliRunner().invoke(app, [*args, "--height", "70"])

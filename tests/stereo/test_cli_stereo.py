@@ -11,6 +11,7 @@ import pytest
 from typer.testing import CliRunner
 
 from dsdtool.cli import app
+from dsdtool.data.base import DatasetRef
 from dsdtool.metrics import StereoAccumulator
 from dsdtool.stereo import fill_background, read_disparity_png, read_ply, read_voxel_ply
 from dsdtool.stereo.evaluate import EvalStereoConfig, eval_stereo
@@ -156,10 +157,10 @@ def test_eval_stereo_rows_and_aggregates(tmp_path, kitti2015_root):
 
 
 def test_eval_stereo_noc_limit_and_gwcnet_mask(tmp_path, kitti2015_root):
-    df = eval_stereo(EvalStereoConfig(dataset="kitti2015", root=kitti2015_root, out=tmp_path / "n", gt="noc",
+    df = eval_stereo(EvalStereoConfig(data=DatasetRef("kitti2015", kitti2015_root), out=tmp_path / "n", gt="noc",
                                       limit=2, max_disp=SMALL_MAX_DISP, max_gt_disp=10.0, quiet=True))
     assert (df["row"] == "image").sum() == 2 and set(df["gt"]) == {"disp_noc_0"}
-    occ = eval_stereo(EvalStereoConfig(dataset="kitti2015", root=kitti2015_root, out=tmp_path / "o", limit=2,
+    occ = eval_stereo(EvalStereoConfig(data=DatasetRef("kitti2015", kitti2015_root), out=tmp_path / "o", limit=2,
                                        max_disp=SMALL_MAX_DISP, quiet=True))
     assert (df["n_gt_px"] < occ["n_gt_px"]).all()
 

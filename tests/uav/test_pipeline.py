@@ -10,6 +10,7 @@ import pytest
 from typer.testing import CliRunner
 
 from dsdtool.cli import app
+from dsdtool.data.base import DatasetRef
 from dsdtool.errors import ConfigError
 from dsdtool.uav.config import UAVEvalConfig, UAVScaleConfig
 from dsdtool.uav.evaluate import run_eval
@@ -44,8 +45,8 @@ def flights(tmp_path_factory):
     return {"main": main, "gps": base / "gps", "imu": base / "imu"}
 
 
-def cfg(root, out, **kw):
-    return UAVScaleConfig(dataset=flightdata.NAME, root=root, out=out, oracle_scale=TRUE_SCALE, quiet=True, **kw)
+def cfg(root, out, split=None, **kw):
+    return UAVScaleConfig(data=DatasetRef(flightdata.NAME, root, split), out=out, oracle_scale=TRUE_SCALE, quiet=True, **kw)
 
 
 def test_statuses_and_exact_scale_on_the_main_flight(flights, tmp_path):
@@ -142,11 +143,11 @@ def test_orb_and_no_attitude_options_run(flights, tmp_path):
 
 def test_config_rejects_bad_options(tmp_path):
     with pytest.raises(ConfigError, match="--interval"):
-        UAVScaleConfig(dataset="midair", root=tmp_path, out=tmp_path, interval=0)
+        UAVScaleConfig(data=DatasetRef("midair", tmp_path), out=tmp_path, interval=0)
     with pytest.raises(ConfigError, match="--mde"):
-        UAVScaleConfig(dataset="midair", root=tmp_path, out=tmp_path, depth="mde")
+        UAVScaleConfig(data=DatasetRef("midair", tmp_path), out=tmp_path, depth="mde")
     with pytest.raises(ConfigError, match="--matcher"):
-        UAVScaleConfig(dataset="midair", root=tmp_path, out=tmp_path, matcher="surf")
+        UAVScaleConfig(data=DatasetRef("midair", tmp_path), out=tmp_path, matcher="surf")
     with pytest.raises(ConfigError, match="--modes"):
         UAVEvalConfig(scales=(tmp_path,), out=tmp_path, modes=("best",))
 
@@ -206,7 +207,7 @@ def test_depth_from_a_dsdtool_mde(flights, tmp_path):
     torch.manual_seed(0)
     weights = save_monodepth2(Monodepth2(18), tmp_path / "mde", height=96, width=320, use_stereo=False)
     run = tmp_path / "mde_run"
-    t = run_scale(UAVScaleConfig(dataset=flightdata.NAME, root=flights["main"], out=run, depth="mde",
+    t = run_scale(UAVScaleConfig(data=DatasetRef(flightdata.NAME, flights["main"]), out=run, depth="mde",
                                  mde=weights, limit=3, quiet=True))
     assert (t["t_depth_ms"] > 0).all() and t["status"].iloc[0] == "no_reference"
     assert np.isfinite(t["scale_gt_median"]).all()

@@ -8,6 +8,7 @@ import pytest
 from typer.testing import CliRunner
 
 from dsdtool.cli import app
+from dsdtool.data.base import DatasetRef
 from dsdtool.errors import DatasetError
 from dsdtool.uav.ahrs import mahony_attitudes
 from dsdtool.uav.config import UAVScaleConfig
@@ -33,7 +34,7 @@ def midair_root(tmp_path_factory):
 
 
 def test_midair_ground_truth_navigation_gives_the_true_scale(midair_root, tmp_path):
-    t = run_scale(UAVScaleConfig(dataset="midair", root=midair_root, out=tmp_path / "r",
+    t = run_scale(UAVScaleConfig(data=DatasetRef("midair", midair_root), out=tmp_path / "r",
                                  oracle_scale=TRUE_SCALE, quiet=True))
     assert t["key"].iloc[0] == "sunny/trajectory_0000/000000" and t["sequence"].iloc[0] == "sunny/trajectory_0000"
     ok = t[t["status"] == "ok"]
@@ -47,7 +48,7 @@ def test_midair_ground_truth_navigation_gives_the_true_scale(midair_root, tmp_pa
 def test_midair_gps_and_imu_sources(midair_root, tmp_path):
     runs = {}
     for pos, att in (("gt", "gt"), ("gps", "gt"), ("gt", "imu"), ("gps", "imu")):
-        t = run_scale(UAVScaleConfig(dataset="midair", root=midair_root, out=tmp_path / f"{pos}_{att}",
+        t = run_scale(UAVScaleConfig(data=DatasetRef("midair", midair_root), out=tmp_path / f"{pos}_{att}",
                                      oracle_scale=TRUE_SCALE, position=pos, attitude=att, quiet=True))
         assert (t["status"] == "ok").sum() == 7, (pos, att)
         runs[pos, att] = t["scale"].dropna().to_numpy()
@@ -58,7 +59,7 @@ def test_midair_gps_and_imu_sources(midair_root, tmp_path):
 
 def test_midair_frames_after_the_last_gps_fix_have_no_navigation(tmp_path):
     env = midair_flight.write_midair(tmp_path, 3, scene.make_texture(1), size=128, n_gps=1)
-    t = run_scale(UAVScaleConfig(dataset="midair", root=env, out=tmp_path / "r", oracle_scale=TRUE_SCALE,
+    t = run_scale(UAVScaleConfig(data=DatasetRef("midair", env), out=tmp_path / "r", oracle_scale=TRUE_SCALE,
                                  position="gps", quiet=True))
     # One fix at t = 0: the loader's interpolation would clamp to it (a fake hover); not here.
     assert list(t["status"]) == ["no_reference", "missing_navigation", "missing_navigation"]
@@ -89,7 +90,7 @@ def kitti_root(tmp_path):
 
 
 def test_kitti_keys_oxts_poses_and_statuses(kitti_root, tmp_path):
-    t = run_scale(UAVScaleConfig(dataset="kitti", root=kitti_root, out=tmp_path / "k", quiet=True))
+    t = run_scale(UAVScaleConfig(data=DatasetRef("kitti", kitti_root), out=tmp_path / "k", quiet=True))
     assert t["sequence"].nunique() == 1 and t["sequence"].iloc[0].endswith("_sync l")
     assert list(t["frame"]) == [0, 1, 2]
     assert t["status"].iloc[0] == "no_reference"
@@ -101,7 +102,7 @@ def test_kitti_keys_oxts_poses_and_statuses(kitti_root, tmp_path):
 
 def test_kitti_has_no_separate_gps_stream(kitti_root, tmp_path):
     with pytest.raises(DatasetError, match="OXTS"):
-        run_scale(UAVScaleConfig(dataset="kitti", root=kitti_root, out=tmp_path / "k", position="gps", quiet=True))
+        run_scale(UAVScaleConfig(data=DatasetRef("kitti", kitti_root), out=tmp_path / "k", position="gps", quiet=True))
     r = runner.invoke(app, ["uav", "scale", "--dataset", "kitti", "--root", str(kitti_root), "--attitude", "imu",
                             "--out", str(tmp_path / "k2"), "--quiet"])
     assert r.exit_code == 2 and r.output.count("\n") == 1 and "--attitude imu" in r.output
@@ -113,7 +114,7 @@ def test_the_synthetic_drone_world_through_the_midair_loader(tmp_path):
     m = write_synthetic(tmp_path / "synth", world="drone", fmt="midair", frames=12, val_frames=0, test_frames=0,
                         seq_frames=12, height=192, width=192, conditions=("clear",), stereo=False, lidar=False)
     root = tmp_path / "synth" / "Kite_training"
-    t = run_scale(UAVScaleConfig(dataset="midair", root=root, split=str(m["splits"]["train"]), out=tmp_path / "r",
+    t = run_scale(UAVScaleConfig(data=DatasetRef("midair", root, str(m["splits"]["train"])), out=tmp_path / "r",
                                  oracle_scale=TRUE_SCALE, interval=3, quiet=True))
     ok = t[t["status"] == "ok"]
     assert len(ok) == 9 and (t["status"].iloc[:3] == "no_reference").all()
