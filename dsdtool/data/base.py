@@ -75,7 +75,7 @@ class Dataset(Protocol):
 
 DATASETS: dict[str, Callable[..., Dataset]] = {}
 
-FORMAT_MODULES = ("kitti", "kitti2015", "cityscapes", "ddad", "midair", "folder")
+ENTRY_POINT_GROUP = "dsdtool.datasets"  # other packages add datasets here: name = "pkg.module"
 
 
 def register(cls):
@@ -84,16 +84,26 @@ def register(cls):
     return cls
 
 
+def _format_modules() -> list[str]:
+    """The modules of this package that register a dataset: those with an ``@register`` line.
+
+    Found by reading the sources (cheap, and nothing is imported that defines no dataset), so a
+    new format is one module with ``@register`` and no list to edit.
+    """
+    here = Path(__file__).parent
+    return sorted(f"dsdtool.data.{p.stem}" for p in here.glob("*.py")
+                  if not p.stem.startswith("_") and "\n@register\n" in p.read_text(encoding="utf-8"))
+
+
 def _load_registry() -> None:
     # Importing the format modules registers them; done lazily, not at package import.
     import importlib
+    from importlib.metadata import entry_points
 
-    for mod in FORMAT_MODULES:
-        try:
-            importlib.import_module(f"dsdtool.data.{mod}")
-        except ModuleNotFoundError as exc:
-            if exc.name != f"dsdtool.data.{mod}":
-                raise
+    for mod in _format_modules():
+        importlib.import_module(mod)
+    for ep in entry_points(group=ENTRY_POINT_GROUP):
+        importlib.import_module(ep.value)
 
 
 def dataset_class(name: str) -> type:

@@ -2,15 +2,14 @@
 
 The benchmark (seeded caches, tiny configs, CPU) is fixed, so these values must not move
 without a reason. A refactor that makes a detector random, flips a score sign or changes what
-it computes shows up here. To regenerate after an intended change:
-``DSD_WRITE_GOLDEN=1 pytest tests/detectors/test_golden.py`` and review the diff of
+it computes shows up here. To regenerate after an intended change: ``make golden`` (runs
+``tests/detectors/golden/write_golden.py``, which this test never does) and review the diff of
 ``golden/auroc.json``.
 """
 
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
 
 import pytest
@@ -38,9 +37,6 @@ def measure(scored) -> dict:
 
 def test_golden_auroc(scored):
     got = measure(scored)
-    if os.environ.get("DSD_WRITE_GOLDEN") == "1":
-        GOLDEN.parent.mkdir(exist_ok=True)
-        GOLDEN.write_text(json.dumps(got, indent=1, sort_keys=True) + "\n")
     want = json.loads(GOLDEN.read_text())
     assert sorted(got) == sorted(want), "the set of (detector, variant) changed: regenerate the golden file"
     moved = {k: (want[k], got[k]) for k in want if abs(want[k] - got[k]) > TOLERANCE}

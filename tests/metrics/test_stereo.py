@@ -27,6 +27,16 @@ def test_exactly_3px_is_not_a_d1_outlier():
     assert m["Thres1"] == pytest.approx(3 / 4)
 
 
+def test_exactly_3px_decides_d1_where_5_percent_does_not():
+    # On d* = 10 every error here is above 5 % of d*, so the 3 px edge alone decides D1: an
+    # error of exactly 3 px is not an outlier (a `>=` slip makes D1 2/3), 3.0001 px is.
+    gt = np.full((1, 3), 10.0)
+    pred = gt - np.array([[3.0, 3.0001, 2.0]])
+    m = stereo_metrics(gt, pred)
+    assert m["D1"] == pytest.approx(1 / 3)
+    assert m["Thres3"] == pytest.approx(1 / 3)
+
+
 def test_d1_needs_both_conditions():
     gt = np.array([[10.0, 100.0, 100.0]])
     pred = np.array([[14.0, 104.0, 106.0]])
