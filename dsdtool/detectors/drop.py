@@ -23,8 +23,6 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import torch
-
 from dsdtool.detectors.imgdec import (
     DECODER_INITS,
     WIDER_AGGREGATIONS,
@@ -33,7 +31,6 @@ from dsdtool.detectors.imgdec import (
     upsampled,
 )
 from dsdtool.errors import ConfigError
-from dsdtool.models.imgdec import DropoutDepthDecoder
 
 
 @dataclass(frozen=True)
@@ -87,15 +84,21 @@ class DropDetector(FeatureDecoderDetector):
         return self.cfg.init
 
     def _new_decoder(self, num_ch_enc):
+        from dsdtool.models.imgdec import DropoutDepthDecoder
+
         return DropoutDepthDecoder(num_ch_enc, tuple(self.cfg.scales), p=self.cfg.p)
 
     def _loss(self, out, batch):
+        import torch
+
         target = batch["disp"]
         size = target.shape[-2:]
         losses = [(upsampled(out[("disp", s)], size) - target).abs().mean() for s in self.cfg.scales]
         return torch.stack(losses).mean(), {"L1_disp": losses[self.cfg.scales.index(0)].item()}
 
     def _map(self, decoder, feats, batch, rows, seed):
+        import torch
+
         decoder.mask_generators = [torch.Generator().manual_seed(int(seed) * 1_000_003 + int(r)) for r in rows]
         try:
             disps = torch.stack([decoder(feats)[("disp", 0)][:, 0] for _ in range(self.cfg.passes)])

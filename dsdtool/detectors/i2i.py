@@ -28,24 +28,21 @@ import copy
 import logging
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
-import torch
-import torch.nn.functional as F
 
 from dsdtool.configio import check_positive
 from dsdtool.detectors.base import Detector
 from dsdtool.detectors.training import CacheBatches, TrainTask, fingerprint, run_training
 from dsdtool.errors import CheckpointError, ConfigError
 from dsdtool.features import LAYER_NAMES
-from dsdtool.models.pix2pix import (
-    ConditionalDiscriminator,
-    I2IGenerator,
-    init_weights,
-    load_unet_state,
-    read_pix2pix_generator,
-)
 from dsdtool.progress import bar
+
+if TYPE_CHECKING:
+    import torch
+
+    from dsdtool.models.pix2pix import I2IGenerator
 
 I2I_AGGREGATIONS = ("mean", "median", "p95")
 I2I_TEST_MODES = ("eval", "pix2pix")
@@ -163,6 +160,8 @@ class I2IDetector(Detector):
         return x * 2.0 - 1.0 if self.cfg.layer == "X0" else x
 
     def _build_generator(self, arch: dict) -> I2IGenerator:
+        from dsdtool.models.pix2pix import I2IGenerator
+
         return I2IGenerator(arch["in_channels"], tuple(arch["in_size"]), tuple(arch["out_size"]),
                             output_nc=arch["output_nc"], num_downs=arch["num_downs"], ngf=arch["ngf"],
                             adapter_channels=arch["adapter_channels"], use_dropout=arch["dropout"])
@@ -186,6 +185,16 @@ class I2IDetector(Detector):
     # --- fit -------------------------------------------------------------------------------
 
     def _fit(self, train, *, device, seed, quiet, work_dir, restart) -> None:
+        import torch
+        import torch.nn.functional as F
+
+        from dsdtool.models.pix2pix import (
+            ConditionalDiscriminator,
+            init_weights,
+            load_unet_state,
+            read_pix2pix_generator,
+        )
+
         cfg = self.cfg
         layer = cfg.layer
         init = None
@@ -268,6 +277,8 @@ class I2IDetector(Detector):
         The file's input must be 3 channels (the image); a 3-channel output is averaged to one
         (a depth map saved as a grey image). The resolution is taken from the scored cache.
         """
+        from dsdtool.models.pix2pix import read_pix2pix_generator
+
         path = Path(path)
         sd, arch = read_pix2pix_generator(path)
         if arch["input_nc"] != 3:
@@ -284,6 +295,8 @@ class I2IDetector(Detector):
         return det
 
     def _generator_for(self, cache) -> I2IGenerator:
+        from dsdtool.models.pix2pix import load_unet_state
+
         arch = self.fit_info["arch"]
         if arch.get("out_size") is None:  # a published file: any resolution (padded to the U-Net multiple)
             arch = {**arch, "in_size": [cache.height, cache.width], "out_size": [cache.height, cache.width]}
@@ -297,6 +310,8 @@ class I2IDetector(Detector):
     # --- score -----------------------------------------------------------------------------
 
     def _score(self, cache, *, device, batch_size, quiet, maps, seed) -> dict[str, np.ndarray]:
+        import torch
+
         cfg = self.cfg
         layer = cfg.layer
         G = self._generator_for(cache).to(device)
@@ -340,6 +355,8 @@ class I2IDetector(Detector):
 
     def predict(self, x: torch.Tensor, *, device: str = "cpu") -> torch.Tensor:
         """The I2I disparity estimate (B, 1, H, W), in the cache's disparity units, for a batch of X_i (eval mode)."""
+        import torch
+
         if self.generator is None:
             raise CheckpointError(f"{self.name}: no generator weights loaded")
         G = self.generator.to(device).eval()

@@ -23,17 +23,20 @@ from __future__ import annotations
 import logging
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
-import torch
-import torch.nn.functional as F
 
 from dsdtool.configio import check_positive
 from dsdtool.detectors.base import Detector
 from dsdtool.detectors.training import CacheBatches, TrainTask, fingerprint, run_training
 from dsdtool.errors import CacheError, CheckpointError, ConfigError
-from dsdtool.models.imgdec import EncoderStem, image_decoder
 from dsdtool.progress import bar
+
+if TYPE_CHECKING:
+    import torch
+
+    from dsdtool.models.imgdec import EncoderStem
 
 WIDER_AGGREGATIONS = ("mean", "minmax-mean")
 STEM_SOURCES = ("auto", "cache", "image")
@@ -127,6 +130,8 @@ def aggregate_maps(maps: torch.Tensor, aggregations) -> dict[str, np.ndarray]:
     The min-max normalisation is over each map's own pixels (mde_ood); a constant map gives 0.
     Returns aggregation -> (b,) float64.
     """
+    import torch
+
     flat = maps.flatten(1).double()
     mean = flat.mean(1)
     out = {}
@@ -145,6 +150,8 @@ def aggregate_maps(maps: torch.Tensor, aggregations) -> dict[str, np.ndarray]:
 
 def upsampled(x: torch.Tensor, size) -> torch.Tensor:
     """Bilinear resize to ``size`` (a no-op at that size), as Monodepth2 upsamples its scales."""
+    import torch.nn.functional as F
+
     if tuple(x.shape[-2:]) == tuple(size):
         return x
     return F.interpolate(x, size=tuple(size), mode="bilinear", align_corners=False)
@@ -205,6 +212,8 @@ class FeatureDecoderDetector(Detector):
 
     def features(self, batch: dict) -> list[torch.Tensor]:
         """[stem, X1, X2, X3, X4] of a batch of cache tensors (the stem recomputed if need be)."""
+        import torch
+
         if self.stem_source == "cache":
             stem = batch["stem"]
         else:
@@ -246,6 +255,10 @@ class FeatureDecoderDetector(Detector):
     # --- fit -------------------------------------------------------------------------------
 
     def _fit(self, train, *, device, seed, quiet, work_dir, restart) -> None:
+        import torch
+
+        from dsdtool.models.imgdec import EncoderStem
+
         c = self.cfg
         mde = None
         if self.stem_source == "image" or self._decoder_init() == "mde":
@@ -291,6 +304,8 @@ class FeatureDecoderDetector(Detector):
     # --- score -----------------------------------------------------------------------------
 
     def _score(self, cache, *, device, batch_size, quiet, maps, seed) -> dict[str, np.ndarray]:
+        import torch
+
         if self.decoder is None:
             raise CheckpointError(f"{self.name}: not fitted")
         decoder = self.decoder.to(device).eval()
@@ -328,6 +343,8 @@ class FeatureDecoderDetector(Detector):
         return state
 
     def _load_state(self, state: dict) -> None:
+        from dsdtool.models.imgdec import EncoderStem
+
         arch = self.fit_info.get("arch")
         if not arch:
             raise KeyError("fit.arch missing in detector.json")
@@ -355,9 +372,13 @@ class ImgDecDetector(FeatureDecoderDetector):
         return ("X0",)
 
     def _new_decoder(self, num_ch_enc):
+        from dsdtool.models.imgdec import image_decoder
+
         return image_decoder(num_ch_enc, tuple(self.cfg.scales))
 
     def _loss(self, out, batch):
+        import torch
+
         target = batch["X0"]
         size = target.shape[-2:]
         losses = [(upsampled(out[("disp", s)], size) - target).abs().mean() for s in self.cfg.scales]

@@ -23,8 +23,7 @@ MDE's own features, so it measures the MDE encoder's view of the input.
 from __future__ import annotations
 
 from dataclasses import dataclass
-
-import torch
+from typing import TYPE_CHECKING
 
 from dsdtool.detectors.imgdec import (
     DECODER_INITS,
@@ -35,7 +34,9 @@ from dsdtool.detectors.imgdec import (
 )
 from dsdtool.detectors.ts import self_teaching_loss
 from dsdtool.errors import CacheError, ConfigError
-from dsdtool.models.monodepth2 import MAX_DEPTH, MIN_DEPTH, DepthDecoder, depth_to_disp
+
+if TYPE_CHECKING:
+    import torch
 
 LOG_TARGETS = ("disp", "gt_depth")
 
@@ -76,6 +77,10 @@ class LogConfig:
 
 def gt_disparity(gt_depth: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """(target, valid) from depth in metres (B, 1, H, W), 0 = invalid: sigmoid disparity in [0, 1]."""
+    import torch
+
+    from dsdtool.models.monodepth2 import MAX_DEPTH, MIN_DEPTH, depth_to_disp
+
     valid = gt_depth > 0
     t = depth_to_disp(gt_depth.clamp(MIN_DEPTH, MAX_DEPTH))
     return torch.where(valid, t, torch.zeros_like(t)), valid
@@ -83,6 +88,8 @@ def gt_disparity(gt_depth: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
 
 def masked_laplace_nll(mu: torch.Tensor, log_b: torch.Tensor, target: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
     """|mu - t| / b + log b averaged over the ``valid`` pixels (all inputs (B, 1, H, W))."""
+    import torch
+
     nll = (mu - target).abs() * torch.exp(-log_b) + log_b
     v = valid.to(nll.dtype)
     return (nll * v).sum() / v.sum().clamp_min(1.0)
@@ -111,9 +118,13 @@ class LogDetector(FeatureDecoderDetector):
         return self.cfg.init
 
     def _new_decoder(self, num_ch_enc):
+        from dsdtool.models.monodepth2 import DepthDecoder
+
         return DepthDecoder(num_ch_enc, tuple(self.cfg.scales), uncertainty=True)
 
     def _loss(self, out, batch):
+        import torch
+
         if self.cfg.target == "gt_depth":
             target, valid = gt_disparity(batch["gt_depth"])
         else:
@@ -132,4 +143,6 @@ class LogDetector(FeatureDecoderDetector):
         return torch.stack(losses).mean(), {"L1_mu": l1.item()}
 
     def _map(self, decoder, feats, batch, rows, seed):
+        import torch
+
         return torch.exp(decoder(feats)[("uncert", 0)][:, 0])

@@ -29,25 +29,21 @@ import logging
 import math
 import time
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
-import torch
-from torch.func import functional_call, vmap
 
 from dsdtool.configio import check_positive
 from dsdtool.detectors.base import Detector
 from dsdtool.detectors.training import CacheBatches, TrainTask, fingerprint, run_training
 from dsdtool.detectors.vae import resize_images
 from dsdtool.errors import CheckpointError, ConfigError
-from dsdtool.models.vae import (
-    DCGANDecoder,
-    DCGANEncoder,
-    dcgan_init,
-    kl_normal,
-    log_px_z,
-    to_levels,
-)
 from dsdtool.progress import bar
+
+if TYPE_CHECKING:
+    import torch
+
+    from dsdtool.models.vae import DCGANDecoder, DCGANEncoder
 
 
 @dataclass(frozen=True)
@@ -103,6 +99,10 @@ def iwae_nll(decoder, mu: torch.Tensor, logvar: torch.Tensor, levels: torch.Tens
     mu, logvar: (nz,); levels: (nc, H, W) integers; eps: (S, nz) standard normal draws.
     Returns a 0-d tensor (nats).
     """
+    import torch
+
+    from dsdtool.models.vae import log_px_z
+
     std = torch.exp(0.5 * logvar)
     z = mu + eps * std
     log_pz = -0.5 * (z.pow(2) + LOG_2PI).sum(1)
@@ -130,16 +130,24 @@ class LRDetector(Detector):
         return ("X0",)
 
     def _new(self) -> tuple[DCGANEncoder, DCGANDecoder]:
+        from dsdtool.models.vae import DCGANDecoder, DCGANEncoder
+
         c = self.cfg
         return (DCGANEncoder(c.image_height, c.image_width, 3, c.nz, c.ngf),
                 DCGANDecoder(c.image_height, c.image_width, 3, c.nz, c.ngf))
 
     def _images(self, x: torch.Tensor) -> torch.Tensor:
+        import torch
+
         c = self.cfg
         # quantise as the reference's 8-bit inputs are: the decoder models 256 levels
         return torch.round(resize_images(x, c.image_height, c.image_width).clamp(0, 1) * 255.0) / 255.0
 
     def _fit(self, train, *, device, seed, quiet, work_dir, restart) -> None:
+        import torch
+
+        from dsdtool.models.vae import dcgan_init, kl_normal, log_px_z, to_levels
+
         c = self.cfg
         torch.manual_seed(seed)
         enc, dec = self._new()
@@ -176,6 +184,11 @@ class LRDetector(Detector):
 
     def regret(self, x: torch.Tensor, rows, *, seed: int = 0, device: str = "cpu") -> tuple[np.ndarray, np.ndarray]:
         """(regret, nll_before) for a batch of images x (P, 3, H, W) in [0, 1] at cache rows ``rows``."""
+        import torch
+        from torch.func import functional_call, vmap
+
+        from dsdtool.models.vae import kl_normal, log_px_z, to_levels
+
         c = self.cfg
         if self.encoder is None or self.decoder is None:
             raise CheckpointError(f"{self.name}: not fitted")
@@ -223,6 +236,8 @@ class LRDetector(Detector):
         return (before - after).double().cpu().numpy(), before.double().cpu().numpy()
 
     def _score(self, cache, *, device, batch_size, quiet, maps, seed) -> dict[str, np.ndarray]:
+        import torch
+
         c = self.cfg
         regrets, nlls = [], []
         t0 = time.perf_counter()

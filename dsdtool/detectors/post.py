@@ -19,14 +19,17 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
-import torch
 
 from dsdtool.detectors.base import Detector
 from dsdtool.detectors.imgdec import aggregate_maps, check_aggregations, resolve_mde
 from dsdtool.errors import CheckpointError
 from dsdtool.progress import bar
+
+if TYPE_CHECKING:
+    import torch
 
 
 @dataclass(frozen=True)
@@ -49,6 +52,8 @@ class PostConfig:
 
 def flip_disagreement(mde, x: torch.Tensor) -> torch.Tensor:
     """|d(x) - flip(d(flip(x)))| for images x (B, 3, H, W) in [0, 1] -> (B, H, W) sigmoid disparity."""
+    import torch
+
     n = x.shape[0]
     disp = mde.predict_disp(torch.cat([x, torch.flip(x, dims=[3])], 0))[:, 0]
     return (disp[:n] - torch.flip(disp[n:], dims=[2])).abs()
@@ -81,6 +86,8 @@ class PostDetector(Detector):
         return mde
 
     def _score(self, cache, *, device, batch_size, quiet, maps, seed) -> dict[str, np.ndarray]:
+        import torch
+
         mde = self._mde(cache, device)
         aggs = tuple(self.cfg.aggregations)
         parts: dict[str, list[np.ndarray]] = {a: [] for a in aggs}

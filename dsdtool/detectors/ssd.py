@@ -21,9 +21,9 @@ from __future__ import annotations
 import logging
 import warnings
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
-import torch
 
 from dsdtool.configio import check_positive, check_size
 from dsdtool.detectors.base import Detector
@@ -31,8 +31,10 @@ from dsdtool.detectors.training import CacheBatches, TrainTask, fingerprint, run
 from dsdtool.detectors.vae import resize_images
 from dsdtool.errors import CheckpointError, ConfigError
 from dsdtool.features import LAYER_NAMES
-from dsdtool.models.contrastive import ProjectionHead, augment, build_encoder, nt_xent
 from dsdtool.progress import bar
+
+if TYPE_CHECKING:
+    import torch
 
 SSD_VARIANTS = ("contrastive", "pooled")
 SSD_COVARIANCES = ("ledoit_wolf", "empirical")
@@ -173,6 +175,10 @@ class SSDDetector(Detector):
         return resize_images(disp, self.cfg.image_height, self.cfg.image_width)
 
     def _fit(self, train, *, device, seed, quiet, work_dir, restart) -> None:
+        import torch
+
+        from dsdtool.models.contrastive import ProjectionHead, augment, build_encoder, nt_xent
+
         c = self.cfg
         if "contrastive" in c.variants:
             torch.manual_seed(seed)
@@ -205,6 +211,8 @@ class SSDDetector(Detector):
         self.fit_info["feature_dims"] = {v: int(f.shape[1]) for v, f in feats.items()}
 
     def _features(self, cache, *, device, batch_size, quiet) -> dict[str, np.ndarray]:
+        import torch
+
         c = self.cfg
         names = list(self.inputs())
         out: dict[str, list[np.ndarray]] = {v: [] for v in c.variants}
@@ -228,6 +236,8 @@ class SSDDetector(Detector):
         return {v: mahalanobis_min(f, self.stats[v]) for v, f in feats.items()}
 
     def _state(self) -> dict:
+        import torch
+
         if not self.stats:
             raise CheckpointError(f"{self.name}: nothing to save (not fitted)")
         state = {"stats": {v: {k: torch.from_numpy(np.ascontiguousarray(a)) for k, a in s.items()} for v, s in self.stats.items()}}
@@ -236,6 +246,8 @@ class SSDDetector(Detector):
         return state
 
     def _load_state(self, state: dict) -> None:
+        from dsdtool.models.contrastive import build_encoder
+
         c = self.cfg
         self.stats = {v: {k: t.double().numpy() for k, t in s.items()} for v, s in state["stats"].items()}
         missing = [v for v in c.variants if v not in self.stats]

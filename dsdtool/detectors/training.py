@@ -18,13 +18,16 @@ import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
-import torch
 
 from dsdtool.errors import CheckpointError
 from dsdtool.prefetch import prefetch
 from dsdtool.progress import bar
+
+if TYPE_CHECKING:
+    import torch
 
 log = logging.getLogger(__name__)
 
@@ -78,6 +81,8 @@ class CacheBatches:
         return {nm: self.cache.read(nm, rows) for nm in self.names}
 
     def _to_device(self, data: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
+        import torch
+
         out = {k: torch.from_numpy(np.ascontiguousarray(v)).to(self.device, non_blocking=True) for k, v in data.items()}
         return self.transform(out) if self.transform is not None else out
 
@@ -107,6 +112,8 @@ class TrainTask:
 
 
 def _save_checkpoint(path: Path, task: TrainTask, epoch: int, history: list, fp: str) -> None:
+    import torch
+
     state = {
         "epoch": epoch, "fingerprint": fp, "history": history,
         "modules": {k: m.state_dict() for k, m in task.modules.items()},
@@ -119,6 +126,8 @@ def _save_checkpoint(path: Path, task: TrainTask, epoch: int, history: list, fp:
 
 
 def _load_checkpoint(path: Path, task: TrainTask, fp: str, device: str) -> tuple[int, list]:
+    import torch
+
     try:
         state = torch.load(path, map_location=device, weights_only=True)
     except Exception as exc:  # noqa: BLE001 - a damaged file can raise anything from the unpickler
@@ -145,6 +154,8 @@ def run_training(task: TrainTask, batches: CacheBatches, *, epochs: int, seed: i
     With ``work_dir`` a checkpoint is written after every epoch and resumed from on rerun
     (same ``fp`` required). History rows: epoch, mean of each loss, lr, seconds, samples/s.
     """
+    import torch
+
     ckpt = Path(work_dir) / CHECKPOINT_FILE if work_dir is not None else None
     start, history = 0, []
     if ckpt is not None:

@@ -19,16 +19,18 @@ needs, so the raw sigma is used.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
-import torch
-import torch.nn.functional as F
 
 from dsdtool.configio import check_positive
 from dsdtool.detectors.base import Detector
 from dsdtool.detectors.training import CacheBatches, TrainTask, fingerprint, run_training
 from dsdtool.errors import CacheError, CheckpointError, ConfigError
 from dsdtool.progress import bar
+
+if TYPE_CHECKING:
+    import torch
 
 
 @dataclass(frozen=True)
@@ -61,6 +63,8 @@ class TSConfig:
 
 def self_teaching_loss(mu: torch.Tensor, log_sigma: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
     """|mu - d_T| / sigma + log sigma, averaged over pixels (inputs (B, 1, H, W))."""
+    import torch
+
     return ((mu - target).abs() * torch.exp(-log_sigma) + log_sigma).mean()
 
 
@@ -89,6 +93,9 @@ class TSDetector(Detector):
         return Monodepth2(self.cfg.num_layers, scales=self.cfg.scales, uncertainty=True)
 
     def _fit(self, train, *, device, seed, quiet, work_dir, restart) -> None:
+        import torch
+        import torch.nn.functional as F
+
         c = self.cfg
         if train.height % 32 or train.width % 32:
             raise CacheError(f"{train.path}: resolution {train.height}x{train.width}; the Monodepth2 student needs multiples of 32")
@@ -127,6 +134,9 @@ class TSDetector(Detector):
         self.student = net.cpu().eval()
 
     def _score(self, cache, *, device, batch_size, quiet, maps, seed) -> dict[str, np.ndarray]:
+        import torch
+        import torch.nn.functional as F
+
         if self.student is None:
             raise CheckpointError(f"{self.name}: not fitted")
         net = self.student.to(device).eval()

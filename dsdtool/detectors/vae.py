@@ -14,17 +14,20 @@ Optional: Gamma-fit thresholds of the training scores (``gamma_thresholds``).
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
-import torch
-import torch.nn.functional as F
 
 from dsdtool.configio import check_positive
 from dsdtool.detectors.base import Detector
 from dsdtool.detectors.training import CacheBatches, TrainTask, fingerprint, run_training
 from dsdtool.errors import CheckpointError
-from dsdtool.models.vae import MLPVAE, kl_normal
 from dsdtool.progress import bar
+
+if TYPE_CHECKING:
+    import torch
+
+    from dsdtool.models.vae import MLPVAE
 
 
 @dataclass(frozen=True)
@@ -56,6 +59,8 @@ GAMMA_QUANTILES = (0.68, 0.90, 0.95, 0.99, 0.999, 0.9999, 0.99999)  # selforacle
 
 def resize_images(x: torch.Tensor, height: int, width: int) -> torch.Tensor:
     """(B, C, H, W) -> (B, C, height, width), bilinear with antialiasing (a no-op at that size)."""
+    import torch.nn.functional as F
+
     if tuple(x.shape[-2:]) == (height, width):
         return x
     return F.interpolate(x, size=(height, width), mode="bilinear", align_corners=False, antialias=True)
@@ -85,10 +90,17 @@ class VAEDetector(Detector):
         return ("X0",)
 
     def _new_model(self) -> MLPVAE:
+        from dsdtool.models.vae import MLPVAE
+
         c = self.cfg
         return MLPVAE((3, c.image_height, c.image_width), hidden=c.hidden, latent=c.latent_dim)
 
     def _fit(self, train, *, device, seed, quiet, work_dir, restart) -> None:
+        import torch
+        import torch.nn.functional as F
+
+        from dsdtool.models.vae import kl_normal
+
         c = self.cfg
         torch.manual_seed(seed)
         model = self._new_model().to(device)
@@ -120,6 +132,8 @@ class VAEDetector(Detector):
         self.fit_info["gamma_thresholds"] = gamma_thresholds(train_scores)
 
     def _l2(self, cache, *, device, batch_size, quiet) -> np.ndarray:
+        import torch
+
         c = self.cfg
         if self.model is None:
             raise CheckpointError(f"{self.name}: not fitted")
