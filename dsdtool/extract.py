@@ -20,9 +20,9 @@ import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
-import torch
 
 from dsdtool.cache import (
     LAYER_DTYPES,
@@ -36,17 +36,13 @@ from dsdtool.cache import (
 from dsdtool.data.base import split_name
 from dsdtool.errors import CacheError, ConfigError, DatasetError
 from dsdtool.features import FEATURE_NAMES
-from dsdtool.models.monodepth2 import (
-    GT_RESIZE,
-    IMAGE_RESIZE,
-    MDE,
-    image_to_input,
-    load_mde,
-    resize_gt,
-    scale_intrinsics,
-)
 from dsdtool.prefetch import prefetch
 from dsdtool.progress import bar
+
+if TYPE_CHECKING:
+    import torch
+
+    from dsdtool.models.monodepth2 import MDE
 
 
 @dataclass(frozen=True)
@@ -99,8 +95,12 @@ class _Prepared:
     K: np.ndarray          # (3, 3) float64 at (H, W)
 
 
-class _SampleRows(torch.utils.data.Dataset):
-    """Rows [start, stop) of a dataset, prepared for the model (runs inside loader workers)."""
+class _SampleRows:
+    """Rows [start, stop) of a dataset, prepared for the model (runs inside loader workers).
+
+    A map-style dataset for torch's DataLoader, which needs only ``__len__`` and ``__getitem__``
+    (no ``torch.utils.data.Dataset`` base, so this module imports without torch).
+    """
 
     def __init__(self, ds, start: int, stop: int, height: int, width: int, has_gt: bool):
         self.ds, self.start, self.stop = ds, start, stop
@@ -110,6 +110,8 @@ class _SampleRows(torch.utils.data.Dataset):
         return self.stop - self.start
 
     def __getitem__(self, j: int) -> _Prepared:
+        from dsdtool.models.monodepth2 import image_to_input, resize_gt, scale_intrinsics
+
         i = self.start + j
         s = self.ds[i]
         hw = s.image.shape[:2]
@@ -125,6 +127,8 @@ class _SampleRows(torch.utils.data.Dataset):
 
 
 def _collate(items: list[_Prepared]) -> dict:
+    import torch
+
     out = {
         "index": np.array([p.index for p in items]),
         "image": torch.from_numpy(np.stack([p.image for p in items])),
@@ -139,6 +143,8 @@ def _collate(items: list[_Prepared]) -> dict:
 def make_loader(ds, start: int, stop: int, height: int, width: int, has_gt: bool,
                 batch_size: int, workers: int) -> torch.utils.data.DataLoader:
     """A DataLoader over rows [start, stop) in order, batches aligned to ``start``."""
+    import torch
+
     return torch.utils.data.DataLoader(
         _SampleRows(ds, start, stop, height, width, has_gt), batch_size=batch_size, shuffle=False,
         num_workers=workers, collate_fn=_collate, persistent_workers=False,
@@ -180,6 +186,8 @@ class _BackgroundWriter:
 
 def _spec_for(mde: MDE, cfg: ExtractConfig, ds, name: str, split: str, rows: tuple[int, int], has_gt: bool,
               gt_kind: str) -> CacheSpec:
+    from dsdtool.models.monodepth2 import GT_RESIZE, IMAGE_RESIZE
+
     shapes = mde.layer_shapes()
     k = cfg.shard
     return CacheSpec(
@@ -198,6 +206,8 @@ def _spec_for(mde: MDE, cfg: ExtractConfig, ds, name: str, split: str, rows: tup
 
 
 def _outputs_to_numpy(feats: dict, layers: tuple[str, ...], dtype: str) -> dict[str, np.ndarray]:
+    import torch
+
     # cast on the device first: halves the transfer for float16 and frees the batch early
     tdtype = torch.float16 if dtype == "float16" else torch.float32
     out = {name: feats[name].to(tdtype).cpu().numpy() for name in layers}
@@ -239,6 +249,7 @@ def write_features(ds, mde: MDE, writer: CacheWriter, layers: tuple[str, ...], *
 def extract(cfg: ExtractConfig, *, quiet: bool = False) -> Path:
     """Run ``dsdtool extract``; returns the path of the finished cache (or of the shard file)."""
     from dsdtool.data import open_dataset
+    from dsdtool.models.monodepth2 import load_mde
 
     ds = open_dataset(cfg.dataset, cfg.root, cfg.split, **dict(cfg.dataset_options))
     split = split_name(cfg.split if cfg.split is not None else getattr(ds, "split", None))

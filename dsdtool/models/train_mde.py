@@ -22,31 +22,20 @@ import os
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
-import torch
-import torch.nn.functional as F
 
 from dsdtool import __version__
 from dsdtool.configio import to_dict, write_config
 from dsdtool.errors import CheckpointError, ConfigError, DatasetError
-from dsdtool.models.losses import (
-    DEPTH_LOSSES,
-    SSIM,
-    edge_aware_smoothness,
-    photometric_error,
-    warp_from_right,
-)
-from dsdtool.models.monodepth2 import (
-    CONFIG_FILE,
-    Monodepth2,
-    depth_to_disp,
-    disp_to_depth,
-    image_to_input,
-    resize_gt,
-    save_monodepth2,
-)
 from dsdtool.progress import bar
+
+if TYPE_CHECKING:
+    import torch
+
+    from dsdtool.models.losses import SSIM
+    from dsdtool.models.monodepth2 import Monodepth2
 
 MDE_SUPERVISIONS = ("depth", "stereo")
 MDE_DEPTH_LOSSES = ("silog", "berhu", "l1_log")
@@ -145,6 +134,8 @@ RESUMABLE_FIELDS = ("device", "workers")
 
 
 def _rgb_to_hsv(img: torch.Tensor) -> torch.Tensor:
+    import torch
+
     r, g, b = img.unbind(0)
     maxc, _ = img.max(0)
     minc, _ = img.min(0)
@@ -158,6 +149,8 @@ def _rgb_to_hsv(img: torch.Tensor) -> torch.Tensor:
 
 
 def _hsv_to_rgb(hsv: torch.Tensor) -> torch.Tensor:
+    import torch
+
     h, s, v = hsv.unbind(0)
     i = torch.floor(h * 6.0)
     f = h * 6.0 - i
@@ -173,6 +166,8 @@ def color_jitter(img: torch.Tensor, factors: tuple[float, float, float, float]) 
 
     img: (3, H, W) RGB in [0, 1]; returns the same shape, clamped to [0, 1].
     """
+    import torch
+
     b, c, s, h = factors
     gray_w = torch.tensor([0.299, 0.587, 0.114], dtype=img.dtype).view(3, 1, 1)
     out = (img * b).clamp(0, 1)
@@ -187,8 +182,12 @@ def color_jitter(img: torch.Tensor, factors: tuple[float, float, float, float]) 
     return out
 
 
-class _TrainRows(torch.utils.data.Dataset):
-    """Samples resized to the model input, with Monodepth2's augmentation (seeded per epoch and sample)."""
+class _TrainRows:
+    """Samples resized to the model input, with Monodepth2's augmentation (seeded per epoch and sample).
+
+    A map-style dataset for torch's DataLoader, which needs only ``__len__`` and ``__getitem__``
+    (no ``torch.utils.data.Dataset`` base, so this module imports without torch).
+    """
 
     def __init__(self, ds, indices, cfg: TrainMDEConfig, augment: bool):
         self.ds, self.indices = ds, list(indices)
@@ -199,6 +198,10 @@ class _TrainRows(torch.utils.data.Dataset):
         return len(self.indices)
 
     def __getitem__(self, j: int) -> dict:
+        import torch
+
+        from dsdtool.models.monodepth2 import image_to_input, resize_gt
+
         cfg = self.cfg
         i = self.indices[j]
         s = self.ds[i]
@@ -239,6 +242,11 @@ class _TrainRows(torch.utils.data.Dataset):
 
 
 def _depth_loss(outputs: dict, batch: dict, cfg: TrainMDEConfig) -> torch.Tensor:
+    import torch.nn.functional as F
+
+    from dsdtool.models.losses import DEPTH_LOSSES
+    from dsdtool.models.monodepth2 import disp_to_depth
+
     gt = batch["gt"]
     valid = (gt > cfg.min_depth) & (gt < cfg.max_depth)
     fn = DEPTH_LOSSES[cfg.depth_loss]
@@ -251,6 +259,12 @@ def _depth_loss(outputs: dict, batch: dict, cfg: TrainMDEConfig) -> torch.Tensor
 
 
 def _stereo_loss(outputs: dict, batch: dict, cfg: TrainMDEConfig, ssim: SSIM) -> torch.Tensor:
+    import torch
+    import torch.nn.functional as F
+
+    from dsdtool.models.losses import edge_aware_smoothness, photometric_error, warp_from_right
+    from dsdtool.models.monodepth2 import disp_to_depth
+
     left, right = batch["color"], batch["right"]
     fb = (batch["fx_px"] * batch["baseline_m"]).view(-1, 1, 1, 1).to(left)
     identity = photometric_error(right, left, ssim, cfg.ssim_weight)
@@ -286,6 +300,8 @@ def _identity(cfg: TrainMDEConfig) -> dict:
 
 
 def _make_scheduler(opt, cfg: TrainMDEConfig, steps_per_epoch: int):
+    import torch
+
     if cfg.schedule == "onecycle":
         total = max(1, cfg.epochs * steps_per_epoch)
         # torch divides by (warmup * total - 1): a warm-up of exactly one step would divide by zero
@@ -299,36 +315,41 @@ def _make_scheduler(opt, cfg: TrainMDEConfig, steps_per_epoch: int):
 
 
 def _save_state(path: Path, payload: dict) -> None:
+    import torch
+
     tmp = path.with_name(f"{path.name}.tmp{os.getpid()}")
     torch.save(payload, tmp)
     os.replace(tmp, path)
 
 
-@torch.no_grad()
 def validate(net: Monodepth2, ds, cfg: TrainMDEConfig, *, device, batch_size: int = 8, max_images: int | None = None) -> dict:
     """Abs Rel etc. on the model-resolution ground truth of ``ds``, unscaled and median-scaled."""
-    from dsdtool.metrics.depth import DepthAccumulator
+    import torch
 
-    net.eval()
-    rows = _TrainRows(ds, range(len(ds) if max_images is None else min(len(ds), max_images)),
-                      dataclasses.replace(cfg, supervision="depth"), augment=False)
-    loader = torch.utils.data.DataLoader(rows, batch_size=batch_size, shuffle=False, num_workers=0)
-    acc_none = DepthAccumulator(options={"min_depth": 1e-3, "max_depth": 80.0})
-    acc_med = DepthAccumulator(options={"min_depth": 1e-3, "max_depth": 80.0, "median_scaling": True})
-    for batch in loader:
-        disp = net(batch["color"].to(device))[("disp", 0)]
-        depth = disp_to_depth(disp, cfg.min_depth, cfg.max_depth)[1].cpu().numpy()
-        for gt, pred in zip(batch["gt"].numpy(), depth, strict=True):
-            if not ((gt[0] > 1e-3) & (gt[0] < 80.0)).any():
-                continue
-            acc_none.update(gt[0], pred[0])
-            acc_med.update(gt[0], pred[0])
-    if not acc_none.rows:
-        return {}
-    out = {f"{k}": v for k, v in acc_none.compute().items()}
-    out.update({f"{k}_median": v for k, v in acc_med.compute().items()})
-    out["n"] = len(acc_none.rows)
-    return out
+    from dsdtool.metrics.depth import DepthAccumulator
+    from dsdtool.models.monodepth2 import disp_to_depth
+
+    with torch.no_grad():  # the whole body, as @torch.no_grad() had it
+        net.eval()
+        rows = _TrainRows(ds, range(len(ds) if max_images is None else min(len(ds), max_images)),
+                          dataclasses.replace(cfg, supervision="depth"), augment=False)
+        loader = torch.utils.data.DataLoader(rows, batch_size=batch_size, shuffle=False, num_workers=0)
+        acc_none = DepthAccumulator(options={"min_depth": 1e-3, "max_depth": 80.0})
+        acc_med = DepthAccumulator(options={"min_depth": 1e-3, "max_depth": 80.0, "median_scaling": True})
+        for batch in loader:
+            disp = net(batch["color"].to(device))[("disp", 0)]
+            depth = disp_to_depth(disp, cfg.min_depth, cfg.max_depth)[1].cpu().numpy()
+            for gt, pred in zip(batch["gt"].numpy(), depth, strict=True):
+                if not ((gt[0] > 1e-3) & (gt[0] < 80.0)).any():
+                    continue
+                acc_none.update(gt[0], pred[0])
+                acc_med.update(gt[0], pred[0])
+        if not acc_none.rows:
+            return {}
+        out = {f"{k}": v for k, v in acc_none.compute().items()}
+        out.update({f"{k}_median": v for k, v in acc_med.compute().items()})
+        out["n"] = len(acc_none.rows)
+        return out
 
 
 def _median_depth(ds, indices, cfg: TrainMDEConfig, n: int = 16) -> float:
@@ -350,6 +371,10 @@ def init_depth_prior(net: Monodepth2, depth_m: float, min_depth: float, max_dept
     Monodepth2 starts at sigmoid(0) = 0.5, i.e. ~0.2 m with the (0.1, 100) range, far from any
     scene; starting at the data's median depth saves the first few hundred steps (measured).
     """
+    import torch
+
+    from dsdtool.models.monodepth2 import depth_to_disp
+
     disp = float(np.clip(depth_to_disp(depth_m, min_depth, max_depth), 1e-4, 1 - 1e-4))
     logit = math.log(disp / (1 - disp))
     with torch.no_grad():
@@ -369,6 +394,11 @@ def _check_supervision(ds, cfg: TrainMDEConfig, what: str) -> None:
 
 def fit_mde(train_ds, val_ds, cfg: TrainMDEConfig, *, quiet: bool = False) -> dict:
     """Train (or resume) on ``train_ds``; writes the checkpoint folder ``cfg.out``; returns a summary."""
+    import torch
+
+    from dsdtool.models.losses import SSIM
+    from dsdtool.models.monodepth2 import CONFIG_FILE, Monodepth2, save_monodepth2
+
     device = torch.device(cfg.device)
     if device.type == "cuda" and not torch.cuda.is_available():
         raise ConfigError(f"--device {cfg.device}: CUDA is not available on this machine; use --device cpu")
