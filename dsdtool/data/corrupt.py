@@ -39,7 +39,6 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-from scipy import ndimage
 
 from dsdtool.errors import ConfigError, DatasetError
 
@@ -377,6 +376,8 @@ def fill_depth(depth_m: np.ndarray) -> np.ndarray | None:
     farthest valid depth of the frame, so the sky fogs like the background rather than in
     vertical stripes copied from the top LiDAR row.
     """
+    from scipy import ndimage  # ~0.4 s to import; only fog needs it
+
     d = np.asarray(depth_m, np.float32)
     valid = np.isfinite(d) & (d > 0)
     if not valid.any():
