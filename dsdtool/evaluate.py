@@ -5,13 +5,15 @@ from __future__ import annotations
 import logging
 from dataclasses import dataclass
 from pathlib import Path
-
-import pandas as pd
+from typing import TYPE_CHECKING
 
 from dsdtool.configio import write_config
 from dsdtool.errors import ConfigError, ScoresError
 from dsdtool.metrics.ood import OOD_KEYS, ood_metrics
 from dsdtool.scores import read_scores, select
+
+if TYPE_CHECKING:
+    import pandas as pd
 
 
 @dataclass(frozen=True)
@@ -75,6 +77,8 @@ OOD_TABLE_COLUMNS = ("id", "ood", "detector", "variant", "n_id", "n_ood", *OOD_K
 def ood_table(df: pd.DataFrame, id_ref, ood_refs, *, convention: str = "dsdtool",
               detector: str | None = None, source=None) -> pd.DataFrame:
     """OOD metrics (fractions) per (ID, OOD pair, detector, variant) from scores rows."""
+    import pandas as pd
+
     id_rows = select(df, *id_ref, path=source)
     if detector is not None:
         id_rows = id_rows[id_rows["detector"] == detector]
@@ -154,6 +158,7 @@ def depth_table(cfg) -> pd.DataFrame:
     import json
 
     import numpy as np
+    import pandas as pd
 
     from dsdtool.cache import FeatureCache
     from dsdtool.errors import CacheError, DatasetError

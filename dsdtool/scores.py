@@ -10,11 +10,14 @@ from __future__ import annotations
 import fcntl
 import os
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
-import pandas as pd
 
 from dsdtool.errors import ScoresError
+
+if TYPE_CHECKING:
+    import pandas as pd
 
 SCORE_COLUMNS = ("dataset", "split", "key", "detector", "variant", "score")
 ID_COLUMNS = ("dataset", "split", "key", "detector", "variant")
@@ -22,6 +25,8 @@ ID_COLUMNS = ("dataset", "split", "key", "detector", "variant")
 
 def read_scores(path: Path) -> pd.DataFrame:
     """Read and validate a scores file; raise ScoresError naming the file and the fix."""
+    import pandas as pd
+
     path = Path(path)
     if not path.is_file():
         raise ScoresError(f"{path}: scores file not found; write one with `dsdtool score` or `dsdtool baselines score`")
@@ -61,6 +66,8 @@ def append_scores(path: Path, rows: pd.DataFrame) -> None:
     Rows already present for the same (dataset, split, key, detector, variant) are replaced,
     so rerunning a scoring step never doubles rows.
     """
+    import pandas as pd
+
     path = Path(path)
     missing = [c for c in SCORE_COLUMNS if c not in rows.columns]
     if missing:

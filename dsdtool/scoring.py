@@ -27,14 +27,17 @@ import re
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
-import pandas as pd
 
 from dsdtool.configio import to_dict
 from dsdtool.errors import CheckpointError, ConfigError, ScoresError
 from dsdtool.metrics import threshold_at_tpr
 from dsdtool.scores import append_scores, read_scores
+
+if TYPE_CHECKING:
+    import pandas as pd
 
 
 @dataclass(frozen=True)
@@ -144,6 +147,7 @@ class MapWriter:
     def close(self) -> None:
         """Write index.csv and the PNGs (colour scale 0..vmax; vmax 0 = their 99th percentile)."""
         import cv2
+        import pandas as pd
 
         if not self._index:
             return
@@ -201,6 +205,8 @@ def load_thresholds(path: Path, *, tpr: float = 0.95, split: tuple[str, str] | N
 
 def apply_thresholds(df: pd.DataFrame, th: dict, source: Path) -> pd.DataFrame:
     """Flag rows of a scores table with the matching (detector, variant) threshold."""
+    import pandas as pd
+
     t = pd.DataFrame(th["thresholds"])[["detector", "variant", "threshold"]]
     merged = df.merge(t, on=["detector", "variant"], how="inner")
     if merged.empty:
@@ -225,6 +231,8 @@ def run_score(cfg: ScoreConfig, *, quiet: bool = False) -> dict:
     Returns a summary: n, variants, seconds, images_per_s, per-variant mean score and (with
     thresholds) the flagged fraction.
     """
+    import pandas as pd
+
     from dsdtool.cache import FeatureCache
 
     out = Path(cfg.out)

@@ -14,8 +14,7 @@ import json
 import logging
 from dataclasses import dataclass
 from pathlib import Path
-
-import pandas as pd
+from typing import TYPE_CHECKING
 
 from dsdtool.configio import to_dict, write_config
 from dsdtool.detectors.base import BASELINES, DETECTOR_FILE, get_detector, read_detector_meta
@@ -23,6 +22,9 @@ from dsdtool.detectors.i2i import I2IConfig
 from dsdtool.detectors.training import fingerprint, remove_checkpoint
 from dsdtool.errors import CheckpointError, ConfigError
 from dsdtool.features import LAYER_NAMES
+
+if TYPE_CHECKING:
+    import pandas as pd
 
 
 @dataclass(frozen=True)
@@ -73,6 +75,8 @@ log = logging.getLogger(__name__)
 
 
 def _score_frame(cache, det, scores: dict) -> pd.DataFrame:
+    import pandas as pd
+
     return pd.concat([pd.DataFrame({
         "dataset": str(cache.attrs.get("dataset", "")), "split": str(cache.attrs.get("split", "")),
         "key": cache.keys, "detector": det.name, "variant": v, "score": s}) for v, s in scores.items()],

@@ -12,9 +12,9 @@ import logging
 import re
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
-import pandas as pd
 
 from dsdtool.configio import write_config
 from dsdtool.errors import ConfigError, ScoresError
@@ -39,6 +39,9 @@ from dsdtool.report.tables import (
     to_percent,
 )
 from dsdtool.scores import read_scores
+
+if TYPE_CHECKING:
+    import pandas as pd
 
 
 @dataclass(frozen=True)
@@ -212,6 +215,8 @@ def write_plots(cfg: ReportPlotsConfig, *, quiet: bool = False) -> list[Path]:
     Returns:
         The written files (PNG, the severity CSVs, config.json), in write order.
     """
+    import pandas as pd
+
     df = read_scores(cfg.scores)
     src = cfg.scores
     variants = dict(cfg.variants)

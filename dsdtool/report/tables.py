@@ -19,9 +19,9 @@ import zlib
 from collections import defaultdict
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
-import pandas as pd
 
 from dsdtool.configio import write_config
 from dsdtool.errors import ConfigError, ScoresError
@@ -33,6 +33,9 @@ from dsdtool.progress import track
 from dsdtool.report.bootstrap import bootstrap_ood_metrics
 from dsdtool.report.staging import StagedFolder
 from dsdtool.scores import read_scores, select
+
+if TYPE_CHECKING:
+    import pandas as pd
 
 
 def check_report_common(cfg, command: str) -> None:
@@ -244,6 +247,8 @@ def _cell_seed(seed: int, id_ref, ood_ref, spec: RowSpec) -> int:
 def _ood_rows_table(id_ref, ood_ref, rows: list[RowSpec], id_rows, ood_rows, counts, *,
                     convention: str, bootstrap: int, ci: float, seed: int, source) -> pd.DataFrame:
     """The table of ``rows`` for one pair: ROW_COLUMNS, OOD_COLUMNS (fractions), spreads."""
+    import pandas as pd
+
     check_both_classes(rows, counts, id_ref, ood_ref, source)
     wanted = pd.MultiIndex.from_tuples([(r.detector, r.variant) for r in rows])
     sub = pd.concat([id_rows, ood_rows], ignore_index=True)
@@ -320,6 +325,8 @@ def runs_table(tables: list[pd.DataFrame], sources: list) -> pd.DataFrame:
     Returns:
         ROW_COLUMNS + OOD_COLUMNS (means) + ``*_std`` + ``n_runs`` + convention.
     """
+    import pandas as pd
+
     key = ["id", "ood", "row", "detector", "variant"]
     first = tables[0]
     ref = set(map(tuple, first[key].to_numpy()))
@@ -406,6 +413,8 @@ def summary_rows(df: pd.DataFrame) -> pd.DataFrame:
 
 
 def _read_metric_csv(path: Path, kind: str) -> pd.DataFrame:
+    import pandas as pd
+
     path = Path(path)
     expected = ", ".join(KIND_METRICS[kind])
     if not path.is_file():
@@ -449,6 +458,8 @@ def metric_csv_table(paths, kind: str) -> pd.DataFrame:
     With several files a leading ``source`` column (the file name) tells their rows apart.
     Fractions stay fractions here; :func:`write_tables` shows them as %.
     """
+    import pandas as pd
+
     if kind not in KIND_METRICS:
         raise ValueError(f"unknown metric table kind {kind!r}; one of {', '.join(KIND_METRICS)}")
     paths = [Path(p) for p in paths]
@@ -578,6 +589,8 @@ def _fmt_plain(v) -> str:
 
 def metric_markdown(table: pd.DataFrame, kind: str, *, title: str) -> str:
     """Markdown of a metric-CSV table: fractions in %, errors with 3 decimals, best marked."""
+    import pandas as pd
+
     fmt = {c: metric_format(c, kind) for c in table.columns}
     known = [c for c in table.columns if fmt[c] is not None]
     groups = [c for c in MARK_GROUP_COLUMNS if c in table.columns]

@@ -20,9 +20,9 @@ import logging
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
-import pandas as pd
 
 from dsdtool.configio import write_config
 from dsdtool.errors import ConfigError, DatasetError
@@ -31,6 +31,9 @@ from dsdtool.progress import bar
 from dsdtool.stereo.disparity import check_matcher_options, fill_background, make_matcher
 from dsdtool.stereo.pipeline import _jsonable, matcher_options
 from dsdtool.stereo.reproject import write_disparity_png
+
+if TYPE_CHECKING:
+    import pandas as pd
 
 STEREO_GT = ("occ", "noc")
 
@@ -95,6 +98,8 @@ def _open(cfg: EvalStereoConfig):
 
 def eval_stereo(cfg: EvalStereoConfig) -> pd.DataFrame:
     """Evaluate ``cfg.matcher`` on ``cfg.dataset``; writes the CSV and returns it as a DataFrame."""
+    import pandas as pd
+
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
     write_config(cfg, out)
