@@ -6,7 +6,7 @@ PIP    := $(VENV)/bin/pip
 STAMP  := $(VENV)/.installed
 OUT    ?= demo_out
 
-.PHONY: install demo test bench lint clean reproduction
+.PHONY: install demo test test-quick golden bench lint clean reproduction
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -23,6 +23,14 @@ demo: $(STAMP)
 
 test: $(STAMP)
 	$(PY) -m pytest tests
+
+# The inner loop: everything but the tests marked slow (about a minute on 2 cores).
+test-quick: $(STAMP)
+	$(PY) -m pytest tests -m "not slow"
+
+# Rewrite the golden AUROCs of tests/detectors after an intended change (review the diff).
+golden: $(STAMP)
+	$(PY) -m pytest tests/detectors/golden/write_golden.py
 
 bench: $(STAMP)
 	$(PY) bench/run_all.py

@@ -13,6 +13,8 @@ from dsdtool.data.base import DatasetRef
 from dsdtool.demo import CONDITIONS, PRESETS, DemoConfig
 from dsdtool.errors import ConfigError
 
+pytestmark = pytest.mark.slow  # seconds each: deselected by `make test-quick`
+
 runner = CliRunner()
 
 

@@ -121,6 +121,7 @@ def _extract_cmd(root, weights, out, *extra):
             "--mde", str(weights), "--layers", "0,1,2,3,4", "--batch-size", "2", "--out", str(out), *extra]
 
 
+@pytest.mark.slow
 def test_sigkill_and_resume_is_bit_identical(tmp_path, weights):
     root = make_root(tmp_path / "data", 30, seed=3)
     env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(Path(__file__).parents[1])}

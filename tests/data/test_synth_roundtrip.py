@@ -14,6 +14,8 @@ import pytest
 from dsdtool.data import open_dataset
 from dsdtool.data.synth.build import Replay
 
+pytestmark = pytest.mark.slow  # seconds each: deselected by `make test-quick`
+
 
 def _root(m):
     return m["root"]

@@ -13,6 +13,8 @@ from dsdtool.cli import app
 from dsdtool.data.synth import write_synthetic
 from dsdtool.errors import ConfigError
 
+pytestmark = pytest.mark.slow  # seconds each: deselected by `make test-quick`
+
 runner = CliRunner()
 TINY = dict(frames=3, val_frames=0, test_frames=2, seq_frames=3, height=32, width=96, seed=1)
 

@@ -13,6 +13,8 @@ from dsdtool.cli import app
 from dsdtool.scores import read_scores
 from tests.detectors.conftest import scenes, write_cache
 
+pytestmark = pytest.mark.slow  # seconds each: deselected by `make test-quick`
+
 runner = CliRunner()
 TINY_I2I = ["--epochs", "1", "--opt", "ngf=8", "--opt", "ndf=8", "--opt", "adapter_channels=8", "-q"]
 

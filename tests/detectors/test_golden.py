@@ -17,6 +17,8 @@ import pytest
 from dsdtool.detectors import DETECTORS
 from dsdtool.metrics import ood_metrics
 
+pytestmark = pytest.mark.slow  # seconds each: deselected by `make test-quick`
+
 GOLDEN = Path(__file__).parent / "golden" / "auroc.json"
 # Training on CPU is deterministic for a seed, but float summation order may differ across
 # BLAS builds; a random detector moves AUROC by far more than this.

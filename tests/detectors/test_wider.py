@@ -33,6 +33,8 @@ from dsdtool.models.imgdec import DropoutDepthDecoder
 from dsdtool.scoring import MapWriter
 from tests.detectors.conftest import mde_net, scenes
 
+pytestmark = pytest.mark.slow  # seconds each: deselected by `make test-quick`
+
 H, W = 64, 64  # the Monodepth2 decoder's reflection padding needs >= 2 px at H/32
 ALL_LAYERS = ("X0", "stem", "X1", "X2", "X3", "X4")
 WIDER = {"imgdec": ImgDecDetector, "post": PostDetector, "drop": DropDetector, "log": LogDetector}

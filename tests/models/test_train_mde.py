@@ -24,6 +24,8 @@ from dsdtool.models.losses import (
 )
 from dsdtool.models.train_mde import TrainMDEConfig, color_jitter, fit_mde
 
+pytestmark = pytest.mark.slow  # seconds each: deselected by `make test-quick`
+
 
 class StereoWorld:
     """A ground plane seen by a rectified pair: depth from the row, right view = left shifted by f*B/Z."""

@@ -22,6 +22,8 @@ from dsdtool.scores import append_scores
 from dsdtool.scoring import MapWriter
 from tests.report.conftest import FOG, ID_REF, NIGHT, scores_frame
 
+pytestmark = pytest.mark.slow  # seconds each: deselected by `make test-quick`
+
 PNG = b"\x89PNG\r\n\x1a\n"
 
 

@@ -17,6 +17,8 @@ from dsdtool.uav.evaluate import run_eval
 from dsdtool.uav.run import run_scale
 from tests.uav import flightdata, scene
 
+pytestmark = pytest.mark.slow  # seconds each: deselected by `make test-quick`
+
 H, W = 192, 640
 K = scene.intrinsics(W, H, 371.0, 369.0)
 TRUE_SCALE = 7.3
