@@ -219,3 +219,17 @@ class ImageFolder(IndexedDataset):
             d["intrinsics"] = f"{self.intrinsics_file} ({'normalised' if self.normalized else 'pixels'})"
         d["ground_truth"] = f"{self.depth_dir} (npy m, png /{self.depth_scale:g})" if self.depth_dir else "none"
         return d
+
+    @classmethod
+    def write_example(cls, root: Path) -> str | None:
+        """Write a tiny valid instance of this layout under ``root`` (two images, a K file) for
+        the registry-wide tests; returns the split to open it with (None = every image)."""
+        import cv2
+
+        root = Path(root)
+        (root / "seq").mkdir(parents=True, exist_ok=True)
+        rng = np.random.default_rng(0)
+        for i in range(2):
+            cv2.imwrite(str(root / "seq" / f"{i:04d}.png"), rng.integers(0, 256, (48, 64, 3), dtype=np.uint8))
+        (root / "intrinsics.json").write_text('{"K": [[50, 0, 32], [0, 50, 24], [0, 0, 1]], "width": 64, "height": 48}\n')
+        return None
