@@ -153,3 +153,45 @@ def test_threshold_at_tpr():
     assert threshold_at_tpr(s, 0.95) == 19.0
     assert threshold_at_tpr(s, 1.0) == 20.0
     assert np.mean(s <= threshold_at_tpr(s)) >= 0.95
+
+
+def _sklearn_reference(a, b, convention):
+    """The five metrics from scikit-learn curves, as the tests above define them."""
+    y = np.r_[np.zeros(a.size), np.ones(b.size)]
+    s = np.r_[a, b]
+    out = {"AUROC": roc_auc_score(y, s)}
+    fpr, tpr, _ = roc_curve(1 - y, -s, drop_intermediate=False)
+    out["DERR"] = min(0.5, np.min(0.5 * (1 - tpr) + 0.5 * fpr))
+    if convention == "dsdtool":
+        out["FPR95"] = fpr[np.searchsorted(tpr, 0.95)]
+        out["AUIN"] = average_precision_score(1 - y, -s)
+        out["AUOUT"] = average_precision_score(y, s)
+    else:
+        fpr_o, tpr_o, _ = roc_curve(y, s)
+        out["FPR95"] = fpr_o[np.argmax(tpr_o >= 0.95)]
+        p, r, _ = precision_recall_curve(1 - y, -s)
+        out["AUIN"] = auc(r, p)
+        p, r, _ = precision_recall_curve(y, s)
+        out["AUOUT"] = auc(r, p)
+    return out
+
+
+@pytest.mark.parametrize("convention", ["dsdtool", "openood"])
+@pytest.mark.parametrize(
+    "case",
+    ["no_ties", "tie_across_classes_only", "ties_within_id_only", "heavy_ties"],
+)
+def test_tie_paths_against_sklearn(convention, case):
+    # The metrics take a no-ties shortcut; every way a tie can arise must leave it.
+    rng = np.random.default_rng(7)
+    a, b = rng.normal(0, 1, 157), rng.normal(0.7, 1, 93)
+    if case == "tie_across_classes_only":
+        a[3] = b[11]
+    elif case == "ties_within_id_only":
+        a[5] = a[6]
+    elif case == "heavy_ties":
+        a, b = np.round(a), np.round(b)
+    m = ood_metrics(a, b, convention=convention)
+    ref = _sklearn_reference(a, b, convention)
+    for key in OOD_KEYS:
+        assert m[key] == pytest.approx(ref[key], abs=1e-12), key
