@@ -1,4 +1,5 @@
-"""Pure-numpy metrics: OOD detection, monocular depth, stereo disparity (no torch, no I/O)."""
+"""Pure-numpy metrics: OOD detection, monocular depth, uncertainty sparsification, stereo disparity
+(no torch, no I/O)."""
 
 from dsdtool.metrics.depth import (
     CROPS,
@@ -9,6 +10,7 @@ from dsdtool.metrics.depth import (
     depth_metrics,
 )
 from dsdtool.metrics.ood import CONVENTIONS, OOD_KEYS, ood_metrics, threshold_at_tpr
+from dsdtool.metrics.sparsification import SPARSIFICATION_METRICS, sparsification
 from dsdtool.metrics.stereo import STEREO_KEYS, StereoAccumulator, stereo_counts, stereo_metrics
 
 __all__ = [
@@ -16,6 +18,7 @@ __all__ = [
     "CROPS",
     "DEPTH_KEYS",
     "OOD_KEYS",
+    "SPARSIFICATION_METRICS",
     "STEREO_KEYS",
     "STEREO_SCALE_FACTOR",
     "DepthAccumulator",
@@ -23,6 +26,7 @@ __all__ = [
     "crop_mask",
     "depth_metrics",
     "ood_metrics",
+    "sparsification",
     "stereo_counts",
     "stereo_metrics",
     "threshold_at_tpr",
