@@ -16,8 +16,8 @@ Three conventions, documented in docs/metrics.md:
     DERR (not in those libraries) is min 0.5 (1 - TPR_ood) + 0.5 FPR_id over thresholds.
 
 AUROC is the same in all conventions: P(s_ood > s_id) + 0.5 P(s_ood == s_id).
-All five come from one sort of the scores (each class sorted, then a linear merge) and
-integer counts at each sample's tie group. Values are fractions in [0, 1].
+All five come from one sort of the scores (each class sorted, then a linear merge) and integer
+counts at each sample (ties counted for the whole tie group). Values are fractions in [0, 1].
 """
 
 from __future__ import annotations
@@ -34,12 +34,9 @@ TPR_LEVEL = 0.95
 
 
 class _ClassCounts(NamedTuple):
-    """Cumulative counts at the cuts that matter for one class, in ascending score order.
-
-    Entry i is a tie group: ``lt_*`` / ``le_*`` count the ID / OOD samples scoring strictly
-    below / at or below its value; ``weight`` is how many samples of this class it holds.
-    Without ties each entry is one sample of the class and ``weight`` is None (one each).
-    """
+    """Counts at each distinct score of one class, ascending: how many ID / OOD samples score
+    strictly below it (``lt_*``) and at or below it (``le_*``); ``weight``: how many samples of
+    the class have that score (None: one each, the class has no ties)."""
 
     lt_id: np.ndarray
     le_id: np.ndarray
@@ -47,76 +44,93 @@ class _ClassCounts(NamedTuple):
     le_ood: np.ndarray
     weight: np.ndarray | None
 
-    def mean(self, values: np.ndarray, n: int) -> float:
-        """Mean over the class's n samples of a per-entry value."""
+    def mean(self, values: np.ndarray) -> float:
+        """Mean over the class's samples of a per-distinct-score value."""
         if self.weight is None:
             return float(np.mean(values))
-        return float(np.dot(self.weight, values) / n)
+        return float(np.dot(self.weight, values) / self.weight.sum())
 
     def total(self, values: np.ndarray) -> int:
-        """Sum over the class's samples of an integer per-entry value."""
+        """Sum over the class's samples of an integer per-distinct-score value."""
         if self.weight is None:
             return int(values.sum())
-        return int(np.dot(self.weight, values))
+        return int(np.dot(self.weight.astype(np.int64), values))
+
+
+def _distinct(x: np.ndarray, rank: np.ndarray):
+    """Runs of equal values of a sorted x: (first index, one past the last, True), or the ranks
+    themselves (rank[:-1], rank[1:], False) when all values differ."""
+    first = np.empty(x.size, dtype=bool)
+    first[0] = True
+    np.not_equal(x[1:], x[:-1], out=first[1:])
+    if first.all():
+        return rank[:-1], rank[1:], False
+    start = np.flatnonzero(first)
+    return start, np.append(start[1:], x.size), True
 
 
 def _class_counts(s_id: np.ndarray, s_ood: np.ndarray) -> tuple[_ClassCounts, _ClassCounts]:
-    """Cumulative counts at the ID and at the OOD samples' tie groups (ascending).
+    """Cumulative counts at every distinct ID and every distinct OOD score.
 
     Each class is sorted once (together the cost of one sort of the merged scores); the stable
-    argsort of the two sorted runs is then a linear merge (timsort finds the two runs). Every
-    metric is a (weighted) sum or a minimum over one class of these counts.
+    argsort of the two sorted runs is then a linear merge (timsort finds the two runs). A
+    sample's position in the merge minus its rank in its class counts the other class below
+    it; ties add corrections only where they are. Every metric is then a (weighted) sum or a
+    minimum over one class of these counts.
     """
     n_id, n_ood = s_id.size, s_ood.size
     merged = np.concatenate([s_id, s_ood])
     sorted_id, sorted_ood = merged[:n_id], merged[n_id:]
     sorted_id.sort()
     sorted_ood.sort()
-    order = np.argsort(merged, kind="stable")
-    is_ood = order >= n_id
-    # (Rank arrays share one buffer: ranks[:-1] counts below, ranks[1:] at or below.)
+    is_ood = np.argsort(merged, kind="stable") >= n_id
+    # (Rank arrays share one buffer: rank[:-1] = samples before, rank[1:] = up to and including.)
     rank_id = np.arange(n_id + 1, dtype=np.int64)
     rank_ood = np.arange(n_ood + 1, dtype=np.int64)
-    # OOD samples merged before each ID sample (before = lower, or equal: the merge is stable).
-    ood_before_id = np.flatnonzero(~is_ood)
-    ood_before_id -= rank_id[:-1]
-    # Ties: within a class, or an ID sample equal to the first OOD sample merged after it.
-    m = int(np.searchsorted(ood_before_id, n_ood))
-    tied = (
-        bool(np.any(sorted_id[1:] == sorted_id[:-1]))
-        or bool(np.any(sorted_ood[1:] == sorted_ood[:-1]))
-        or bool(np.any(sorted_ood[ood_before_id[:m]] == sorted_id[:m]))
-    )
-    if not tied:
-        # No ties: a sample's counts follow from its rank in its class and in the merge.
-        id_before_ood = np.flatnonzero(is_ood)
-        id_before_ood -= rank_ood[:-1]
-        return (
-            _ClassCounts(rank_id[:-1], rank_id[1:], ood_before_id, ood_before_id, None),
-            _ClassCounts(id_before_ood, id_before_ood, rank_ood[:-1], rank_ood[1:], None),
-        )
-    s = merged[order]
-    # Ties: one entry per tie group, shared by both classes, weighted by the class's count in it
-    # (a group without samples of a class has weight 0 there and never wins a minimum that
-    # matters, see ood_metrics).
-    starts = np.flatnonzero(s[1:] != s[:-1]) + 1
-    stops = np.append(starts, s.size)
-    starts = np.concatenate([[0], starts])
-    cum_ood = np.zeros(s.size + 1, dtype=np.int64)
-    np.cumsum(is_ood.astype(np.int64), out=cum_ood[1:])
-    lt_ood, le_ood = cum_ood[starts], cum_ood[stops]
-    lt_id, le_id = starts - lt_ood, stops - le_ood
+    # The merge is stable and puts ID first among equal scores, so the OOD samples merged before
+    # an ID sample score strictly below it, and the ID samples before an OOD one at or below it.
+    ood_lt_id = np.flatnonzero(~is_ood)
+    ood_lt_id -= rank_id[:-1]
+    id_le_ood = np.flatnonzero(is_ood)
+    id_le_ood -= rank_ood[:-1]
+
+    # Ties within a class: one entry per run of equal scores, weighted by the run's length.
+    id_start, id_stop, id_tied = _distinct(sorted_id, rank_id)
+    ood_start, ood_stop, ood_tied = _distinct(sorted_ood, rank_ood)
+    v_id, v_ood = sorted_id, sorted_ood
+    if id_tied:
+        v_id, ood_lt_id = sorted_id[id_start], ood_lt_id[id_start]
+    if ood_tied:
+        v_ood, id_le_ood = sorted_ood[ood_start], id_le_ood[ood_start]
+
+    # Ties across the classes: an ID score equal to the first OOD sample at or above it. That
+    # sample starts an OOD run, whose end gives the OOD count at or below.
+    ood_le_id, id_lt_ood = ood_lt_id, id_le_ood
+    m = int(np.searchsorted(ood_lt_id, n_ood))
+    k = np.flatnonzero(sorted_ood[ood_lt_id[:m]] == v_id[:m])
+    if k.size:
+        ood_le_id = ood_lt_id.copy()
+        ood_le_id[k] = ood_stop[np.searchsorted(ood_start, ood_lt_id[k])]
+        # Seen from the OOD side: the last ID sample at or below is equal; its run's start
+        # gives the ID count strictly below.
+        j0 = int(np.searchsorted(id_le_ood, 0, side="right"))
+        last = id_le_ood[j0:] - 1
+        j = j0 + np.flatnonzero(sorted_id[last] == v_ood[j0:])
+        id_lt_ood = id_le_ood.copy()
+        id_lt_ood[j] = id_start[np.searchsorted(id_start, id_le_ood[j] - 1, side="right") - 1]
     return (
-        _ClassCounts(lt_id, le_id, lt_ood, le_ood, le_id - lt_id),
-        _ClassCounts(lt_id, le_id, lt_ood, le_ood, le_ood - lt_ood),
+        _ClassCounts(id_start, id_stop, ood_lt_id, ood_le_id, (id_stop - id_start).astype(np.float64) if id_tied else None),
+        _ClassCounts(id_lt_ood, id_le_ood, ood_start, ood_stop, (ood_stop - ood_start).astype(np.float64) if ood_tied else None),
     )
 
 
-def _ratio(num: np.ndarray, den: np.ndarray) -> np.ndarray:
-    """num / den as float64, with 1.0 where den is 0 (the (recall 0, precision 1) PR end point)."""
-    out = np.ones(num.shape, dtype=np.float64)
-    np.divide(num, den, out=out, where=den > 0)
-    return out
+def _precision(tp: np.ndarray, flagged: np.ndarray) -> np.ndarray:
+    """tp / flagged as float64, 1.0 where nothing is flagged (the (recall 0, precision 1) end
+    point of the PR curve; tp is 0 there too, so those are exactly the NaNs)."""
+    with np.errstate(invalid="ignore"):
+        p = tp / flagged
+    p[np.isnan(p)] = 1.0
+    return p
 
 
 def ood_metrics(id_scores, ood_scores, *, convention: str = "dsdtool") -> dict[str, float]:
@@ -147,8 +161,8 @@ def ood_metrics(id_scores, ood_scores, *, convention: str = "dsdtool") -> dict[s
     # DERR: 0.5 (1 - TPR) + 0.5 FPR at the cut after a tie group, ID accepted at or below it, is
     # (n_id n_ood + n_id ood_le - n_ood id_le) / (2 n_id n_ood); its minimum lies at a group that
     # holds an ID sample (an OOD-only group only raises it) or at "accept nothing" (0.5), so the
-    # ID entries (all groups, with ties) suffice.
-    # Flagging score >= t as OOD (the other conventions) gives the same set of cuts.
+    # cuts at the ID samples suffice. Flagging score >= t as OOD (the other conventions) gives
+    # the same set of cuts.
     gap = int(np.min(n_id * cid.le_ood - n_ood * cid.le_id))
     derr = (n_id * n_ood + min(0, gap)) / (2 * n_id * n_ood)
 
@@ -159,10 +173,10 @@ def ood_metrics(id_scores, ood_scores, *, convention: str = "dsdtool") -> dict[s
         g = int(np.searchsorted(cid.le_id, k, side="left"))
         fpr95 = int(cid.le_ood[g]) / n_ood
         # Average precision (step-wise, scikit-learn): mean over the positives of the precision
-        # at the cut through their tie group.
-        auin = cid.mean(cid.le_id / (cid.le_id + cid.le_ood), n_id)
+        # at the cut after their tie group.
+        auin = cid.mean(cid.le_id / (cid.le_id + cid.le_ood))
         # OOD positive, flagged when score >= threshold (cuts from the top).
-        auout = cood.mean((n_ood - cood.lt_ood) / (n - cood.lt_id - cood.lt_ood), n_ood)
+        auout = cood.mean((n_ood - cood.lt_ood) / (n - cood.lt_id - cood.lt_ood))
     else:
         # OOD positive, flagged when score >= threshold: the first ROC point with 95 % of OOD
         # flagged is the group of the k-th largest OOD score (ascending index n_ood - k).
@@ -170,13 +184,13 @@ def ood_metrics(id_scores, ood_scores, *, convention: str = "dsdtool") -> dict[s
         g = int(np.searchsorted(cood.le_ood, n_ood - k, side="right"))
         fpr95 = (n_id - int(cood.lt_id[g])) / n_id
         # Trapezoid area under the PR curve with the (0, 1) end point: each positive's recall
-        # step times the mean of the precisions at the cut through its group and the cut before.
+        # step times the mean of the precisions at the cuts after and before its tie group.
         p_in = cid.le_id / (cid.le_id + cid.le_ood)
-        p_in_prev = _ratio(cid.lt_id, cid.lt_id + cid.lt_ood)
-        auin = cid.mean(0.5 * (p_in + p_in_prev), n_id)
+        p_in_prev = _precision(cid.lt_id, cid.lt_id + cid.lt_ood)
+        auin = 0.5 * (cid.mean(p_in) + cid.mean(p_in_prev))
         p_out = (n_ood - cood.lt_ood) / (n - cood.lt_id - cood.lt_ood)
-        p_out_prev = _ratio(n_ood - cood.le_ood, n - cood.le_id - cood.le_ood)
-        auout = cood.mean(0.5 * (p_out + p_out_prev), n_ood)
+        p_out_prev = _precision(n_ood - cood.le_ood, n - cood.le_id - cood.le_ood)
+        auout = 0.5 * (cood.mean(p_out) + cood.mean(p_out_prev))
     return {"FPR95": fpr95, "DERR": derr, "AUROC": auroc, "AUIN": auin, "AUOUT": auout}
 
 

@@ -179,7 +179,7 @@ def _sklearn_reference(a, b, convention):
 @pytest.mark.parametrize("convention", ["dsdtool", "openood"])
 @pytest.mark.parametrize(
     "case",
-    ["no_ties", "tie_across_classes_only", "ties_within_id_only", "heavy_ties"],
+    ["no_ties", "tie_across_classes_only", "ties_within_id_only", "ties_at_both_ends", "heavy_ties"],
 )
 def test_tie_paths_against_sklearn(convention, case):
     # The metrics take a no-ties shortcut; every way a tie can arise must leave it.
@@ -189,8 +189,27 @@ def test_tie_paths_against_sklearn(convention, case):
         a[3] = b[11]
     elif case == "ties_within_id_only":
         a[5] = a[6]
+    elif case == "ties_at_both_ends":
+        # The lowest and the highest score shared by several samples of both classes (PR end points).
+        a[:3], b[:2] = -9.0, -9.0
+        a[3:5], b[2:6] = 9.0, 9.0
     elif case == "heavy_ties":
         a, b = np.round(a), np.round(b)
+    m = ood_metrics(a, b, convention=convention)
+    ref = _sklearn_reference(a, b, convention)
+    for key in OOD_KEYS:
+        assert m[key] == pytest.approx(ref[key], abs=1e-12), key
+
+
+@settings(max_examples=80, deadline=None)
+@given(
+    st.lists(st.integers(-3, 3), min_size=1, max_size=25),
+    st.lists(st.integers(-3, 3), min_size=1, max_size=25),
+    st.sampled_from(["dsdtool", "openood"]),
+)
+def test_property_ties_everywhere_against_sklearn(a, b, convention):
+    # Few distinct values: ties within and across the classes, at both ends.
+    a, b = np.array(a, dtype=float), np.array(b, dtype=float)
     m = ood_metrics(a, b, convention=convention)
     ref = _sklearn_reference(a, b, convention)
     for key in OOD_KEYS:
