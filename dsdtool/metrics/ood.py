@@ -33,44 +33,60 @@ OOD_KEYS = ("FPR95", "DERR", "AUROC", "AUIN", "AUOUT")
 TPR_LEVEL = 0.95
 
 
+# Below one tied sample in this many, ties are fixed sample by sample; above, runs of equal
+# scores are merged into one weighted entry (a speed choice only: both give the same counts).
+_FEW_TIES = 8
+
+
 class _ClassCounts(NamedTuple):
-    """Counts at each distinct score of one class, ascending: how many ID / OOD samples score
-    strictly below it (``lt_*``) and at or below it (``le_*``); ``weight``: how many samples of
-    the class have that score (None: one each, the class has no ties)."""
+    """Counts at the entries of one class, in ascending score order: how many ID / OOD samples
+    score strictly below the entry's score (``lt_*``) and at or below it (``le_*``).
+
+    An entry is one sample (``weight`` None) or one run of equal scores (``weight`` = how many
+    samples of the class have it); ``n`` = samples in the class."""
 
     lt_id: np.ndarray
     le_id: np.ndarray
     lt_ood: np.ndarray
     le_ood: np.ndarray
     weight: np.ndarray | None
+    n: int
 
     def mean(self, values: np.ndarray) -> float:
-        """Mean over the class's samples of a per-distinct-score value."""
+        """Mean over the class's samples of a per-entry value."""
         if self.weight is None:
             return float(np.mean(values))
-        return float(np.dot(self.weight, values) / self.weight.sum())
+        return float(np.dot(self.weight, values) / self.n)
 
     def total(self, values: np.ndarray) -> int:
-        """Sum over the class's samples of an integer per-distinct-score value."""
+        """Sum over the class's samples of an integer per-entry value."""
         if self.weight is None:
             return int(values.sum())
         return int(np.dot(self.weight.astype(np.int64), values))
 
 
-def _distinct(x: np.ndarray, rank: np.ndarray):
-    """Runs of equal values of a sorted x: (first index, one past the last, True), or the ranks
-    themselves (rank[:-1], rank[1:], False) when all values differ."""
-    first = np.empty(x.size, dtype=bool)
-    first[0] = True
-    np.not_equal(x[1:], x[:-1], out=first[1:])
-    if first.all():
-        return rank[:-1], rank[1:], False
+def _entries(x: np.ndarray, rank: np.ndarray):
+    """Entries of one class from its sorted scores x: (first index of the entry's score, one
+    past its last index, weight or None, entry -> sample index or None for one entry each)."""
+    dup = np.flatnonzero(x[1:] == x[:-1])  # x[i + 1] == x[i]
+    if dup.size == 0:
+        return rank[:-1], rank[1:], None, None
+    if dup.size * _FEW_TIES < x.size:
+        # A few ties: keep one entry per sample, give the tied samples their run's bounds.
+        tied = np.unique(np.concatenate([dup, dup + 1]))
+        start, stop = rank[:-1].copy(), rank[1:].copy()
+        start[tied] = np.searchsorted(x, x[tied], side="left")
+        stop[tied] = np.searchsorted(x, x[tied], side="right")
+        return start, stop, None, None
+    first = np.ones(x.size, dtype=bool)
+    first[dup + 1] = False
     start = np.flatnonzero(first)
-    return start, np.append(start[1:], x.size), True
+    stop = np.append(start[1:], x.size)
+    return start, stop, (stop - start).astype(np.float64), start
 
 
 def _class_counts(s_id: np.ndarray, s_ood: np.ndarray) -> tuple[_ClassCounts, _ClassCounts]:
-    """Cumulative counts at every distinct ID and every distinct OOD score.
+    """Cumulative counts at every ID and every OOD entry (sample, or run of equal scores).
 
     Each class is sorted once (together the cost of one sort of the merged scores); the stable
     argsort of the two sorted runs is then a linear merge (timsort finds the two runs). A
@@ -94,33 +110,31 @@ def _class_counts(s_id: np.ndarray, s_ood: np.ndarray) -> tuple[_ClassCounts, _C
     id_le_ood = np.flatnonzero(is_ood)
     id_le_ood -= rank_ood[:-1]
 
-    # Ties within a class: one entry per run of equal scores, weighted by the run's length.
-    id_start, id_stop, id_tied = _distinct(sorted_id, rank_id)
-    ood_start, ood_stop, ood_tied = _distinct(sorted_ood, rank_ood)
+    # Ties within a class: the class's own counts at each entry are its run's bounds.
+    id_start, id_stop, w_id, at_id = _entries(sorted_id, rank_id)
+    ood_start, ood_stop, w_ood, at_ood = _entries(sorted_ood, rank_ood)
     v_id, v_ood = sorted_id, sorted_ood
-    if id_tied:
-        v_id, ood_lt_id = sorted_id[id_start], ood_lt_id[id_start]
-    if ood_tied:
-        v_ood, id_le_ood = sorted_ood[ood_start], id_le_ood[ood_start]
+    if at_id is not None:
+        v_id, ood_lt_id = sorted_id[at_id], ood_lt_id[at_id]
+    if at_ood is not None:
+        v_ood, id_le_ood = sorted_ood[at_ood], id_le_ood[at_ood]
 
-    # Ties across the classes: an ID score equal to the first OOD sample at or above it. That
-    # sample starts an OOD run, whose end gives the OOD count at or below.
+    # Ties across the classes: an ID score equal to the first OOD sample at or above it gets
+    # the OOD count at or below from the sorted OOD scores; an OOD score equal to the last ID
+    # sample at or below it gets the ID count strictly below. Only the tied entries are looked up.
     ood_le_id, id_lt_ood = ood_lt_id, id_le_ood
     m = int(np.searchsorted(ood_lt_id, n_ood))
     k = np.flatnonzero(sorted_ood[ood_lt_id[:m]] == v_id[:m])
     if k.size:
         ood_le_id = ood_lt_id.copy()
-        ood_le_id[k] = ood_stop[np.searchsorted(ood_start, ood_lt_id[k])]
-        # Seen from the OOD side: the last ID sample at or below is equal; its run's start
-        # gives the ID count strictly below.
+        ood_le_id[k] = np.searchsorted(sorted_ood, v_id[k], side="right")
         j0 = int(np.searchsorted(id_le_ood, 0, side="right"))
-        last = id_le_ood[j0:] - 1
-        j = j0 + np.flatnonzero(sorted_id[last] == v_ood[j0:])
+        j = j0 + np.flatnonzero(sorted_id[id_le_ood[j0:] - 1] == v_ood[j0:])
         id_lt_ood = id_le_ood.copy()
-        id_lt_ood[j] = id_start[np.searchsorted(id_start, id_le_ood[j] - 1, side="right") - 1]
+        id_lt_ood[j] = np.searchsorted(sorted_id, v_ood[j], side="left")
     return (
-        _ClassCounts(id_start, id_stop, ood_lt_id, ood_le_id, (id_stop - id_start).astype(np.float64) if id_tied else None),
-        _ClassCounts(id_lt_ood, id_le_ood, ood_start, ood_stop, (ood_stop - ood_start).astype(np.float64) if ood_tied else None),
+        _ClassCounts(id_start, id_stop, ood_lt_id, ood_le_id, w_id, n_id),
+        _ClassCounts(id_lt_ood, id_le_ood, ood_start, ood_stop, w_ood, n_ood),
     )
 
 

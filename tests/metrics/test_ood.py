@@ -214,3 +214,19 @@ def test_property_ties_everywhere_against_sklearn(a, b, convention):
     ref = _sklearn_reference(a, b, convention)
     for key in OOD_KEYS:
         assert m[key] == pytest.approx(ref[key], abs=1e-12), key
+
+
+@pytest.mark.parametrize("convention", ["dsdtool", "openood"])
+def test_both_tie_strategies_agree(monkeypatch, convention):
+    # Ties are fixed per sample when few, merged into weighted runs when many: same numbers.
+    import dsdtool.metrics.ood as ood
+
+    rng = np.random.default_rng(9)
+    for decimals in (1, 2, 3):
+        a, b = np.round(rng.normal(0, 1, 400), decimals), np.round(rng.normal(0.5, 1, 300), decimals)
+        results = []
+        for few in (0, 10**9):  # 0: always runs; huge: always per sample
+            monkeypatch.setattr(ood, "_FEW_TIES", few)
+            results.append(ood_metrics(a, b, convention=convention))
+        for key in OOD_KEYS:
+            assert results[0][key] == pytest.approx(results[1][key], abs=1e-12), key
