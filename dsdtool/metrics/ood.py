@@ -101,8 +101,8 @@ def _class_counts(s_id: np.ndarray, s_ood: np.ndarray) -> tuple[_ClassCounts, _C
     sorted_ood.sort()
     is_ood = np.argsort(merged, kind="stable") >= n_id
     # (Rank arrays share one buffer: rank[:-1] = samples before, rank[1:] = up to and including.)
-    rank_id = np.arange(n_id + 1, dtype=np.int64)
-    rank_ood = np.arange(n_ood + 1, dtype=np.int64)
+    rank = np.arange(max(n_id, n_ood) + 1, dtype=np.int64)
+    rank_id, rank_ood = rank[: n_id + 1], rank[: n_ood + 1]
     # The merge is stable and puts ID first among equal scores, so the OOD samples merged before
     # an ID sample score strictly below it, and the ID samples before an OOD one at or below it.
     ood_lt_id = np.flatnonzero(~is_ood)
@@ -177,8 +177,15 @@ def ood_metrics(id_scores, ood_scores, *, convention: str = "dsdtool") -> dict[s
     # holds an ID sample (an OOD-only group only raises it) or at "accept nothing" (0.5), so the
     # cuts at the ID samples suffice. Flagging score >= t as OOD (the other conventions) gives
     # the same set of cuts.
-    gap = int(np.min(n_id * cid.le_ood - n_ood * cid.le_id))
-    derr = (n_id * n_ood + min(0, gap)) / (2 * n_id * n_ood)
+    gap = cid.le_ood * n_id
+    gap -= cid.le_id * n_ood
+    derr = (n_id * n_ood + min(0, int(gap.min()))) / (2 * n_id * n_ood)
+    # Precision at the cut after each ID entry (ID positive, accepted at or below) and at the
+    # cut before each OOD entry (OOD positive, flagged at or above); never 0 / 0.
+    p_in = cid.le_id / (cid.le_id + cid.le_ood)
+    flagged = cood.lt_id + cood.lt_ood
+    np.subtract(n, flagged, out=flagged)
+    p_out = (n_ood - cood.lt_ood) / flagged
 
     if convention == "dsdtool":
         # ID positive, accepted when score <= threshold. The largest threshold with TPR >= 0.95
@@ -187,10 +194,9 @@ def ood_metrics(id_scores, ood_scores, *, convention: str = "dsdtool") -> dict[s
         g = int(np.searchsorted(cid.le_id, k, side="left"))
         fpr95 = int(cid.le_ood[g]) / n_ood
         # Average precision (step-wise, scikit-learn): mean over the positives of the precision
-        # at the cut after their tie group.
-        auin = cid.mean(cid.le_id / (cid.le_id + cid.le_ood))
-        # OOD positive, flagged when score >= threshold (cuts from the top).
-        auout = cood.mean((n_ood - cood.lt_ood) / (n - cood.lt_id - cood.lt_ood))
+        # at the cut through their tie group (for AUOUT the cuts run from the top).
+        auin = cid.mean(p_in)
+        auout = cood.mean(p_out)
     else:
         # OOD positive, flagged when score >= threshold: the first ROC point with 95 % of OOD
         # flagged is the group of the k-th largest OOD score (ascending index n_ood - k).
@@ -199,11 +205,11 @@ def ood_metrics(id_scores, ood_scores, *, convention: str = "dsdtool") -> dict[s
         fpr95 = (n_id - int(cood.lt_id[g])) / n_id
         # Trapezoid area under the PR curve with the (0, 1) end point: each positive's recall
         # step times the mean of the precisions at the cuts after and before its tie group.
-        p_in = cid.le_id / (cid.le_id + cid.le_ood)
         p_in_prev = _precision(cid.lt_id, cid.lt_id + cid.lt_ood)
         auin = 0.5 * (cid.mean(p_in) + cid.mean(p_in_prev))
-        p_out = (n_ood - cood.lt_ood) / (n - cood.lt_id - cood.lt_ood)
-        p_out_prev = _precision(n_ood - cood.le_ood, n - cood.le_id - cood.le_ood)
+        flagged = cood.le_id + cood.le_ood
+        np.subtract(n, flagged, out=flagged)
+        p_out_prev = _precision(n_ood - cood.le_ood, flagged)
         auout = 0.5 * (cood.mean(p_out) + cood.mean(p_out_prev))
     return {"FPR95": fpr95, "DERR": derr, "AUROC": auroc, "AUIN": auin, "AUOUT": auout}
 
