@@ -1,13 +1,21 @@
-"""OOD metrics: all five on 1M ID + 1M OOD scores vs sklearn roc_auc_score alone (goal <= 1.0x)."""
+"""OOD metrics on 1M ID + 1M OOD scores: all five vs np.sort of the same 2M values (goal <= 3x)
+and vs sklearn roc_auc_score alone (goal <= 1.0x).
+
+Each timing is the best of 5 (DSD_BENCH_QUICK=1: 3) runs, ours and the baseline alternately.
+"""
 
 from __future__ import annotations
 
+import os
 import time
 
 import numpy as np
 from sklearn.metrics import roc_auc_score
 
 from dsdtool.metrics import ood_metrics
+
+QUICK = os.environ.get("DSD_BENCH_QUICK") == "1"
+REPEAT = 3 if QUICK else 5
 
 
 def best_of(fn, repeat: int = 3) -> float:
@@ -19,6 +27,17 @@ def best_of(fn, repeat: int = 3) -> float:
     return min(times)
 
 
+def interleaved(base, ours, repeat: int = REPEAT) -> tuple[float, float]:
+    """Best-of timings of two functions run alternately (so load changes hit both alike)."""
+    tb, to = [], []
+    for _ in range(repeat):
+        for fn, acc in ((base, tb), (ours, to)):
+            t0 = time.perf_counter()
+            fn()
+            acc.append(time.perf_counter() - t0)
+    return min(tb), min(to)
+
+
 def main() -> None:
     rng = np.random.default_rng(0)
     n = 1_000_000
@@ -26,6 +45,17 @@ def main() -> None:
     ood_s = rng.normal(1.0, 1.0, n)
     y = np.r_[np.zeros(n), np.ones(n)]
     s = np.r_[id_s, ood_s]
+    cases = [
+        ("dsdtool", id_s, ood_s, "no ties"),
+        ("openood", id_s, ood_s, "no ties"),
+        ("dsdtool", id_s.astype(np.float32), ood_s.astype(np.float32), "float32 scores: some ties"),
+        ("dsdtool", np.round(id_s, 3), np.round(ood_s, 3), "rounded to 1e-3: heavy ties"),
+    ]
+    for convention, a, b, what in cases:
+        merged = np.r_[a, b].astype(np.float64)  # ood_metrics works in float64 too
+        base, ours = interleaved(lambda m=merged: np.sort(m), lambda a=a, b=b, c=convention: ood_metrics(a, b, convention=c))
+        print(f"ood_metrics {convention} (5 metrics, 1M+1M, {what}): {ours:.3f} s vs np.sort of the same 2M "
+              f"{base:.3f} s -> ratio {ours / base:.2f}x (goal <= 3x)", flush=True)
     ours = best_of(lambda: ood_metrics(id_s, ood_s))
     base = best_of(lambda: roc_auc_score(y, s))
     m = ood_metrics(id_s, ood_s)
