@@ -34,7 +34,6 @@ from dsdtool.metrics._checks import as_finite_map, same_shape
 
 SPARSIFICATION_METRICS = ("abs_rel", "rmse", "a1")
 A1_OUTLIER_RATIO = 1.25  # a pixel is an outlier when max(g/p, p/g) >= 1.25 (the a1 threshold)
-CURVE_KEYS = ("fraction_removed", "model", "oracle", "random")
 
 
 def _pixel_terms(gt: np.ndarray, pred: np.ndarray, metric: str) -> tuple[np.ndarray, np.ndarray]:
