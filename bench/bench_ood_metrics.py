@@ -1,7 +1,7 @@
 """OOD metrics on 1M ID + 1M OOD scores: all five vs np.sort of the same 2M values (goal <= 3x)
 and vs sklearn roc_auc_score alone (goal <= 1.0x).
 
-Each timing is the best of 5 (DSD_BENCH_QUICK=1: 3) runs, ours and the baseline alternately.
+Each timing is the best of 9 (DSD_BENCH_QUICK=1: 3) runs, ours and the baseline alternately.
 """
 
 from __future__ import annotations
@@ -15,7 +15,7 @@ from sklearn.metrics import roc_auc_score
 from dsdtool.metrics import ood_metrics
 
 QUICK = os.environ.get("DSD_BENCH_QUICK") == "1"
-REPEAT = 3 if QUICK else 5
+REPEAT = 3 if QUICK else 9
 
 
 def best_of(fn, repeat: int = 3) -> float:
