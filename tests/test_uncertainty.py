@@ -51,7 +51,7 @@ def cache(tmp_path):
     return make_cache(tmp_path / "c.h5")
 
 
-def test_oracle_maps_give_zero_ause_and_constant_maps_zero_aurg(cache, tmp_path):
+def test_oracle_maps_give_zero_ause_and_constant_maps_the_random_curve(cache, tmp_path):
     path, keys, gt, disp = cache
     err = [np.abs(g - median_scaled(g, d)) / np.where(g > 0, g, 1) for g, d in zip(gt, disp, strict=True)]
     write_maps(tmp_path / "maps" / "oracle", keys, np.asarray(err, np.float16), detector="oracle")
@@ -61,7 +61,11 @@ def test_oracle_maps_give_zero_ause_and_constant_maps_zero_aurg(cache, tmp_path)
     mean = t[t["key"] == "mean"].set_index("detector")
     # float16 maps quantise the error, so ties: AUSE is small, not exactly 0.
     assert mean.loc["oracle", "AUSE_abs_rel"] == pytest.approx(0.0, abs=2e-3)
-    assert mean.loc["const", "AURG_abs_rel"] == pytest.approx(0.0, abs=1e-12)
+    # A constant map is the random curve but for the reference's closing 0 at fraction 1, so its
+    # AURG is that last trapezoid's half: abs_rel / (2 intervals), averaged over the images.
+    full = [np.mean(np.abs(g[v] - p[v]) / g[v]) for g, d in zip(gt, disp, strict=True)
+            for v in [(g > 1e-3) & (g < 80)] for p in [np.clip(median_scaled(g, d), 1e-3, 80)]]
+    assert mean.loc["const", "AURG_abs_rel"] == pytest.approx(np.mean(full) / 100, rel=1e-6)
     assert (tmp_path / "out" / "uncertainty_metrics.csv").is_file()
     curves = pd.read_csv(tmp_path / "out" / "uncertainty_curves.csv")
     assert set(curves["detector"]) == {"oracle", "const"} and len(curves) == 2 * 51
@@ -80,8 +84,8 @@ def test_rows_equal_the_metric_on_each_image_and_the_mean_row(cache, tmp_path):
         pred = np.clip(median_scaled(gt[i], disp[i]), 1e-3, 80)
         want = sparsification(gt[i][valid], pred[valid], maps[i].astype(np.float64)[valid])
         for m in ("abs_rel", "rmse", "a1"):
-            assert rows.iloc[i][f"AUSE_{m}"] == pytest.approx(want[m]["AUSE"], rel=1e-6, abs=1e-9)
-            assert rows.iloc[i][f"AURG_{m}"] == pytest.approx(want[m]["AURG"], rel=1e-6, abs=1e-9)
+            assert rows.iloc[i][f"AUSE_{m}"] == pytest.approx(want[m]["AUSE"], rel=1e-5, abs=1e-9)  # float32 gt here
+            assert rows.iloc[i][f"AURG_{m}"] == pytest.approx(want[m]["AURG"], rel=1e-5, abs=1e-9)
     mean = t[t["key"] == "mean"].iloc[0]
     assert mean["AUSE_rmse"] == pytest.approx(rows["AUSE_rmse"].mean())
     assert (tmp_path / "o_curves.csv").is_file()
