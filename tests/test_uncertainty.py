@@ -118,3 +118,24 @@ def test_bad_maps_are_named(cache, tmp_path, damage, message):
             np.save(folder / "000001.npy", np.zeros((H, W + 1), np.float16))
     with pytest.raises(ScoresError, match=message):
         eval_uncertainty(EvalUncertaintyConfig(cache=path, maps=folder, out=tmp_path / "o"))
+
+
+def test_pixel_table_marks_and_plots(cache, tmp_path):
+    from dsdtool.report.pixel import pixel_markdown, plot_sparsification, read_uncertainty
+    from dsdtool.uncertainty import curves_path_for
+
+    path, keys, gt, disp = cache
+    err = [np.abs(g - median_scaled(g, d)) / np.where(g > 0, g, 1) for g, d in zip(gt, disp, strict=True)]
+    write_maps(tmp_path / "maps" / "good", keys, np.asarray(err, np.float16), detector="oracle")
+    write_maps(tmp_path / "maps" / "noise", keys, np.random.default_rng(3).random((N, H, W)), detector="noise")
+    write_maps(tmp_path / "maps" / "flat", keys, np.ones((N, H, W)), detector="flat")
+    eval_uncertainty(EvalUncertaintyConfig(cache=path, maps=tmp_path / "maps", out=tmp_path / "u.csv"))
+    table = read_uncertainty([tmp_path / "u.csv"])
+    assert set(table["detector"]) == {"oracle", "noise", "flat"} and (table["n_images"] == N).all()
+    md = pixel_markdown(table)
+    oracle_line = next(line for line in md.splitlines() if line.startswith("| oracle"))
+    assert oracle_line.count("**") >= 4  # best AUSE and AURG of abs_rel at least
+    pngs = plot_sparsification(pd.read_csv(curves_path_for(tmp_path / "u.csv")), tmp_path / "plots")
+    assert len(pngs) == 3 and all(p.stat().st_size > 1000 for p in pngs)
+    with pytest.raises(ScoresError, match="given twice"):
+        read_uncertainty([tmp_path / "u.csv", tmp_path / "u.csv"])

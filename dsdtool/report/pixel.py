@@ -1,0 +1,98 @@
+"""The pixel-level table and plots: AUSE / AURG per detector map and split (`eval uncertainty`).
+
+``report tables --uncertainty CSV...`` adds ``pixel_level.csv`` and a Markdown table per split
+(best **bold**, second <ins>underlined</ins>: AUSE lower is better, AURG higher); ``report plots
+--uncertainty CSV...`` draws the mean sparsification curves (model vs oracle, random dashed) per
+detector map. Values keep the metric's units: abs_rel and a1 (outlier fraction) as fractions,
+rmse in metres, as Poggi et al. (CVPR 2020) report them.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from dsdtool.errors import ScoresError
+from dsdtool.metrics.sparsification import SPARSIFICATION_METRICS
+
+PIXEL_COLUMNS = tuple(f"{a}_{m}" for m in SPARSIFICATION_METRICS for a in ("AUSE", "AURG"))
+PIXEL_ID_COLUMNS = ("dataset", "split", "detector", "variant")
+
+
+def read_uncertainty(paths):
+    """The mean rows (a DataFrame) of one or more `eval uncertainty` CSVs; ScoresError names a bad file."""
+    import pandas as pd
+
+    frames = []
+    for p in map(Path, paths):
+        try:
+            df = pd.read_csv(p, dtype={"key": str})
+        except (OSError, ValueError, pd.errors.ParserError) as exc:
+            raise ScoresError(f"{p}: not a readable `eval uncertainty` CSV ({exc})") from None
+        missing = [c for c in (*PIXEL_ID_COLUMNS, "key") if c not in df.columns]
+        if missing or not any(c in df.columns for c in PIXEL_COLUMNS):
+            raise ScoresError(f"{p}: missing column(s) {', '.join(missing) or 'AUSE_*/AURG_*'}; "
+                              "pass the uncertainty_metrics.csv of `dsdtool eval uncertainty`")
+        mean = df[df["key"] == "mean"]
+        if mean.empty:
+            raise ScoresError(f"{p}: no mean row; the file is not a finished `eval uncertainty` output")
+        frames.append(mean)
+    df = pd.concat(frames, ignore_index=True)
+    dup = df.duplicated(list(PIXEL_ID_COLUMNS))
+    if dup.any():
+        r = df[dup].iloc[0]
+        raise ScoresError(f"--uncertainty: {r['detector']}/{r['variant']} on {r['dataset']}:{r['split']} is given "
+                          "twice; pass each split's file once")
+    cols = [*PIXEL_ID_COLUMNS, *[c for c in PIXEL_COLUMNS if c in df.columns], "n_images"]
+    return df[[c for c in cols if c in df.columns]].reset_index(drop=True)
+
+
+def pixel_markdown(table) -> str:
+    """Markdown of the pixel-level table, one grid per split, marks within the split."""
+    from dsdtool.report.tables import _marks, _wrap, markdown_grid
+
+    cols = [c for c in PIXEL_COLUMNS if c in table.columns]
+    parts = []
+    for (dataset, split), g in table.groupby(["dataset", "split"], sort=True):
+        arrows = {c: "↓" if c.startswith("AUSE") else "↑" for c in cols}
+        headers = ["detector", "map", *[c.replace("_", " ", 1) + arrows[c] for c in cols]]
+        marks = {c: _marks(g[c].to_numpy(dtype=float), c.startswith("AUSE")) for c in cols}
+        body = []
+        for i, (_, r) in enumerate(g.iterrows()):
+            body.append([str(r["detector"]), str(r["variant"]),
+                         *[_wrap(f"{r[c]:.4f}", marks[c][i]) for c in cols]])
+        n = int(g["n_images"].max()) if "n_images" in g.columns else 0
+        parts.append(f"### Pixel level: {dataset}:{split}\n\n"
+                     + markdown_grid(headers, body, ["l", "l"] + ["r"] * len(cols))
+                     + f"\n\nSparsification (Poggi et al. 2020): AUSE lower is better, AURG higher. abs_rel and a1 "
+                     f"(outlier fraction, δ >= 1.25) as fractions, rmse in m; mean over n = {n} images. "
+                     "Best **bold**, second best <ins>underlined</ins>.\n")
+    return "\n".join(parts)
+
+
+def plot_sparsification(curves, folder: Path, *, dpi: int = 110) -> list[Path]:
+    """One PNG per (split, detector, map): model vs oracle (random dashed), a panel per metric."""
+    from dsdtool.report.figures import colour, new_figure, save_png
+
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    written = []
+    for (dataset, split, det, var), g in curves.groupby(["dataset", "split", "detector", "variant"], sort=True):
+        metrics = [m for m in SPARSIFICATION_METRICS if m in set(g["metric"])]
+        fig = new_figure(3.2 * len(metrics), 2.8, dpi)
+        axes = fig.subplots(1, len(metrics), squeeze=False)[0]
+        for ax, m in zip(axes, metrics, strict=True):
+            c = g[g["metric"] == m].sort_values("fraction_removed")
+            x = c["fraction_removed"].to_numpy()
+            ax.plot(x, c["model"], color=colour(0), label=f"{det} {var}")
+            ax.plot(x, c["oracle"], color=colour(2), label="oracle")
+            ax.plot(x, c["random"], color="grey", linestyle="--", label="random")
+            ax.set_xlabel("fraction of pixels removed")
+            ax.set_ylabel(m + (" (m)" if m == "rmse" else " (outlier fraction)" if m == "a1" else ""))
+            ax.set_xlim(0, 1)
+            ax.set_ylim(bottom=0)
+        axes[0].legend(fontsize=7)
+        fig.suptitle(f"sparsification: {det} {var} on {dataset}:{split} (n = {int(g['n_images'].max())})", fontsize=9)
+        path = folder / f"sparsification__{dataset}-{split}__{det}-{var}.png"
+        written.append(save_png(fig, path))
+    return written
+
