@@ -1,0 +1,58 @@
+"""docs/extending.md stays true: its toy dataset (and toy detector) blocks are run here."""
+
+from __future__ import annotations
+
+import re
+import sys
+import types
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from dsdtool.data.base import DATASETS, open_dataset
+from dsdtool.data.inspect import inspect_dataset
+
+DOC = Path(__file__).resolve().parents[1] / "docs" / "extending.md"
+
+
+def doc_block(name: str) -> str:
+    """The fenced python block of docs/extending.md whose first line is ``# <name>``."""
+    blocks = re.findall(r"```python\n(.*?)```", DOC.read_text(encoding="utf-8"), flags=re.S)
+    found = [b for b in blocks if b.startswith(f"# {name}\n")]
+    assert len(found) == 1, f"docs/extending.md: expected one python block starting '# {name}'"
+    return found[0]
+
+
+def load_doc_module(name: str) -> types.ModuleType:
+    mod = types.ModuleType(name.removesuffix(".py"))
+    sys.modules[mod.__name__] = mod  # dataclasses and pickling look modules up by name
+    exec(compile(doc_block(name), f"docs/extending.md:{name}", "exec"), mod.__dict__)
+    return mod
+
+
+@pytest.fixture
+def toy_dataset():
+    before = dict(DATASETS)
+    mod = load_doc_module("toy_dataset.py")
+    yield mod.ToyDataset
+    DATASETS.clear()
+    DATASETS.update(before)
+    sys.modules.pop(mod.__name__, None)
+
+
+def test_the_toy_dataset_of_the_doc_registers_opens_and_inspects(toy_dataset, tmp_path):
+    assert DATASETS["toy"] is toy_dataset
+    split = toy_dataset.write_example(tmp_path)
+    ds = open_dataset("toy", tmp_path, split)
+    assert ds.keys == ["a", "b"]
+    s = ds[1]
+    assert s.image.shape == (32, 48, 3) and s.image.dtype == np.uint8
+    assert s.K[0, 0] == 40 and s.depth_m.shape == (32, 48)
+    assert open_dataset("toy", tmp_path, gt=False)[0].depth_m is None
+    rep = inspect_dataset("toy", tmp_path, samples=0)
+    assert rep.ok and rep.n == 2 and rep.read == 2
+    (tmp_path / "split.txt").write_text("b\nmissing\n")
+    with pytest.raises(Exception, match="listed in the split but missing"):
+        open_dataset("toy", tmp_path, str(tmp_path / "split.txt"))
+    assert toy_dataset.max_depth_m == 50.0
