@@ -50,12 +50,18 @@ resolution, layer set, dtype, split or row range is refused (:class:`CacheError`
 mixed. Shards (``K/N``) are separate files, :func:`merge_shards` joins them (itself
 resumable) into the file an unsharded run would have written. Safe against process crashes
 (kill -9); not against power loss (no fsync).
+
+One writer per file: a writer (and a merge) holds an ``flock`` on ``<file>.lock``
+(:mod:`dsdtool.lock`) from opening the partial file to publishing it. A second process aimed
+at the same file while the first is alive gets :class:`~dsdtool.errors.BusyError` (exit 2,
+naming the first one's pid) or, with ``wait_s``, waits and then reuses the finished file; it
+never restarts or deletes the first one's work. A killed writer's lock is released by the
+kernel, so the rerun takes it over and resumes.
 """
 
 from __future__ import annotations
 
 import contextlib
-import fcntl
 import hashlib
 import json
 import logging
@@ -69,7 +75,8 @@ import h5py
 import numpy as np
 
 from dsdtool import __version__
-from dsdtool.errors import CacheError
+from dsdtool.errors import BusyError, CacheError
+from dsdtool.lock import OutputLock
 
 log = logging.getLogger(__name__)
 
@@ -418,6 +425,7 @@ def _new_dataset(f, name: str, row_shape: tuple[int, ...], dtype: str, n: int):
 
 
 def _atomic_write_text(path: Path, text: str) -> None:
+    # a per-process temporary name: two processes never write the same temporary file
     tmp = path.with_name(f"{path.name}.tmp{os.getpid()}")
     tmp.write_text(text)
     os.replace(tmp, path)
@@ -447,6 +455,7 @@ class CacheWriter:
         self.done = done
         self.complete = complete
         self._columns = spec.datasets()
+        self._lock: OutputLock | None = None
 
     @property
     def partial_path(self) -> Path:
@@ -461,8 +470,14 @@ class CacheWriter:
         return self.spec.n
 
     @classmethod
-    def open(cls, path, spec: CacheSpec, keys: Sequence[str], *, overwrite: bool = False) -> CacheWriter:
-        """Open for writing: resume a matching partial file, or start one; refuse a mismatch."""
+    def open(cls, path, spec: CacheSpec, keys: Sequence[str], *, overwrite: bool = False,
+             wait_s: float = 0.0, lock: OutputLock | None = None) -> CacheWriter:
+        """Open for writing: resume a matching partial file, or start one; refuse a mismatch.
+
+        One writer per file: the writer holds ``<path>.lock`` until :meth:`close`. Another live
+        writer makes this wait up to ``wait_s`` seconds, then raise BusyError (naming its pid);
+        a lock left by a killed process is taken over. ``lock``: one the caller already holds.
+        """
         path = Path(path)
         spec.validate()
         keys = [str(k) for k in keys]
@@ -470,18 +485,46 @@ class CacheWriter:
             raise CacheError(f"{path}: {len(keys)} keys for {spec.n} rows")
         identity = spec.identity(keys)
         fp = _fingerprint(identity)
-        partial, done_file = Path(str(path) + PARTIAL_SUFFIX), Path(str(path) + DONE_SUFFIX)
         path.parent.mkdir(parents=True, exist_ok=True)
+        # A file under the final name is complete and never rewritten in place: no lock needed.
+        if not overwrite and path.exists():
+            return cls._reuse(path, spec, keys, identity, fp)
+        own = lock is None
+        if own:
+            lock = OutputLock(path, what="feature cache").acquire(wait_s)
+        try:
+            writer = cls._open_locked(path, spec, keys, identity, fp, overwrite)
+        except BaseException:
+            if own:
+                lock.release()
+            raise
+        if writer.complete:
+            if own:
+                lock.release()
+        elif own:
+            writer._lock = lock
+        return writer
+
+    @classmethod
+    def _reuse(cls, path: Path, spec: CacheSpec, keys: list[str], identity: dict, fp: str) -> CacheWriter:
+        found = cls._identity_of(path)
+        if found.get("fingerprint") != fp:
+            raise CacheError(_describe_mismatch(path, found, identity) + "; pass another --out, or --overwrite to replace it")
+        return cls(path, spec, keys, identity, None, spec.n, True)
+
+    @classmethod
+    def _open_locked(cls, path: Path, spec: CacheSpec, keys: list[str], identity: dict, fp: str,
+                     overwrite: bool) -> CacheWriter:
+        partial, done_file = Path(str(path) + PARTIAL_SUFFIX), Path(str(path) + DONE_SUFFIX)
         if overwrite:
             _remove(path, partial, done_file)
-        if path.exists():
-            found = cls._identity_of(path)
-            if found.get("fingerprint") != fp:
-                raise CacheError(_describe_mismatch(path, found, identity) + "; pass another --out, or --overwrite to replace it")
+        if path.exists():  # finished by the writer that held the lock before us
+            writer = cls._reuse(path, spec, keys, identity, fp)
             _remove(partial, done_file)
-            return cls(path, spec, keys, identity, None, spec.n, True)
+            return writer
         f = None
         if partial.exists():
+            # we hold the lock, so nobody is writing this file: unreadable = damaged by a crash
             try:
                 f = h5py.File(partial, "r+", rdcc_nbytes=0)
             except OSError as exc:
@@ -580,11 +623,14 @@ class CacheWriter:
         return self.path
 
     def close(self) -> None:
-        """Close the partial file (the work so far stays resumable)."""
+        """Close the partial file (the work so far stays resumable) and release the lock."""
         if self._f is not None:
             with contextlib.suppress(Exception):
                 self._f.close()
             self._f = None
+        if self._lock is not None:
+            self._lock.release()
+            self._lock = None
 
 
 # --- shards ----------------------------------------------------------------------------
@@ -609,18 +655,17 @@ def find_shards(path) -> tuple[int, list[Path]]:
 
 @contextlib.contextmanager
 def _merge_lock(path: Path):
-    # flock is released by the kernel when a process dies, so a kill never leaves it stale
-    lock = Path(str(path) + ".lock")
-    fh = open(lock, "a+")
+    # the writer lock of the merged file; flock is released by the kernel when a process dies
+    lock = OutputLock(path, what="feature cache")
     try:
-        try:
-            fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            yield False
-            return
-        yield True
+        lock.acquire()
+    except BusyError:
+        yield None
+        return
+    try:
+        yield lock
     finally:
-        fh.close()
+        lock.release()
 
 
 def merge_shards(path, *, batch_size: int = 64, remove: bool = True, wait: bool = False) -> Path | None:
@@ -642,7 +687,7 @@ def merge_shards(path, *, batch_size: int = 64, remove: bool = True, wait: bool 
             return None
         raise CacheError(f"{path.parent}: shards {missing} of {total} of {path.stem} are not finished; run them, then merge")
     with _merge_lock(path) as got:
-        if not got or path.exists():
+        if got is None or path.exists():
             return path if path.exists() else None
         caches = [FeatureCache.open(p) for p in files]
         try:
@@ -668,7 +713,7 @@ def merge_shards(path, *, batch_size: int = 64, remove: bool = True, wait: bool 
                             ("dsdtool_version", "model", "n", "shard", "fingerprint", "complete")},
             )
             keys = [k for c in caches for k in c.keys]
-            writer = CacheWriter.open(path, spec, keys)
+            writer = CacheWriter.open(path, spec, keys, lock=got)
             try:
                 names = list(writer._columns)
                 offset = 0
@@ -687,6 +732,4 @@ def merge_shards(path, *, batch_size: int = 64, remove: bool = True, wait: bool 
                 c.close()
         if remove:
             _remove(*files)
-        # a process still waiting on this lock finds the final file and returns
-        _remove(Path(str(path) + ".lock"))
     return path

@@ -32,3 +32,7 @@ class CheckpointError(DsdError):
 
 class ScoresError(DsdError):
     """A scores file is missing columns, holds NaN, or lacks a requested split."""
+
+
+class BusyError(DsdError):
+    """Another live process is writing the same output right now (its pid is in the message)."""

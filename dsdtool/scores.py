@@ -1,23 +1,33 @@
 """The scores file: ``scores.csv`` in long format, one row per (sample, detector, variant).
 
 Columns: ``dataset, split, key, detector, variant, score`` (higher score = more OOD).
-This module owns reading, validating and appending; appending runs is safe (a run's rows are
-written to a temporary file, then appended in one write under a lock file).
+This module owns reading, validating and appending; appending runs is safe with concurrent
+writers (one ``flock`` on ``<scores>.lock`` covers the rows and the ``<scores>.runs.jsonl``
+record; new rows are one journalled append, a rerun's replaced rows one atomic rewrite).
 """
 
 from __future__ import annotations
 
-import fcntl
+import json
+import logging
 import os
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
 
 from dsdtool.errors import ScoresError
+from dsdtool.lock import locked
+
+log = logging.getLogger(__name__)
 
 SCORE_COLUMNS = ("dataset", "split", "key", "detector", "variant", "score")
 ID_COLUMNS = ("dataset", "split", "key", "detector", "variant")
+FLOAT_FORMAT = "%.9g"
+RUNS_SUFFIX = ".runs.jsonl"
+JOURNAL_SUFFIX = ".append"
+APPEND_WAIT_S = 600.0  # appends take milliseconds: wait for another writer rather than fail
 
 
 def read_scores(path: Path) -> pd.DataFrame:
@@ -55,11 +65,73 @@ def read_scores(path: Path) -> pd.DataFrame:
     return df[list(SCORE_COLUMNS)]
 
 
-def append_scores(path: Path, rows: pd.DataFrame) -> None:
+def runs_log_path(path: Path) -> Path:
+    """The run log beside a scores file: ``<scores>.runs.jsonl`` (one JSON record per run)."""
+    path = Path(path)
+    return path.with_name(path.name + RUNS_SUFFIX)
+
+
+def _journal_path(path: Path) -> Path:
+    return path.with_name(path.name + JOURNAL_SUFFIX)
+
+
+def _roll_back_torn_append(path: Path) -> None:
+    # An append killed half-way leaves its journal: cut the file back to the size before it.
+    journal = _journal_path(path)
+    if not journal.exists():
+        return
+    try:
+        size = int(json.loads(journal.read_text())["size"])
+    except (OSError, ValueError, KeyError, TypeError):
+        size = None
+    if size is not None and path.exists() and path.stat().st_size > size:
+        log.warning("%s: rolling back an append that was interrupted (%d bytes)", path, path.stat().st_size - size)
+        os.truncate(path, size)
+    journal.unlink()
+
+
+def _append_bytes(path: Path, data: bytes) -> None:
+    """Append ``data`` in one write, journalled so a kill mid-write is rolled back next time."""
+    size = path.stat().st_size
+    journal = _journal_path(path)
+    tmp = journal.with_name(f"{journal.name}.tmp{os.getpid()}")
+    tmp.write_text(json.dumps({"size": size, "pid": os.getpid()}))
+    os.replace(tmp, journal)
+    with open(path, "rb") as fh:
+        fh.seek(max(size - 1, 0))
+        if size and fh.read(1) != b"\n":  # a hand-edited file without a final newline
+            data = b"\n" + data
+    fd = os.open(path, os.O_WRONLY | os.O_APPEND)
+    try:
+        view = memoryview(data)
+        while view:
+            view = view[os.write(fd, view):]
+    finally:
+        os.close(fd)
+    journal.unlink()
+
+
+def _write_new(path: Path, df: pd.DataFrame) -> None:
+    tmp = path.with_name(f"{path.name}.tmp{os.getpid()}")
+    df.to_csv(tmp, index=False, float_format=FLOAT_FORMAT)
+    os.replace(tmp, path)
+
+
+def _header(path: Path) -> str:
+    with open(path, encoding="utf-8", errors="replace") as fh:
+        return fh.readline().strip()
+
+
+def append_scores(path: Path, rows: pd.DataFrame, *, runs: Sequence[dict] = (), wait_s: float = APPEND_WAIT_S) -> None:
     """Append ``rows`` (the SCORE_COLUMNS) to ``path``, writing the header if the file is new.
 
     Rows already present for the same (dataset, split, key, detector, variant) are replaced,
-    so rerunning a scoring step never doubles rows.
+    so rerunning a scoring step never doubles rows. Safe with concurrent writers: everything
+    happens under ``<path>.lock`` (waiting up to ``wait_s`` s for another writer). New keys are
+    appended in one journalled write (O(rows added) written; the file is still read once to
+    check it and find existing keys); only a rerun that replaces rows rewrites the file, through
+    a per-process temporary file renamed into place. ``runs``: records appended to
+    ``<path>.runs.jsonl`` under the same lock.
     """
     path = Path(path)
     missing = [c for c in SCORE_COLUMNS if c not in rows.columns]
@@ -68,19 +140,28 @@ def append_scores(path: Path, rows: pd.DataFrame) -> None:
     rows = rows[list(SCORE_COLUMNS)].copy()
     if not np.isfinite(rows["score"].to_numpy(dtype=float)).all():
         raise ScoresError(f"{path}: refusing to write NaN/inf scores; the detector produced invalid values")
+    for c in ID_COLUMNS:
+        rows[c] = rows[c].astype(str)
+    rows = rows.drop_duplicates(list(ID_COLUMNS), keep="last")
     path.parent.mkdir(parents=True, exist_ok=True)
-    lock = path.with_suffix(path.suffix + ".lock")
-    with open(lock, "w") as lf:
-        fcntl.flock(lf, fcntl.LOCK_EX)
+    with locked(path, wait_s=wait_s, what="scores file"):
+        _roll_back_torn_append(path)
         if path.exists() and path.stat().st_size > 0:
             old = read_scores(path)
-            merged = pd.concat([old, rows], ignore_index=True)
-            merged = merged.drop_duplicates(list(ID_COLUMNS), keep="last")
+            key = list(ID_COLUMNS)
+            overlap = old[key].merge(rows[key], on=key, how="inner")
+            if len(overlap) or _header(path) != ",".join(SCORE_COLUMNS):
+                merged = pd.concat([old, rows], ignore_index=True).drop_duplicates(key, keep="last")
+                _write_new(path, merged)
+            else:
+                _append_bytes(path, rows.to_csv(index=False, header=False, float_format=FLOAT_FORMAT).encode("utf-8"))
         else:
-            merged = rows
-        tmp = path.with_suffix(path.suffix + f".tmp{os.getpid()}")
-        merged.to_csv(tmp, index=False, float_format="%.9g")
-        os.replace(tmp, path)
+            _write_new(path, rows)
+        if runs:
+            log_path = runs_log_path(path)
+            text = "".join(json.dumps(r, sort_keys=True, default=str) + "\n" for r in runs)
+            with open(log_path, "a", encoding="utf-8") as fh:
+                fh.write(text)
 
 
 def select(df: pd.DataFrame, dataset: str, split: str, path: Path | None = None) -> pd.DataFrame:

@@ -5,7 +5,7 @@ detector folder, a folder of per-layer folders such as ``i2i/X0..X4``, or for ``
 released pix2pix ``latest_net_G.pth``), scores every sample, appends the rows
 (dataset, split, key, detector, variant, score; higher = more OOD) with
 :func:`dsdtool.scores.append_scores`, and records the run (config, seconds, images/s) as one
-JSON line in ``<out>.runs.jsonl``.
+JSON line in ``<out>.runs.jsonl`` (written with the rows, under the scores file's lock).
 
 Per-pixel maps (``--maps DIR``, detectors i2i and ts): one float16 ``.npy`` per sample
 (``DIR/<variant group>/<row>.npy``, shape (H, W), disparity units), an ``index.csv``
@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 import re
 import time
 from pathlib import Path
@@ -174,10 +175,12 @@ def apply_thresholds(df: pd.DataFrame, th: dict, source: Path) -> pd.DataFrame:
 # --- the run ---------------------------------------------------------------------------------
 
 
-def _runs_log(out: Path, record: dict) -> None:
-    p = out.with_name(out.name + ".runs.jsonl")
-    with open(p, "a") as fh:
-        fh.write(json.dumps(record, sort_keys=True, default=str) + "\n")
+def _write_atomic(path: Path, write) -> None:
+    # a per-process temporary name, renamed into place: readers never see half a file
+    path = Path(path)
+    tmp = path.with_name(f"{path.name}.tmp{os.getpid()}")
+    write(tmp)
+    os.replace(tmp, path)
 
 
 def run_score(cfg: ScoreConfig, *, quiet: bool = False) -> dict:
@@ -200,7 +203,7 @@ def run_score(cfg: ScoreConfig, *, quiet: bool = False) -> dict:
         if th.get("id_split") == here:
             log.warning("thresholds were picked on %s, the split being scored: pick them on an ID validation split", here)
     maps = MapWriter(cfg.maps, cache.keys, n_png=cfg.maps_png, vmax=cfg.maps_vmax) if cfg.maps else None
-    frames, summary_variants, seconds = [], {}, 0.0
+    frames, records, summary_variants, seconds = [], [], {}, 0.0
     for det in dets:
         det.with_options(cfg.options)
         t0 = time.perf_counter()
@@ -213,20 +216,20 @@ def run_score(cfg: ScoreConfig, *, quiet: bool = False) -> dict:
                 "key": cache.keys, "detector": det.name, "variant": variant, "score": s,
             }))
             summary_variants[variant] = float(np.mean(s))
-        _runs_log(out, {"config": to_dict(cfg), "model": det.fit_info.get("model_dir"), "detector": det.name,
+        records.append({"config": to_dict(cfg), "model": det.fit_info.get("model_dir"), "detector": det.name,
                         "detector_config": to_dict(det.cfg), "cache": str(cache.path), "n": cache.n,
                         "variants": list(scores), "seconds": round(dt, 3),
                         "seconds_per_image": round(dt / cache.n, 6), "time": time.strftime("%Y-%m-%dT%H:%M:%S")})
         log.info("%s %s: %d images in %.2f s (%.2f images/s)", det.name, det.fit_info.get("model_dir"),
                  cache.n, dt, cache.n / dt if dt > 0 else float("inf"))
     rows = pd.concat(frames, ignore_index=True)
-    append_scores(out, rows)
+    append_scores(out, rows, runs=records)  # the rows and the run records under one lock
     summary = {"n": cache.n, "detector": cfg.detector, "variants": summary_variants, "seconds": round(seconds, 3),
                "images_per_s": round(cache.n * len(dets) / seconds, 3) if seconds > 0 else None, "out": str(out)}
     if th is not None:
         flags = apply_thresholds(rows, th, cfg.threshold_from)
         stem = out.with_suffix("")
-        flags.to_csv(f"{stem}.flags.csv", index=False, float_format="%.9g")
-        Path(f"{stem}.thresholds.json").write_text(json.dumps(th, indent=2) + "\n")
+        _write_atomic(Path(f"{stem}.flags.csv"), lambda p: flags.to_csv(p, index=False, float_format="%.9g"))
+        _write_atomic(Path(f"{stem}.thresholds.json"), lambda p: p.write_text(json.dumps(th, indent=2) + "\n"))
         summary["flagged"] = {v: float(g["ood"].mean()) for v, g in flags.groupby("variant")}
     return summary

@@ -154,6 +154,75 @@ def test_sigkill_and_resume_is_bit_identical(tmp_path, weights):
     assert_same(contents(cache_path(clean, "memtest", "all")), contents(final))
 
 
+def test_two_concurrent_extracts_make_one_complete_cache(tmp_path, weights):
+    root = make_root(tmp_path / "data", 16, seed=4)
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(Path(__file__).parents[1])}
+    clean = tmp_path / "clean"
+    subprocess.run(_extract_cmd(root, weights, clean), env=env, check=True, timeout=120)
+    out = tmp_path / "both"
+    final = cache_path(out, "memtest", "all")
+    for _ in range(2):  # twice: once racing from the start, once with the file already there
+        procs = [subprocess.Popen(_extract_cmd(root, weights, out), env=env, stderr=subprocess.PIPE, text=True)
+                 for _ in range(2)]
+        results = [(p.wait(timeout=180), p.stderr.read()) for p in procs]
+        for code, err in results:
+            assert code in (0, 2), err
+            if code == 2:  # the loser names the winner's pid and the file, in one line
+                assert re.search(r"all\.h5: process \d+", err) and len(err.strip().splitlines()) == 1, err
+                assert "Traceback" not in err
+        assert any(code == 0 for code, _ in results)
+        assert sorted(p.name for p in final.parent.iterdir()) == ["all.h5"]  # no partial, lock or tmp left
+        assert_same(contents(cache_path(clean, "memtest", "all")), contents(final))
+
+
+_HOLD = """
+import sys, time
+from dsdtool.lock import OutputLock
+lock = OutputLock(sys.argv[1]).acquire()
+print("held", flush=True)
+time.sleep(120)
+"""
+
+
+def _holder(target: Path, env: dict) -> subprocess.Popen:
+    proc = subprocess.Popen([sys.executable, "-c", _HOLD, str(target)], env=env, stdout=subprocess.PIPE, text=True)
+    assert proc.stdout.readline().strip() == "held"
+    return proc
+
+
+def test_a_live_writer_is_never_clobbered_and_a_killed_one_is_taken_over(tmp_path, weights):
+    from dsdtool.errors import BusyError
+
+    env = {**os.environ, "PYTHONPATH": str(Path(__file__).parents[1])}
+    final = tmp_path / "c" / "memtest" / "all.h5"
+    final.parent.mkdir(parents=True)
+    partial = Path(str(final) + ".partial")
+    partial.write_bytes(b"the live writer's bytes")  # unreadable as HDF5: would have been restarted
+    spec = CacheSpec(dataset="memtest", split="all", model="m", model_sha256="0" * 64, height=8, width=8,
+                     layer_shapes={"X4": (2, 1, 1)}, has_gt=False, row_start=0, row_stop=2, n_total=2)
+    proc = _holder(final, env)
+    try:
+        for overwrite in (False, True):
+            with pytest.raises(BusyError, match=rf"all\.h5: process {proc.pid} .*is writing"):
+                CacheWriter.open(final, spec, ["a", "b"], overwrite=overwrite)
+        assert partial.read_bytes() == b"the live writer's bytes"
+    finally:
+        proc.send_signal(signal.SIGKILL)
+        proc.wait()
+    w = CacheWriter.open(final, spec, ["a", "b"])  # the dead holder's lock is taken over
+    assert w.done == 0 and not w.complete
+    w.close()
+    # a waiting writer gets the lock once the holder finishes
+    proc = _holder(final, env)
+    threading_timer = __import__("threading").Timer(0.5, lambda: proc.send_signal(signal.SIGTERM))
+    threading_timer.start()
+    try:
+        w = CacheWriter.open(final, spec, ["a", "b"], wait_s=60)
+        w.close()
+    finally:
+        proc.wait()
+
+
 def test_shards_merge_to_the_unsharded_cache(tmp_path, weights):
     root = make_root(tmp_path / "data", 9, seed=5)
     base = ["extract", "--dataset", "memtest", "--root", root, "--mde", weights, "--layers", "1,4", "--batch-size", 2]

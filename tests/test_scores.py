@@ -2,11 +2,15 @@
 
 from __future__ import annotations
 
+import json
+import multiprocessing as mp
+import os
+
 import pandas as pd
 import pytest
 
 from dsdtool.errors import ScoresError
-from dsdtool.scores import SCORE_COLUMNS, append_scores, read_scores
+from dsdtool.scores import SCORE_COLUMNS, append_scores, read_scores, runs_log_path
 
 
 def rows(split, det, values):
@@ -36,3 +40,67 @@ def test_keys_stay_strings(tmp_path):
 def test_refuses_nan(tmp_path):
     with pytest.raises(ScoresError, match="NaN"):
         append_scores(tmp_path / "s.csv", rows("a", "i2i", [float("nan")]))
+
+
+# --- concurrency and crash safety ----------------------------------------------------------------
+
+def _append_many(path, worker, n_batches, barrier):
+    barrier.wait()
+    for b in range(n_batches):
+        df = pd.DataFrame([dict(dataset="d", split="s", key=f"w{worker}-b{b}-k{i}", detector="i2i",
+                                variant="v", score=float(i)) for i in range(5)])
+        append_scores(path, df, runs=[{"worker": worker, "batch": b}])
+        # a rerun of the previous batch replaces, never doubles
+        if b % 3 == 2:
+            df["score"] += 100.0
+            append_scores(path, df)
+
+
+def test_concurrent_appends_keep_every_key_exactly_once(tmp_path):
+    p = tmp_path / "scores.csv"
+    ctx = mp.get_context("spawn")
+    barrier = ctx.Barrier(4)
+    procs = [ctx.Process(target=_append_many, args=(p, w, 6, barrier)) for w in range(4)]
+    for q in procs:
+        q.start()
+    for q in procs:
+        q.join(120)
+        assert q.exitcode == 0
+    df = read_scores(p)  # refuses duplicates itself
+    assert len(df) == 4 * 6 * 5
+    assert set(df.key) == {f"w{w}-b{b}-k{i}" for w in range(4) for b in range(6) for i in range(5)}
+    rerun = df[df.key.str.contains("-b2-|-b5-")]
+    assert (rerun.score >= 100).all()
+    recs = [json.loads(line) for line in runs_log_path(p).read_text().splitlines()]
+    assert sorted((r["worker"], r["batch"]) for r in recs) == [(w, b) for w in range(4) for b in range(6)]
+    assert not (tmp_path / "scores.csv.lock").exists()
+
+
+def test_new_keys_are_appended_not_rewritten(tmp_path):
+    p = tmp_path / "scores.csv"
+    append_scores(p, rows("a", "i2i", [1.0, 2.0]))
+    before, inode = p.read_bytes(), p.stat().st_ino
+    append_scores(p, rows("b", "i2i", [3.0]))
+    assert p.stat().st_ino == inode and p.read_bytes().startswith(before)
+    assert len(read_scores(p)) == 3
+
+
+def test_a_torn_append_is_rolled_back(tmp_path):
+    p = tmp_path / "scores.csv"
+    append_scores(p, rows("a", "i2i", [1.0, 2.0]))
+    good = p.read_bytes()
+    # what a kill in the middle of an append leaves: the journal and half a line
+    (tmp_path / "scores.csv.append").write_text(json.dumps({"size": len(good), "pid": 1}))
+    with open(p, "ab") as fh:
+        fh.write(b"d,b,k0,i2i,v,0.12")
+    append_scores(p, rows("c", "i2i", [7.0]))
+    df = read_scores(p)
+    assert sorted(df.split) == ["a", "a", "c"] and not (tmp_path / "scores.csv.append").exists()
+
+
+def test_appends_to_a_file_without_final_newline(tmp_path):
+    p = tmp_path / "scores.csv"
+    p.write_text("dataset,split,key,detector,variant,score\nd,a,k0,i2i,v,1")
+    append_scores(p, rows("b", "i2i", [2.0]))
+    assert len(read_scores(p)) == 2
+    assert os.path.getsize(p) == len(p.read_bytes())
