@@ -368,3 +368,18 @@ def test_extract_and_eval_on_synthetic_kitti(tmp_path, weights, synth_kitti):
     assert code == 0, out
     df = pd.read_csv(csv)
     assert len(df) == c.n + 1 and df["gt"].iloc[0].startswith("native")
+
+
+def test_a_folder_without_intrinsics_is_extracted_with_a_nan_K(tmp_path, weights):
+    import cv2
+
+    root = tmp_path / "imgs"
+    root.mkdir()
+    rng = np.random.default_rng(1)
+    for i in range(3):
+        cv2.imwrite(str(root / f"{i}.png"), rng.integers(0, 255, (40, 60, 3), dtype=np.uint8))
+    code, out = run_cli("extract", "--dataset", "folder", "--root", root, "--mde", weights, "--layers", "4",
+                        "--out", tmp_path / "c")
+    assert code == 0, out
+    with FeatureCache.open(cache_path(tmp_path / "c", "folder", "all")) as c:
+        assert c.n == 3 and np.isnan(c.read("K", slice(None))).all()

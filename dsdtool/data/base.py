@@ -55,6 +55,42 @@ class Sample:
     meta: dict = field(default_factory=dict)
 
 
+INTRINSICS_FIX = (
+    "give the dataset its intrinsics (folder: intrinsics=<file with fx fy cx cy or a 3x3 K> or "
+    "fov_deg=<horizontal FOV>, or an intrinsics.json in the root; kitti2015: unpack "
+    "data_scene_flow_calib.zip or pass calib_root=)"
+)
+
+
+def unknown_intrinsics() -> np.ndarray:
+    """The K of an image whose intrinsics are not known: a NaN-filled (3, 3) float64."""
+    return np.full((3, 3), np.nan)
+
+
+def require_intrinsics(sample_or_K, what: str) -> np.ndarray:
+    """The (3, 3) float64 K of a Sample (or a K itself) for ``what``, which needs it.
+
+    Extraction and scoring never use K, so datasets without intrinsics give a NaN K; the code
+    that does use it (scale recovery, stereo depth, back-projection) calls this first and gets
+    a DatasetError naming the sample and the fix instead of NaN results.
+    """
+    if isinstance(sample_or_K, Sample):
+        K, where = sample_or_K.K, f"sample {sample_or_K.key!r}"
+        src = sample_or_K.meta.get("image_file")
+        if src:
+            where += f" ({src})"
+    else:
+        K, where = sample_or_K, "K"
+    K = None if K is None else np.asarray(K, dtype=np.float64)
+    if K is None or K.shape != (3, 3):
+        raise DatasetError(f"{where}: {what} needs a 3x3 camera matrix K, found {None if K is None else K.shape}; {INTRINSICS_FIX}")
+    if not np.isfinite(K).all():
+        raise DatasetError(f"{where}: {what} needs the camera intrinsics, but K is unknown (NaN); {INTRINSICS_FIX}")
+    if K[0, 0] <= 0 or K[1, 1] <= 0:
+        raise DatasetError(f"{where}: {what} needs positive focal lengths, found fx={K[0, 0]}, fy={K[1, 1]}; {INTRINSICS_FIX}")
+    return K
+
+
 @runtime_checkable
 class Dataset(Protocol):
     """A readable dataset: ``len(ds)``, ``ds.keys`` and ``ds[i] -> Sample``."""

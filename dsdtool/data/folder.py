@@ -1,4 +1,4 @@
-"""A plain folder of images plus intrinsics: the user's own data, no split file needed.
+"""A plain folder of images, with intrinsics if known: the user's own data, no split file needed.
 
 Keys are image paths relative to the root (POSIX, with extension), sorted. ``split`` may name
 a file listing such relative paths, one per line. Intrinsics come from ``intrinsics=`` (or
@@ -11,7 +11,9 @@ a file listing such relative paths, one per line. Intrinsics come from ``intrins
 - normalised intrinsics (Monodepth2 / Manydepth style, e.g. ``[[0.58, 0, 0.5], ...]``) are
   multiplied by each image's width/height; ``normalized=None`` detects them as cx <= 1 and
   cy <= 1;
-- ``fov_deg``: horizontal field of view; fx = fy = (W/2)/tan(fov/2), cx = W/2, cy = H/2.
+- ``fov_deg``: horizontal field of view; fx = fy = (W/2)/tan(fov/2), cx = W/2, cy = H/2;
+- none of these: K is NaN (one warning). ``extract`` and ``score`` never use K; what needs it
+  (scale recovery, stereo depth, back-projection) refuses it via ``require_intrinsics``.
 
 Optional ground truth: ``depth_dir`` holding, for each image ``a/b.png``, ``a/b.npy`` (metres,
 float) or ``a/b.png`` (uint16, metres = value / ``depth_scale``; 256 is the KITTI convention).
@@ -26,7 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
-from dsdtool.data.base import IndexedDataset, Sample, read_split_file, register
+from dsdtool.data.base import IndexedDataset, Sample, read_split_file, register, unknown_intrinsics
 from dsdtool.data.io import check_shape, read_png_u16, read_rgb
 from dsdtool.errors import ConfigError, DatasetError
 
@@ -112,15 +114,23 @@ class ImageFolder(IndexedDataset):
         if self.fov_deg is None:
             cands = [Path(intrinsics)] if intrinsics is not None else [self.root / n for n in _DEFAULT_INTRINSICS]
             found = next((c for c in cands if c.is_file()), None)
-            if found is None:
+            if found is None and intrinsics is not None:
                 raise DatasetError(
-                    f"{cands[0] if intrinsics is not None else self.root}: no intrinsics file"
-                    + ("" if intrinsics is not None else f" ({', '.join(_DEFAULT_INTRINSICS)})")
-                    + "; pass intrinsics=<file with fx fy cx cy or a 3x3 K> or fov_deg=<horizontal FOV>"
+                    f"{cands[0]}: no intrinsics file; pass intrinsics=<file with fx fy cx cy or a 3x3 K> "
+                    "or fov_deg=<horizontal FOV>"
                 )
-            self.intrinsics_file = found
-            self._K, self._K_size = read_intrinsics(found)
-            self.normalized = bool(self._K[0, 2] <= 1.0 and self._K[1, 2] <= 1.0) if normalized is None else bool(normalized)
+            if found is None:
+                # extraction and scoring never use K: open, and let what needs K refuse (require_intrinsics)
+                log.warning(
+                    "%s: no intrinsics file (%s); K is unknown (NaN): fine for extract/score, but scale "
+                    "recovery, stereo depth and back-projection will refuse it; pass intrinsics= or fov_deg=",
+                    self.root, ", ".join(_DEFAULT_INTRINSICS),
+                )
+                self.normalized = False
+            else:
+                self.intrinsics_file = found
+                self._K, self._K_size = read_intrinsics(found)
+                self.normalized = bool(self._K[0, 2] <= 1.0 and self._K[1, 2] <= 1.0) if normalized is None else bool(normalized)
         else:
             self.normalized = False
         self.depth_dir = None if depth_dir is None else Path(depth_dir)
@@ -180,6 +190,8 @@ class ImageFolder(IndexedDataset):
         if self.fov_deg is not None:
             f = (width / 2.0) / math.tan(math.radians(self.fov_deg) / 2.0)
             return np.array([[f, 0.0, width / 2.0], [0.0, f, height / 2.0], [0.0, 0.0, 1.0]])
+        if self._K is None:
+            return unknown_intrinsics()
         K = self._K.copy()
         if self.normalized:
             K[0, :] *= width
@@ -191,11 +203,16 @@ class ImageFolder(IndexedDataset):
         K[2] = (0.0, 0.0, 1.0)
         return K
 
+    def _intrinsics_source(self) -> str:
+        if self.fov_deg is not None:
+            return f"fov_deg={self.fov_deg}"
+        return str(self.intrinsics_file) if self.intrinsics_file is not None else "none (K is NaN)"
+
     def _load(self, i: int) -> Sample:
         img_path, depth_path = self._records[i]
         image = read_rgb(img_path)
         H, W = image.shape[:2]
-        meta = {"image_file": str(img_path), "intrinsics": str(self.intrinsics_file or f"fov_deg={self.fov_deg}")}
+        meta = {"image_file": str(img_path), "intrinsics": self._intrinsics_source()}
         depth = None
         if depth_path is not None:
             if depth_path.suffix == ".npy":
@@ -215,6 +232,8 @@ class ImageFolder(IndexedDataset):
         d = super().describe()
         if self.fov_deg is not None:
             d["intrinsics"] = f"from fov_deg={self.fov_deg} (cx = W/2, cy = H/2)"
+        elif self.intrinsics_file is None:
+            d["intrinsics"] = "none (K unknown, NaN: pass intrinsics= or fov_deg= for scale, stereo or 3D)"
         else:
             d["intrinsics"] = f"{self.intrinsics_file} ({'normalised' if self.normalized else 'pixels'})"
         d["ground_truth"] = f"{self.depth_dir} (npy m, png /{self.depth_scale:g})" if self.depth_dir else "none"

@@ -61,6 +61,7 @@ KITTI_SPLITS = {
     "eigen_full_val": "eigen_full/val_files.txt",
 }
 _ALIASES = {"eigen_test": "eigen", "eigen_benchmark_test": "eigen_benchmark"}
+_TWO_FILE_SPLITS = ("eigen_zhou", "eigen_full")
 
 SIDE_TO_CAM = {"l": 2, "r": 3, "2": 2, "3": 3}
 CAM_TO_SIDE = {2: "l", 3: "r"}
@@ -86,6 +87,10 @@ def resolve_split(split: str) -> tuple[str | None, Path]:
     path = Path(key).expanduser()
     if path.is_file():
         return None, path
+    if norm in _TWO_FILE_SPLITS:
+        raise DatasetError(
+            f"split {split!r}: Monodepth2's {norm} split has two files; pass {norm}_train or {norm}_val"
+        )
     raise DatasetError(
         f"split {split!r}: not a bundled KITTI split ({', '.join(KITTI_SPLITS)}) and no such file; "
         "pass one of those names or a path to a split file with lines '<date>/<drive> <frame> <l|r>'"

@@ -1,7 +1,9 @@
 """KITTI 2015 stereo / scene flow: ``training/{image_2,image_3,disp_occ_0,disp_noc_0,obj_map}``.
 
 Files are named ``NNNNNN_10.png`` (the reference frame with ground truth); keys are
-``NNNNNN_10``. Disparity PNGs are uint16, d = value/256, 0 = invalid (devkit ``io_disp.h``);
+``NNNNNN_10``. ``split`` may be the benchmark's part names ``training`` / ``testing`` (every frame of
+that part; the same as ``part=``), None (every frame of ``part``, default training) or a list file.
+Disparity PNGs are uint16, d = value/256, 0 = invalid (devkit ``io_disp.h``);
 ``obj_map`` > 0 marks foreground (the D1-fg region). Calibration ships as a separate archive,
 ``data_scene_flow_calib/{training,testing}/calib_cam_to_cam/NNNNNN.txt``; K is ``P_rect_02[:, :3]``,
 the baseline the difference of the P_rect_02 / P_rect_03 x offsets, and depth_m = fx·B/d.
@@ -16,7 +18,15 @@ from pathlib import Path
 import numpy as np
 
 from dsdtool.data import kitti_calib as kc
-from dsdtool.data.base import FileIndex, IndexedDataset, Sample, choice, read_split_file, register
+from dsdtool.data.base import (
+    FileIndex,
+    IndexedDataset,
+    Sample,
+    choice,
+    read_split_file,
+    register,
+    unknown_intrinsics,
+)
 from dsdtool.data.io import (
     check_shape,
     decode_u16_over_256,
@@ -25,7 +35,7 @@ from dsdtool.data.io import (
     read_rgb,
     u16_depth_lut,
 )
-from dsdtool.errors import DatasetError
+from dsdtool.errors import ConfigError, DatasetError
 
 log = logging.getLogger(__name__)
 
@@ -71,13 +81,19 @@ class KITTI2015(IndexedDataset):
         root: Path,
         split: str | None = None,
         *,
-        part: str = "training",
+        part: str | None = None,
         disp: str = "occ",
         calib_root: Path | None = None,
         allow_no_calib: bool = False,
         with_right: bool = True,
         skip_missing: bool = False,
     ):
+        if split is not None and str(split) in PARTS:
+            # the benchmark's own part names are split names too: split="testing" = every test frame
+            if part is not None and part != str(split):
+                raise ConfigError(f"kitti2015: split={split!r} and part={part!r} disagree; pass one of them")
+            part, split = str(split), None
+        part = "training" if part is None else part
         super().__init__(root, split, skip_missing=skip_missing)
         choice(self.name, "part", part, PARTS)
         choice(self.name, "disp", disp, DISP_KINDS)
@@ -128,8 +144,9 @@ class KITTI2015(IndexedDataset):
             path = Path(self.split).expanduser()
             if not path.is_file():
                 raise DatasetError(
-                    f"split {self.split!r}: no such list file; KITTI 2015 has no bundled splits, pass None "
-                    "(all frames) or a file with one frame per line (000000_10, or a GwcNet-style path line)"
+                    f"split {self.split!r}: no such list file; KITTI 2015 has no bundled splits, pass "
+                    f"{' or '.join(PARTS)} (every frame of that part), None (every frame of part={self.part!r}) "
+                    "or a file with one frame per line (000000_10, or a GwcNet-style path line)"
                 )
             entries = [(n, parse_list_line(t, path, n)) for n, t in read_split_file(path)]
             where = str(path)
@@ -179,7 +196,7 @@ class KITTI2015(IndexedDataset):
             obj = read_png_gray(obj_path, "KITTI obj_map")
             check_shape(obj_path, obj, shape, "obj_map", f"image {img_path}")
             fg = obj > 0
-        K = np.full((3, 3), np.nan)
+        K = unknown_intrinsics()
         baseline = None
         depth = None
         if calib_path is not None:

@@ -7,6 +7,9 @@ acceleration, angular_velocity}`` at 100 Hz, ``imu/{accelerometer, gyroscope}`` 
 ``gps/...`` at 1 Hz. Cameras run at 25 Hz: frame i <-> ground-truth/IMU row 4i (the official
 viewer's ``position[i*4]``); GPS is linearly interpolated to t = i/25 s.
 
+``split``: None (every trajectory found), a climate name (``sunny``, ``fall``, ...) or an environment
+folder name (``Kite_training``, ``PLE_training``, ...) found under the root, or a split file.
+
 Conventions (documented in datasets/README.md):
 
 - K: fx = fy = W/2, cx = W/2, cy = H/2 (the maintainers' K at 1024x1024: f = c = 512), used
@@ -190,6 +193,7 @@ class MidAir(IndexedDataset):
         self.keep_range = bool(keep_range)
         self._traj: dict[str, _Trajectory] = {}
         self.split_file = None
+        self._climates: set[str] | None = None  # a split naming climates / an environment keeps only those
         self._index()
 
     def _hdf5_files(self) -> dict[str, Path]:
@@ -218,9 +222,18 @@ class MidAir(IndexedDataset):
             return None
         path = Path(self.split).expanduser()
         if not path.is_file():
+            # the dataset's own names: a climate (sunny, fall, ...) or an environment (Kite_training, ...)
+            files = self._hdf5_files()
+            envs = {c: f.parent.parent.name for c, f in files.items()}
+            named = {c for c in files if c == self.split} or {c for c, e in envs.items() if e == self.split}
+            if named:
+                self._climates = named
+                return None
             raise DatasetError(
-                f"split {self.split!r}: no such file; Mid-Air splits are files with lines "
-                "'<climate>/trajectory_NNNN' (whole trajectory) or '<climate>/trajectory_NNNN/NNNNNN' (one frame)"
+                f"split {self.split!r}: no such file, climate or environment under {self.root} (climates: "
+                f"{', '.join(sorted(files))}; environments: {', '.join(sorted(set(envs.values())))}); pass one of "
+                "those, or a file with lines '<climate>/trajectory_NNNN' (whole trajectory) or "
+                "'<climate>/trajectory_NNNN/NNNNNN' (one frame)"
             )
         self.split_file = path
         want: dict[str, list[tuple[int, int | None]]] = {}
@@ -237,6 +250,8 @@ class MidAir(IndexedDataset):
         problems: list[str] = []
         seen: set[str] = set()
         for climate, h5path in self._hdf5_files().items():
+            if self._climates is not None and climate not in self._climates:
+                continue
             try:
                 h5 = h5py.File(h5path, "r")
             except OSError as exc:

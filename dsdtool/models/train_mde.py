@@ -28,6 +28,7 @@ import torch.nn.functional as F
 
 from dsdtool import __version__
 from dsdtool.config import TrainMDEConfig, to_dict, write_config
+from dsdtool.data.base import require_intrinsics
 from dsdtool.errors import CheckpointError, ConfigError, DatasetError
 from dsdtool.models.losses import (
     DEPTH_LOSSES,
@@ -125,7 +126,7 @@ class _TrainRows(torch.utils.data.Dataset):
         item = {"index": i}
         if cfg.supervision == "stereo":
             right = torch.from_numpy(image_to_input(s.right, h, w))
-            item["fx_px"] = float(s.K[0, 0]) * w / s.image.shape[1]
+            item["fx_px"] = float(require_intrinsics(s, "stereo supervision")[0, 0]) * w / s.image.shape[1]
             item["baseline_m"] = float(s.baseline_m)
         if s.depth_m is not None:
             gt = torch.from_numpy(resize_gt(s.depth_m, h, w))[None]

@@ -83,6 +83,7 @@ def _read_pair(cfg: StereoConfig):
 
     if cfg.dataset is not None:
         from dsdtool.data import open_dataset
+        from dsdtool.data.base import require_intrinsics
 
         ds = open_dataset(cfg.dataset, cfg.root, cfg.split)
         if cfg.index >= len(ds):
@@ -90,10 +91,10 @@ def _read_pair(cfg: StereoConfig):
         s = ds[cfg.index]
         if s.right is None:
             raise DatasetError(f"{cfg.dataset} sample {s.key}: no right image; this dataset/loader gives no stereo pair")
-        if s.baseline_m is None or not np.isfinite(s.K).all():
-            raise DatasetError(f"{cfg.dataset} sample {s.key}: no calibration (K or baseline missing); "
+        if s.baseline_m is None:
+            raise DatasetError(f"{cfg.dataset} sample {s.key}: no calibration (baseline missing); "
                                "unpack the dataset's calibration files next to the images")
-        K = s.K
+        K = require_intrinsics(s, "stereo depth")
         calib = calib_from_intrinsics(float(K[0, 0]), float(K[0, 2]), float(K[1, 2]), float(s.baseline_m),
                                       fy_px=float(K[1, 1]), source=f"{cfg.dataset} sample {s.key}")
         return s.image, s.right, calib, s, {"dataset": cfg.dataset, "root": str(cfg.root), "key": s.key}

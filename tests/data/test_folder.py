@@ -79,7 +79,7 @@ def test_split_file_and_depth_dir(tmp_path):
 def test_intrinsics_errors(tmp_path):
     root = make_folder(tmp_path / "f")
     with pytest.raises(DatasetError, match="no intrinsics file"):
-        open_dataset("folder", root)
+        open_dataset("folder", root, intrinsics=root / "missing.json")  # a named file must exist
     (root / "intrinsics.json").write_text(json.dumps({"fx": 25.0, "fy": 25.0, "cx": 15.0}))
     with pytest.raises(DatasetError, match="intrinsics.json: field.s. cy missing"):
         open_dataset("folder", root)
@@ -124,3 +124,23 @@ def test_readers_name_the_file_and_check_kind(tmp_path):
     (tmp_path / "t.jpg").write_bytes(data[: len(data) // 2])
     with pytest.raises(DatasetError, match="t.jpg: truncated JPEG"):
         read_rgb(tmp_path / "t.jpg")
+
+
+def test_no_intrinsics_gives_a_nan_K_and_what_needs_K_refuses_it(tmp_path, caplog):
+    from dsdtool.data.base import require_intrinsics
+
+    root = make_folder(tmp_path / "f")
+    with caplog.at_level("WARNING", logger="dsdtool.data.folder"):
+        ds = open_dataset("folder", root)
+        samples = [ds[i] for i in range(len(ds))]
+    assert len([r for r in caplog.records if "no intrinsics file" in r.getMessage()]) == 1  # one warning, not one per image
+    assert all(s.K.shape == (3, 3) and s.K.dtype == np.float64 and np.isnan(s.K).all() for s in samples)
+    assert "none" in ds.describe()["intrinsics"]
+    with pytest.raises(DatasetError, match=r"sample 'seq/b/f1.png' .*: uav scale needs the camera intrinsics, but K is unknown .*fov_deg="):
+        require_intrinsics(samples[0], "uav scale")
+    with pytest.raises(DatasetError, match="3x3"):
+        require_intrinsics(np.eye(2), "stereo depth")
+    with pytest.raises(DatasetError, match="positive focal"):
+        require_intrinsics(np.diag([0.0, 1.0, 1.0]), "stereo depth")
+    good = open_dataset("folder", root, fov_deg=90)[0]
+    assert require_intrinsics(good, "uav scale")[0, 0] == pytest.approx(15.0)

@@ -232,6 +232,9 @@ def test_eigen_defaults_to_lidar_x_and_benchmark_to_annotated():
     assert resolve_split("eigen_test")[0] == "eigen"
     with pytest.raises(DatasetError, match="not a bundled KITTI split"):
         resolve_split("eigen_nope")
+    for n in ("eigen_zhou", "eigen_full"):  # Monodepth2's two-file splits name which file
+        with pytest.raises(DatasetError, match=f"pass {n}_train or {n}_val"):
+            resolve_split(n)
 
 
 def test_eigen_split_on_a_root_without_those_drives_names_file_and_line(tmp_path):

@@ -117,3 +117,21 @@ def test_8bit_disparity_is_rejected(tmp_path):
 def test_disparity_to_depth_guards_zero():
     d = np.array([[0.0, 2.0]], np.float32)
     np.testing.assert_allclose(disparity_to_depth(d, 100.0, 0.5), [[0.0, 25.0]])
+
+
+def test_the_benchmark_part_names_are_split_names(tmp_path):
+    root = make_kitti2015(tmp_path / "sf", n=2)
+    assert open_dataset("kitti2015", root, split="training").keys == open_dataset("kitti2015", root).keys
+    te = root / "testing"
+    for d in ("image_2", "image_3", "calib_cam_to_cam"):
+        (te / d).mkdir(parents=True)
+    for d in ("image_2", "image_3"):
+        cv2.imwrite(str(te / d / "000007_10.png"), np.zeros((H, W, 3), np.uint8))
+    write_calib(te / "calib_cam_to_cam" / "000007.txt")
+    ds = open_dataset("kitti2015", root, split="testing")
+    assert ds.keys == ["000007_10"] and ds.part == "testing" and ds[0].disp_px is None
+    assert open_dataset("kitti2015", root, split="testing", part="testing").keys == ["000007_10"]
+    with pytest.raises(ConfigError, match="split='testing' and part='training' disagree"):
+        open_dataset("kitti2015", root, split="testing", part="training")
+    with pytest.raises(DatasetError, match="pass training or testing"):
+        open_dataset("kitti2015", root, split="train")

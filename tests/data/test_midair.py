@@ -173,3 +173,15 @@ def test_missing_groundtruth_group(tmp_path):
         del h5["trajectory_0000/groundtruth/attitude"]
     with pytest.raises(DatasetError, match="groundtruth/position and groundtruth/attitude are required"):
         open_dataset("midair", root)
+
+
+def test_climate_and_environment_names_are_split_names(tmp_path):
+    root = make_midair(tmp_path / "m")
+    make_midair(tmp_path / "m", climate="foggy", trajs=("trajectory_2000",))
+    everything = open_dataset("midair", root)
+    sunny = open_dataset("midair", root, split="sunny")
+    assert sunny.keys == [k for k in everything.keys if k.startswith("sunny/")] and len(sunny) == 2 * N_FRAMES
+    assert open_dataset("midair", root, split="foggy").keys[0] == "foggy/trajectory_2000/000000"
+    assert open_dataset("midair", tmp_path / "m", split="Kite_training").keys == everything.keys
+    with pytest.raises(DatasetError, match=r"split 'winter': no such file, climate or environment .*climates: foggy, sunny"):
+        open_dataset("midair", root, split="winter")
