@@ -8,12 +8,13 @@ OUT    ?= demo_out
 
 .PHONY: install demo test bench lint clean reproduction
 
-$(STAMP): pyproject.toml
+# constraints.txt pins the exact tested versions; pyproject.toml keeps loose ranges.
+$(STAMP): pyproject.toml constraints.txt
 	$(PYTHON) -m venv $(VENV)
 	$(PIP) install -q --upgrade pip
 	# CPU build of torch from the local wheel cache first, so nothing pulls a CUDA build.
-	$(PIP) install -q torch==2.13.0
-	$(PIP) install -q -e ".[dev]"
+	$(PIP) install -q -c constraints.txt torch
+	$(PIP) install -q -c constraints.txt -e ".[dev]"
 	touch $(STAMP)
 
 install: $(STAMP)
