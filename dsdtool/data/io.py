@@ -9,6 +9,8 @@ marker (libjpeg decodes a truncated JPEG into a grey-padded image without failin
 from __future__ import annotations
 
 import functools
+import pickle
+import zipfile
 from pathlib import Path
 
 import cv2
@@ -133,3 +135,82 @@ def check_shape(path: Path | str, arr: np.ndarray, shape: tuple[int, int], what:
             f"{path}: {what} is {arr.shape[1]}x{arr.shape[0]} (WxH) but {against} is "
             f"{shape[1]}x{shape[0]}; the files belong to different frames or were resized"
         )
+
+
+# --- .npz files with object arrays, without executing code -------------------------------------
+
+
+def _numpy_pickle_globals() -> dict[tuple[str, str], object]:
+    # The only callables a numpy object-array pickle names (np.save: protocol 3, _reconstruct;
+    # protocol 5: _frombuffer), under both module names (numpy.core before 2.0, numpy._core after).
+    try:
+        from numpy._core import multiarray, numeric
+    except ImportError:  # numpy < 2
+        from numpy.core import multiarray, numeric
+    allowed = {}
+    for mod in ("numpy.core", "numpy._core"):
+        allowed[(f"{mod}.multiarray", "_reconstruct")] = multiarray._reconstruct
+        allowed[(f"{mod}.multiarray", "scalar")] = multiarray.scalar
+        if hasattr(numeric, "_frombuffer"):
+            allowed[(f"{mod}.numeric", "_frombuffer")] = numeric._frombuffer
+    allowed[("numpy", "ndarray")] = np.ndarray
+    allowed[("numpy", "dtype")] = np.dtype
+    return allowed
+
+
+class _ArrayOnlyUnpickler(pickle.Unpickler):
+    """Builds numpy arrays and dtypes only; any other global (os.system, ...) is refused unrun."""
+
+    def __init__(self, fh, source: Path):
+        super().__init__(fh, encoding="latin1")  # latin1: Python 2 era exports hold str array bytes
+        self._allowed = _numpy_pickle_globals()
+        self._source = source
+
+    def find_class(self, module: str, name: str):
+        obj = self._allowed.get((module, name))
+        if obj is None:
+            raise DatasetError(
+                f"{self._source}: its pickled data names {module}.{name}, which is not a numpy array part; "
+                "refusing to load it (a pickle can run code). Re-export the file with numpy only"
+            )
+        return obj
+
+    def persistent_load(self, pid):
+        raise DatasetError(f"{self._source}: pickled data with persistent ids; not a numpy array export")
+
+
+def load_npz_array(path: Path, key: str = "data") -> np.ndarray:
+    """Array ``key`` of an ``.npz``, object arrays included (Monodepth2's ``gt_depths.npz``), without
+    ``allow_pickle``: an object array's pickle may only build numpy arrays (each element must be a
+    numeric ndarray); anything else is refused with a DatasetError before any of it runs.
+    """
+    path = Path(path)
+    member = f"{key}.npy"
+    try:
+        with zipfile.ZipFile(path) as zf:
+            if member not in zf.namelist():
+                have = ", ".join(n.removesuffix(".npy") for n in zf.namelist()) or "nothing"
+                raise DatasetError(f"{path}: no {key!r} array (it holds {have}); expected Monodepth2's gt_depths.npz")
+            with zf.open(member) as fh:
+                version = np.lib.format.read_magic(fh)
+                if version == (1, 0):
+                    dtype = np.lib.format.read_array_header_1_0(fh)[2]
+                else:
+                    dtype = np.lib.format.read_array_header_2_0(fh)[2]
+                if not dtype.hasobject:
+                    fh.seek(0)
+                    return np.lib.format.read_array(fh, allow_pickle=False)
+                try:
+                    data = _ArrayOnlyUnpickler(fh, path).load()
+                except DatasetError:
+                    raise
+                except Exception as exc:  # noqa: BLE001 - a damaged pickle in a user file
+                    raise DatasetError(f"{path}: {member} is not a readable numpy object array ({exc})") from None
+    except (zipfile.BadZipFile, OSError, ValueError) as exc:
+        raise DatasetError(f"{path}: cannot read as .npz ({exc}); re-export it") from None
+    if not isinstance(data, np.ndarray):
+        raise DatasetError(f"{path}: {member} holds {type(data).__name__}, not an array")
+    for i, item in enumerate(data.ravel()):
+        if not isinstance(item, np.ndarray) or item.dtype.hasobject or item.dtype.kind not in "biuf":
+            raise DatasetError(f"{path}: {member} element {i} is {type(item).__name__}, expected a numeric array")
+    return data

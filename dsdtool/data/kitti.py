@@ -46,7 +46,7 @@ from dsdtool.data.base import (
     read_split_file,
     register,
 )
-from dsdtool.data.io import check_shape, decode_u16_over_256, read_png_u16, read_rgb
+from dsdtool.data.io import check_shape, decode_u16_over_256, load_npz_array, read_png_u16, read_rgb
 from dsdtool.errors import ConfigError, DatasetError
 
 log = logging.getLogger(__name__)
@@ -462,17 +462,9 @@ class KITTIRaw(IndexedDataset):
                     f"{path}: gt_depths.npz not found; make it with Monodepth2's "
                     f"`python export_gt_depth.py --data_path <kitti> --split {self.split_name or 'eigen'}`"
                 )
-            try:
-                with np.load(path, allow_pickle=False) as z:
-                    data = z["data"]
-            except ValueError:
-                # Monodepth2 saves a list of differently shaped maps: an object array (pickled).
-                with np.load(path, allow_pickle=True, encoding="latin1") as z:
-                    data = z["data"]
-            except KeyError:
-                raise DatasetError(f"{path}: no 'data' array; expected Monodepth2's gt_depths.npz") from None
-            except Exception as exc:  # noqa: BLE001 - zip/format errors of a user file
-                raise DatasetError(f"{path}: cannot read as .npz ({exc})") from None
+            # Monodepth2 saves a list of differently shaped maps: an object array, i.e. a pickle;
+            # read without allow_pickle (a pickle can run code): only numpy arrays are built.
+            data = load_npz_array(path, "data")
             if len(data) != self._n_lines:
                 raise DatasetError(
                     f"{path}: holds {len(data)} depth maps but split {self.split_file} has {self._n_lines} lines; "
