@@ -485,7 +485,10 @@ class CacheWriter:
             raise CacheError(f"{path}: {len(keys)} keys for {spec.n} rows")
         identity = spec.identity(keys)
         fp = _fingerprint(identity)
-        path.parent.mkdir(parents=True, exist_ok=True)
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+        except (FileExistsError, NotADirectoryError):
+            raise CacheError(f"{path.parent}: cannot be a folder (a file is in the way); pass another --out") from None
         # A file under the final name is complete and never rewritten in place: no lock needed.
         if not overwrite and path.exists():
             return cls._reuse(path, spec, keys, identity, fp)

@@ -38,7 +38,8 @@ def read_scores(path: Path) -> pd.DataFrame:
     try:
         df = pd.read_csv(path, dtype={c: str for c in ID_COLUMNS}, keep_default_na=False)
     except (pd.errors.ParserError, UnicodeDecodeError, pd.errors.EmptyDataError) as exc:
-        raise ScoresError(f"{path}: not a readable CSV ({exc}); expected columns {', '.join(SCORE_COLUMNS)}") from None
+        why = " ".join(str(exc).split())  # one line: the parser's message may span several
+        raise ScoresError(f"{path}: not a readable CSV ({why}); expected columns {', '.join(SCORE_COLUMNS)}") from None
     missing = [c for c in SCORE_COLUMNS if c not in df.columns]
     if missing:
         raise ScoresError(
@@ -50,7 +51,7 @@ def read_scores(path: Path) -> pd.DataFrame:
     if bad.any():
         row = int(np.flatnonzero(bad)[0])
         raise ScoresError(
-            f"{path}: line {row + 2}: score {df['score'].iloc[row]!r} is not a finite number "
+            f"{path}: line {row + 2}: score {str(df['score'].iloc[row])!r} is not a finite number "
             f"({int(bad.sum())} such row(s)); rescore or drop those rows"
         )
     df["score"] = score.astype(float)

@@ -61,7 +61,8 @@ def load_detectors(model: Path, detector: str) -> list:
         return [cls.load(model)]
     subs = sorted(p for p in model.iterdir() if (p / DETECTOR_FILE).is_file())
     if not subs:
-        raise CheckpointError(f"{model}: no {DETECTOR_FILE} in it or its sub-folders; not a fitted detector folder")
+        raise CheckpointError(f"{model}: no {DETECTOR_FILE} in it or its sub-folders; not a fitted detector folder - pass "
+                              "the --out of `dsdtool " + ("train-i2i" if detector == "i2i" else f"baselines fit {detector}") + "`")
     mine = [p for p in subs if read_detector_meta(p)["detector"] == detector]
     if not mine:
         found = sorted({read_detector_meta(p)["detector"] for p in subs})

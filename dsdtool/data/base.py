@@ -251,14 +251,14 @@ def read_split_file(path: Path) -> list[tuple[int, str]]:
     try:
         text = path.read_text(encoding="utf-8")
     except UnicodeDecodeError:
-        raise DatasetError(f"{path}: split file is not UTF-8 text") from None
+        raise DatasetError(f"{path}: split file is not UTF-8 text; pass a text file with one entry per line") from None
     lines = []
     for n, line in enumerate(text.splitlines(), start=1):
         s = line.strip()
         if s and not s.startswith("#"):
             lines.append((n, s))
     if not lines:
-        raise DatasetError(f"{path}: split file holds no entries")
+        raise DatasetError(f"{path}: split file holds no entries (only blank or # lines); add one entry per line")
     return lines
 
 

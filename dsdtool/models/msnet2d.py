@@ -378,7 +378,9 @@ def load_msnet2d(path, device: str = "cpu") -> MSNet2D:
     try:
         obj = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:  # noqa: BLE001 - any unpickling failure is a bad file for the user
-        raise CheckpointError(f"{path}: cannot be read as a torch checkpoint ({type(exc).__name__}: {exc})") from None
+        why = " ".join(f"{type(exc).__name__}: {exc}".split())[:200]
+        raise CheckpointError(f"{path}: cannot be read as a torch checkpoint ({why}); pass the MSNet2D .ckpt "
+                              "from the MobileStereoNet README (Google Drive) with --weights") from None
     model = MSNet2D(MSNET2D_MAX_DISP)
     load_state_dict_checked(model, extract_state_dict(obj, str(path)), str(path))
     model.checkpoint_sha256 = sha
