@@ -312,7 +312,7 @@ def fit_mde(train_ds, val_ds, cfg: TrainMDEConfig, *, quiet: bool = False) -> di
     state_path = out / STATE_FILE
     if state_path.is_file():
         try:
-            state = torch.load(state_path, map_location=device, weights_only=False)
+            state = torch.load(state_path, map_location=device, weights_only=True)  # never run code from a file
         except Exception as exc:  # noqa: BLE001 - a damaged state file is the user's to remove
             raise CheckpointError(f"{state_path}: unreadable training state ({type(exc).__name__}); delete it to start again") from None
         if state.get("identity") != _identity(cfg):
