@@ -218,3 +218,12 @@ def test_project_points_drops_points_behind_and_outside():
     pts = np.array([[0, 0, -1.0], [100, 0, 1.0], [0, 0, 2.0]])
     d = project_points(pts, K, (10, 10))
     assert d[5, 5] == 2.0 and np.count_nonzero(d) == 1
+
+
+def test_dgp_split_names_in_every_spelling():
+    # DGP names splits by enum (TRAIN 0, VAL 1, TEST 2, TRAIN_OVERFIT 3): name, upper case or id
+    keys = open_dataset("ddad", MINI, split="val", skip_missing=True).keys
+    for name in ("VAL", "1"):
+        assert open_dataset("ddad", MINI, split=name, skip_missing=True).keys == keys
+    assert open_dataset("ddad", MINI, split="TRAIN", skip_missing=True).keys == \
+        open_dataset("ddad", MINI, split="0", skip_missing=True).keys
