@@ -34,7 +34,7 @@ from dsdtool.cache import (
 )
 from dsdtool.config import ExtractConfig
 from dsdtool.data.base import split_name
-from dsdtool.errors import CacheError, ConfigError, DatasetError
+from dsdtool.errors import CacheError, DatasetError
 from dsdtool.models.monodepth2 import (
     GT_RESIZE,
     IMAGE_RESIZE,
@@ -44,6 +44,7 @@ from dsdtool.models.monodepth2 import (
     resize_gt,
     scale_intrinsics,
 )
+from dsdtool.outputs import ensure_out_dir
 from dsdtool.prefetch import prefetch
 from dsdtool.progress import bar
 
@@ -202,9 +203,7 @@ def extract(cfg: ExtractConfig, *, quiet: bool = False) -> Path:
     """Run ``dsdtool extract``; returns the path of the finished cache (or of the shard file)."""
     from dsdtool.data import open_dataset
 
-    out = Path(cfg.out)
-    if out.exists() and not out.is_dir():
-        raise ConfigError(f"--out {out}: is a file; pass a folder for the caches (they go to OUT/DATASET/SPLIT.h5)")
+    ensure_out_dir(cfg.out, create=False)  # before the slow part: a file in the way is a usage error
     ds = open_dataset(cfg.dataset, cfg.root, cfg.split, **dict(cfg.dataset_options))
     split = split_name(cfg.split if cfg.split is not None else getattr(ds, "split", None))
     final = cache_path(cfg.out, cfg.dataset, split)

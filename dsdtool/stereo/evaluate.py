@@ -18,7 +18,6 @@ from __future__ import annotations
 import json
 import logging
 import time
-from pathlib import Path
 
 import numpy as np
 import pandas as pd
@@ -26,6 +25,7 @@ import pandas as pd
 from dsdtool.config import EvalStereoConfig, write_config
 from dsdtool.errors import DatasetError
 from dsdtool.metrics import STEREO_KEYS, StereoAccumulator
+from dsdtool.outputs import ensure_out_dir
 from dsdtool.progress import bar
 from dsdtool.stereo.disparity import fill_background, make_matcher
 from dsdtool.stereo.pipeline import _jsonable, matcher_options
@@ -51,8 +51,7 @@ def _open(cfg: EvalStereoConfig):
 
 def eval_stereo(cfg: EvalStereoConfig) -> pd.DataFrame:
     """Evaluate ``cfg.matcher`` on ``cfg.dataset``; writes the CSV and returns it as a DataFrame."""
-    out = Path(cfg.out)
-    out.mkdir(parents=True, exist_ok=True)
+    out = ensure_out_dir(cfg.out)
     write_config(cfg, out)
     ds = _open(cfg)
     n = len(ds) if cfg.limit is None else min(cfg.limit, len(ds))

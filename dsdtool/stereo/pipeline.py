@@ -21,6 +21,7 @@ import numpy as np
 
 from dsdtool.config import StereoConfig, write_config
 from dsdtool.errors import DatasetError
+from dsdtool.outputs import ensure_out_dir
 from dsdtool.progress import bar
 from dsdtool.stereo.calib import StereoCalibration, calib_from_intrinsics, load_calibration
 from dsdtool.stereo.density import (
@@ -112,8 +113,7 @@ def _read_pair(cfg: StereoConfig):
 
 def run_stereo(cfg: StereoConfig) -> StereoResult:
     """Run the whole single-pair pipeline of ``cfg`` and write everything into ``cfg.out``."""
-    out = Path(cfg.out)
-    out.mkdir(parents=True, exist_ok=True)
+    out = ensure_out_dir(cfg.out)
     write_config(cfg, out)
     n_stages = 6 + 2 * (cfg.voxel_size_m > 0) + 2 * cfg.density
     with bar("stereo", total=n_stages, quiet=cfg.quiet) as progress:

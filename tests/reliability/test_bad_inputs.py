@@ -110,8 +110,13 @@ CASES = [
     ("eval-depth-min-above-max", ["eval", "depth", "--cache", "{cache}", "--min-depth", "90"], r"--min-depth/--max-depth: need 0 <= min < max"),
     ("stereo-negative-max-disp", ["stereo", "--left", "{left}", "--right", "{right}", "--fx", "50", "--cx", "32", "--cy", "24", "--baseline", "0.5", "--max-disp", "-16", "--out", "{out}/st"], r"--max-disp: expected at least 16 px, got -16"),
     # --- outputs
-    ("extract-out-is-a-file", ["extract", *FOLDER, "--mde", "{weights}", "--out", "{a_file}"], r"--out .*a_file.txt: is a file"),
+    ("extract-out-is-a-file", ["extract", *FOLDER, "--mde", "{weights}", "--out", "{a_file}"], r"--out .*a_file.txt: exists and is not a folder; give a folder path"),
     ("score-out-not-csv", ["score", "--cache", "{cache}", "--model", "{weights}", "--out", "{out}/s.txt"], r"--out .*s.txt: expected a scores .csv file"),
+    ("stereo-out-is-a-file", ["stereo", "--left", "{left}", "--right", "{right}", "--fx", "50", "--cx", "32", "--cy", "24", "--baseline", "0.5", "--out", "{a_file}"], r"--out .*a_file.txt: exists and is not a folder"),
+    ("report-tables-out-is-a-file", ["report", "tables", "--scores", "{scores}", *OOD, "--out", "{a_file}"], r"--out .*a_file.txt: exists and is not a folder"),
+    ("train-i2i-out-is-a-file", ["train-i2i", "--cache", "{cache}", "--layer", "4", "--out", "{a_file}"], r"--out .*a_file.txt: exists and is not a folder"),
+    ("eval-stereo-out-is-a-file", ["eval", "stereo", "--root", "{empty_dir}", "--out", "{a_file}"], r"--out .*a_file.txt: exists and is not a folder"),
+    ("stereo-out-under-a-file", ["stereo", "--left", "{left}", "--right", "{right}", "--fx", "50", "--cx", "32", "--cy", "24", "--baseline", "0.5", "--out", "{a_file}/sub"], r"--out .*a_file.txt/sub: .*a_file.txt is a file, so it cannot hold folders"),
     # --- calibration and stereo pairs
     ("stereo-calib-missing", ["stereo", "--left", "{left}", "--right", "{right}", "--calib", "{calib_missing}", "--out", "{out}/st"], r"no_calib.txt: calibration file not found"),
     ("stereo-calib-corrupt", ["stereo", "--left", "{left}", "--right", "{right}", "--calib", "{calib_corrupt}", "--out", "{out}/st"], r"calib_corrupt.txt: entry 'P_rect_02' should hold 12 numbers"),
@@ -119,6 +124,7 @@ CASES = [
     ("stereo-left-missing", ["stereo", "--left", "{out}/none.png", "--right", "{right}", "--fx", "50", "--cx", "32", "--cy", "24", "--baseline", "0.5", "--out", "{out}/st"], r"none.png: image not found"),
     # --- devices
     ("extract-device-cuda", [*EXTRACT, "--device", "cuda"], r"--device cuda: CUDA is not available on this machine; use --device cpu"),
+    ("train-i2i-device-cuda", ["train-i2i", "--cache", "{cache}", "--layer", "4", "--device", "cuda", "--out", "{out}/i"], r"--device cuda: CUDA is not available"),
     ("extract-device-bogus", [*EXTRACT, "--device", "tpu"], r"--device: 'tpu' is not a torch device"),
 ]
 
@@ -131,6 +137,10 @@ XFAIL: dict[str, str] = {
     "extract-batch-size-not-a-number": _CLICK_ONE_LINE,
     "extract-root-option-missing": _CLICK_ONE_LINE,
     "baselines-fit-unknown-detector": _CLICK_ONE_LINE,
+    "train-i2i-out-is-a-file": "needs dsdtool/config.py write_config to call dsdtool.outputs.ensure_out_dir(folder) "
+                               "instead of folder.mkdir(parents=True, exist_ok=True)",
+    "train-i2i-device-cuda": "needs dsdtool/detectors/base.py Detector.fit (and score) to call "
+                             "dsdtool.devices.require_device(device) first (today: AssertionError, exit 1)",
 }
 
 
@@ -143,7 +153,7 @@ def _fill(template: list[str], inputs: dict, out) -> list[str]:
 def test_bad_input_exits_2_with_one_line(case, argv, pattern, inputs, out_dir, request):
     if case in XFAIL:
         request.applymarker(pytest.mark.xfail(strict=True, reason=XFAIL[case]))
-    if case == "extract-device-cuda":
+    if case.endswith("-device-cuda"):
         import torch
 
         if torch.cuda.is_available():
