@@ -3,7 +3,8 @@
 Columns: ``dataset, split, key, detector, variant, score`` (higher score = more OOD).
 This module owns reading, validating and appending; appending runs is safe with concurrent
 writers (one ``flock`` on ``<scores>.lock`` covers the rows and the ``<scores>.runs.jsonl``
-record; new rows are one journalled append, a rerun's replaced rows one atomic rewrite).
+record; new rows are one journalled append that reads nothing when ``<scores>.index.json`` says
+the file is unchanged, a rerun's replaced rows one atomic rewrite).
 """
 
 from __future__ import annotations
@@ -27,6 +28,7 @@ ID_COLUMNS = ("dataset", "split", "key", "detector", "variant")
 FLOAT_FORMAT = "%.9g"
 RUNS_SUFFIX = ".runs.jsonl"
 JOURNAL_SUFFIX = ".append"
+INDEX_SUFFIX = ".index.json"
 APPEND_WAIT_S = 600.0  # appends take milliseconds: wait for another writer rather than fail
 
 
@@ -118,6 +120,45 @@ def _write_new(path: Path, df: pd.DataFrame) -> None:
     os.replace(tmp, path)
 
 
+def _csv_rows(rows: pd.DataFrame) -> bytes:
+    return rows.to_csv(index=False, header=False, float_format=FLOAT_FORMAT).encode("utf-8")
+
+
+def _groups(df: pd.DataFrame) -> set[tuple[str, ...]]:
+    """The (dataset, split, detector, variant) runs a table holds."""
+    cols = [c for c in ID_COLUMNS if c != "key"]
+    return set(df[cols].drop_duplicates().itertuples(index=False, name=None))
+
+
+def _index_path(path: Path) -> Path:
+    return path.with_name(path.name + INDEX_SUFFIX)
+
+
+def _stamp(path: Path) -> list[int]:
+    st = path.stat()
+    return [st.st_size, st.st_mtime_ns, st.st_ino]
+
+
+def _read_index(path: Path) -> set[tuple[str, ...]] | None:
+    """The runs in ``path`` as recorded by the last append, or None if the file changed since."""
+    try:
+        doc = json.loads(_index_path(path).read_text())
+        if doc.get("stamp") != _stamp(path):
+            return None
+        return {tuple(str(x) for x in g) for g in doc["groups"]}
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+
+
+def _write_index(path: Path, groups: set[tuple[str, ...]]) -> None:
+    # Which runs the file holds, stamped with its size, mtime and inode: the next append of new
+    # runs needs not read the file. Any other change to the file voids it (then it is re-read).
+    index = _index_path(path)
+    tmp = index.with_name(f"{index.name}.tmp{os.getpid()}")
+    tmp.write_text(json.dumps({"stamp": _stamp(path), "groups": sorted(groups)}))
+    os.replace(tmp, index)
+
+
 def _header(path: Path) -> str:
     with open(path, encoding="utf-8", errors="replace") as fh:
         return fh.readline().strip()
@@ -128,11 +169,13 @@ def append_scores(path: Path, rows: pd.DataFrame, *, runs: Sequence[dict] = (), 
 
     Rows already present for the same (dataset, split, key, detector, variant) are replaced,
     so rerunning a scoring step never doubles rows. Safe with concurrent writers: everything
-    happens under ``<path>.lock`` (waiting up to ``wait_s`` s for another writer). New keys are
-    appended in one journalled write (O(rows added) written; the file is still read once to
-    check it and find existing keys); only a rerun that replaces rows rewrites the file, through
-    a per-process temporary file renamed into place. ``runs``: records appended to
-    ``<path>.runs.jsonl`` under the same lock.
+    happens under ``<path>.lock`` (waiting up to ``wait_s`` s for another writer). Rows of runs
+    (dataset, split, detector, variant) the file does not hold yet are appended in one
+    journalled write, O(rows added): ``<path>.index.json`` records which runs the file holds,
+    stamped with its size, mtime and inode, so the file is not even read; when the stamp does
+    not match (an edit by hand) the file is read and checked first. Only a rerun that replaces
+    rows rewrites the file, through a per-process temporary file renamed into place. ``runs``:
+    records appended to ``<path>.runs.jsonl`` under the same lock.
     """
     path = Path(path)
     missing = [c for c in SCORE_COLUMNS if c not in rows.columns]
@@ -145,19 +188,29 @@ def append_scores(path: Path, rows: pd.DataFrame, *, runs: Sequence[dict] = (), 
         rows[c] = rows[c].astype(str)
     rows = rows.drop_duplicates(list(ID_COLUMNS), keep="last")
     path.parent.mkdir(parents=True, exist_ok=True)
+    new_groups = _groups(rows)
     with locked(path, wait_s=wait_s, what="scores file"):
         _roll_back_torn_append(path)
         if path.exists() and path.stat().st_size > 0:
-            old = read_scores(path)
-            key = list(ID_COLUMNS)
-            overlap = old[key].merge(rows[key], on=key, how="inner")
-            if len(overlap) or _header(path) != ",".join(SCORE_COLUMNS):
-                merged = pd.concat([old, rows], ignore_index=True).drop_duplicates(key, keep="last")
-                _write_new(path, merged)
+            known = _read_index(path)
+            if known is not None and not (known & new_groups):
+                # the file is as we last left it and holds none of these runs: append, read nothing
+                _append_bytes(path, _csv_rows(rows))
+                groups = known | new_groups
             else:
-                _append_bytes(path, rows.to_csv(index=False, header=False, float_format=FLOAT_FORMAT).encode("utf-8"))
+                old = read_scores(path)
+                key = list(ID_COLUMNS)
+                overlap = old[key].merge(rows[key], on=key, how="inner")
+                if len(overlap) or _header(path) != ",".join(SCORE_COLUMNS):
+                    merged = pd.concat([old, rows], ignore_index=True).drop_duplicates(key, keep="last")
+                    _write_new(path, merged)
+                else:
+                    _append_bytes(path, _csv_rows(rows))
+                groups = _groups(old) | new_groups
         else:
             _write_new(path, rows)
+            groups = new_groups
+        _write_index(path, groups)
         if runs:
             log_path = runs_log_path(path)
             text = "".join(json.dumps(r, sort_keys=True, default=str) + "\n" for r in runs)

@@ -104,3 +104,24 @@ def test_appends_to_a_file_without_final_newline(tmp_path):
     append_scores(p, rows("b", "i2i", [2.0]))
     assert len(read_scores(p)) == 2
     assert os.path.getsize(p) == len(p.read_bytes())
+
+
+def test_appending_a_new_run_reads_nothing_and_a_hand_edit_is_noticed(tmp_path, monkeypatch):
+    import dsdtool.scores as scores_mod
+
+    p = tmp_path / "scores.csv"
+    append_scores(p, rows("a", "i2i", [1.0, 2.0]))
+
+    def no_read(path):
+        raise AssertionError("read the whole file")
+
+    with monkeypatch.context() as m:
+        m.setattr(scores_mod, "read_scores", no_read)
+        append_scores(p, rows("b", "i2i", [3.0]))      # a new run: O(rows added)
+        with pytest.raises(AssertionError, match="whole file"):
+            append_scores(p, rows("a", "i2i", [9.0]))  # a rerun must look for the rows it replaces
+    assert len(read_scores(p)) == 3
+    with open(p, "a") as fh:  # an edit by hand voids the index: the next append reads and checks
+        fh.write("d,c,k0,vae,v,1.0\nd,c,k0,vae,v,2.0\n")
+    with pytest.raises(ScoresError, match="duplicate rows"):
+        append_scores(p, rows("e", "i2i", [1.0]))
