@@ -34,7 +34,8 @@ from dsdtool.cache import (
 )
 from dsdtool.config import ExtractConfig
 from dsdtool.data.base import split_name
-from dsdtool.errors import CacheError, DatasetError
+from dsdtool.errors import BusyError, DatasetError
+from dsdtool.lock import lock_path, read_holder
 from dsdtool.models.monodepth2 import (
     GT_RESIZE,
     IMAGE_RESIZE,
@@ -210,7 +211,8 @@ def extract(cfg: ExtractConfig, *, quiet: bool = False) -> Path:
     if cfg.merge:
         merged = merge_shards(final, batch_size=max(cfg.batch_size, 16))
         if merged is None:
-            raise CacheError(f"{final}: another process is merging the shards right now; wait for it")
+            pid = read_holder(lock_path(final)).get("pid", "?")
+            raise BusyError(f"{final}: process {pid} is merging the shards right now; wait for it to finish")
         return merged
     n = len(ds)
     if n == 0:

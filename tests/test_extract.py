@@ -383,3 +383,22 @@ def test_a_folder_without_intrinsics_is_extracted_with_a_nan_K(tmp_path, weights
     assert code == 0, out
     with FeatureCache.open(cache_path(tmp_path / "c", "folder", "all")) as c:
         assert c.n == 3 and np.isnan(c.read("K", slice(None))).all()
+
+
+def test_merge_while_another_process_merges_names_it(tmp_path, weights):
+    root = make_root(tmp_path / "data", 4, seed=2)
+    base = ["extract", "--dataset", "memtest", "--root", root, "--mde", weights, "--layers", "4", "--batch-size", 2,
+            "--out", tmp_path / "o"]
+    assert run_cli(*base, "--shard", "1/2")[0] == 0
+    final = cache_path(tmp_path / "o", "memtest", "all")
+    env = {**os.environ, "PYTHONPATH": str(Path(__file__).parents[1])}
+    proc = _holder(final, env)
+    try:
+        assert run_cli(*base, "--shard", "2/2")[0] == 0  # the last shard finds the merge taken: its shard is done
+        code, out = run_cli(*base, "--merge")
+        assert code == 2 and f"process {proc.pid} is merging" in out, out
+    finally:
+        proc.send_signal(signal.SIGKILL)
+        proc.wait()
+    code, out = run_cli(*base, "--merge")
+    assert code == 0 and out.strip().endswith("all.h5")
