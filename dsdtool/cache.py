@@ -491,7 +491,9 @@ class CacheWriter:
             raise CacheError(f"{path.parent}: cannot be a folder (a file is in the way); pass another --out") from None
         # A file under the final name is complete and never rewritten in place: no lock needed.
         if not overwrite and path.exists():
-            return cls._reuse(path, spec, keys, identity, fp)
+            writer = cls._reuse(path, spec, keys, identity, fp)
+            cls._remove_leftovers(path, lock)
+            return writer
         own = lock is None
         if own:
             lock = OutputLock(path, what="feature cache").acquire(wait_s)
@@ -507,6 +509,21 @@ class CacheWriter:
         elif own:
             writer._lock = lock
         return writer
+
+    @staticmethod
+    def _remove_leftovers(path: Path, lock: OutputLock | None) -> None:
+        # a .partial.done left by a kill between publishing and cleaning up; only with the lock
+        leftovers = [p for p in (Path(str(path) + PARTIAL_SUFFIX), Path(str(path) + DONE_SUFFIX)) if p.exists()]
+        if not leftovers:
+            return
+        if lock is not None:
+            _remove(*leftovers)
+            return
+        try:
+            with OutputLock(path, what="feature cache"):
+                _remove(*leftovers)
+        except BusyError:
+            pass  # its holder cleans up
 
     @classmethod
     def _reuse(cls, path: Path, spec: CacheSpec, keys: list[str], identity: dict, fp: str) -> CacheWriter:

@@ -235,3 +235,20 @@ def test_check_compatible(tmp_path):
     ca.check_compatible(ca, layers=["X3"])
     with pytest.raises(CacheError, match="model_sha256"):
         ca.check_compatible(cb)
+
+
+def test_a_done_file_left_beside_a_finished_cache_is_cleaned_up(tmp_path):
+    from dsdtool.cache import CacheSpec, CacheWriter
+
+    spec = CacheSpec(dataset="d", split="s", model="m", model_sha256="0" * 64, height=8, width=8,
+                     layer_shapes={"X4": (2, 1, 1)}, has_gt=False, row_start=0, row_stop=1, n_total=1)
+    path = tmp_path / "d" / "s.h5"
+    w = CacheWriter.open(path, spec, ["a"])
+    w.append({"X4": np.zeros((1, 2, 1, 1)), "disp": np.zeros((1, 1, 8, 8)), "native_hw": np.array([[8, 8]]),
+              "K": np.eye(3)[None]})
+    w.finalize()
+    w.close()
+    done = tmp_path / "d" / "s.h5.partial.done"
+    done.write_text("{}")  # what a kill right after the rename leaves
+    w = CacheWriter.open(path, spec, ["a"])
+    assert w.complete and not done.exists() and sorted(p.name for p in path.parent.iterdir()) == ["s.h5"]
