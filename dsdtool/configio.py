@@ -1,4 +1,5 @@
-"""Config plumbing shared by every command, a leaf module (it imports only ``errors``).
+"""Config plumbing shared by every command, a leaf module (it imports only the leaves
+``errors``, ``outputs`` and ``provenance``).
 
 Each command's frozen config dataclass lives beside the code that owns its choices
 (``VAEConfig`` in ``detectors/vae.py``, the UAV configs in ``uav/config.py``, ...). This module
@@ -16,6 +17,8 @@ import os
 from pathlib import Path
 
 from dsdtool.errors import ConfigError
+from dsdtool.outputs import ensure_out_dir
+from dsdtool.provenance import provenance
 
 
 def to_dict(cfg) -> dict:
@@ -36,12 +39,17 @@ def to_dict(cfg) -> dict:
 
 
 def write_config(cfg, folder: Path, name: str = "config.json") -> Path:
-    """Write the resolved ``cfg`` as JSON into ``folder`` (atomically) and return the path."""
-    folder = Path(folder)
-    folder.mkdir(parents=True, exist_ok=True)
+    """Write the resolved ``cfg`` as JSON into ``folder`` (atomically) and return the path.
+
+    Beside the config's fields it records what the run ran on (``provenance``: dsdtool version,
+    git commit, library versions, CPU/GPU, device and threads), so a number can be traced to
+    its machine.
+    """
+    folder = ensure_out_dir(folder)
     path = folder / name
     tmp = path.with_name(f"{path.name}.tmp{os.getpid()}")  # per process: two writers never share it
-    payload = {"command": type(cfg).__name__, **to_dict(cfg)}
+    payload = {"command": type(cfg).__name__, **to_dict(cfg),
+               "provenance": provenance(device=getattr(cfg, "device", None))}
     tmp.write_text(json.dumps(payload, indent=2, sort_keys=True) + "\n")
     tmp.replace(path)
     return path

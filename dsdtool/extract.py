@@ -34,8 +34,10 @@ from dsdtool.cache import (
     shard_rows,
 )
 from dsdtool.data.base import DatasetRef, split_name
-from dsdtool.errors import CacheError, ConfigError, DatasetError
+from dsdtool.errors import BusyError, ConfigError, DatasetError
 from dsdtool.features import FEATURE_NAMES
+from dsdtool.lock import lock_path, read_holder
+from dsdtool.outputs import ensure_out_dir
 from dsdtool.prefetch import prefetch
 from dsdtool.progress import bar
 
@@ -247,13 +249,15 @@ def extract(cfg: ExtractConfig, *, quiet: bool = False) -> Path:
     """Run ``dsdtool extract``; returns the path of the finished cache (or of the shard file)."""
     from dsdtool.models.monodepth2 import load_mde
 
+    ensure_out_dir(cfg.out, create=False)  # before the slow part: a file in the way is a usage error
     ds = cfg.data.open()
     split = split_name(cfg.data.split if cfg.data.split is not None else getattr(ds, "split", None))
     final = cache_path(cfg.out, cfg.data.name, split)
     if cfg.merge:
         merged = merge_shards(final, batch_size=max(cfg.batch_size, 16))
         if merged is None:
-            raise CacheError(f"{final}: another process is merging the shards right now; wait for it")
+            pid = read_holder(lock_path(final)).get("pid", "?")
+            raise BusyError(f"{final}: process {pid} is merging the shards right now; wait for it to finish")
         return merged
     n = len(ds)
     if n == 0:

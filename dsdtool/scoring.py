@@ -5,7 +5,7 @@ detector folder, a folder of per-layer folders such as ``i2i/X0..X4``, or for ``
 released pix2pix ``latest_net_G.pth``), scores every sample, appends the rows
 (dataset, split, key, detector, variant, score; higher = more OOD) with
 :func:`dsdtool.scores.append_scores`, and records the run (config, seconds, images/s) as one
-JSON line in ``<out>.runs.jsonl``.
+JSON line in ``<out>.runs.jsonl`` (written with the rows, under the scores file's lock).
 
 Per-pixel maps (``--maps DIR``, detectors i2i and ts): one float16 ``.npy`` per sample
 (``DIR/<variant group>/<row>.npy``, shape (H, W), disparity units), an ``index.csv``
@@ -23,6 +23,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import logging
+import os
 import re
 import time
 from dataclasses import dataclass
@@ -102,7 +103,8 @@ def load_detectors(model: Path, detector: str) -> list:
         return [cls.load(model)]
     subs = sorted(p for p in model.iterdir() if (p / DETECTOR_FILE).is_file())
     if not subs:
-        raise CheckpointError(f"{model}: no {DETECTOR_FILE} in it or its sub-folders; not a fitted detector folder")
+        raise CheckpointError(f"{model}: no {DETECTOR_FILE} in it or its sub-folders; not a fitted detector folder - pass "
+                              "the --out of `dsdtool " + ("train-i2i" if detector == "i2i" else f"baselines fit {detector}") + "`")
     mine = [p for p in subs if read_detector_meta(p)["detector"] == detector]
     if not mine:
         found = sorted({read_detector_meta(p)["detector"] for p in subs})
@@ -223,10 +225,12 @@ def apply_thresholds(df: pd.DataFrame, th: dict, source: Path) -> pd.DataFrame:
 # --- the run ---------------------------------------------------------------------------------
 
 
-def _runs_log(out: Path, record: dict) -> None:
-    p = out.with_name(out.name + ".runs.jsonl")
-    with open(p, "a") as fh:
-        fh.write(json.dumps(record, sort_keys=True, default=str) + "\n")
+def _write_atomic(path: Path, write) -> None:
+    # a per-process temporary name, renamed into place: readers never see half a file
+    path = Path(path)
+    tmp = path.with_name(f"{path.name}.tmp{os.getpid()}")
+    write(tmp)
+    os.replace(tmp, path)
 
 
 def run_score(cfg: ScoreConfig, *, quiet: bool = False) -> dict:
@@ -252,7 +256,7 @@ def run_score(cfg: ScoreConfig, *, quiet: bool = False) -> dict:
             log.warning("thresholds were picked on %s, the split being scored: pick them on an ID validation split", here)
     maps = (MapWriter(cfg.maps, cache.keys, n_png=cfg.maps_png, vmax=cfg.maps_vmax, detector=cfg.detector)
             if cfg.maps else None)
-    frames, summary_variants, seconds = [], {}, 0.0
+    frames, records, summary_variants, seconds = [], [], {}, 0.0
     for det in dets:
         det.with_options(cfg.options)
         t0 = time.perf_counter()
@@ -265,20 +269,20 @@ def run_score(cfg: ScoreConfig, *, quiet: bool = False) -> dict:
                 "key": cache.keys, "detector": det.name, "variant": variant, "score": s,
             }))
             summary_variants[variant] = float(np.mean(s))
-        _runs_log(out, {"config": to_dict(cfg), "model": det.fit_info.get("model_dir"), "detector": det.name,
+        records.append({"config": to_dict(cfg), "model": det.fit_info.get("model_dir"), "detector": det.name,
                         "detector_config": to_dict(det.cfg), "cache": str(cache.path), "n": cache.n,
                         "variants": list(scores), "seconds": round(dt, 3),
                         "seconds_per_image": round(dt / cache.n, 6), "time": time.strftime("%Y-%m-%dT%H:%M:%S")})
         log.info("%s %s: %d images in %.2f s (%.2f images/s)", det.name, det.fit_info.get("model_dir"),
                  cache.n, dt, cache.n / dt if dt > 0 else float("inf"))
     rows = pd.concat(frames, ignore_index=True)
-    append_scores(out, rows)
+    append_scores(out, rows, runs=records)  # the rows and the run records under one lock
     summary = {"n": cache.n, "detector": cfg.detector, "variants": summary_variants, "seconds": round(seconds, 3),
                "images_per_s": round(cache.n * len(dets) / seconds, 3) if seconds > 0 else None, "out": str(out)}
     if th is not None:
         flags = apply_thresholds(rows, th, cfg.threshold_from)
         stem = out.with_suffix("")
-        flags.to_csv(f"{stem}.flags.csv", index=False, float_format="%.9g")
-        Path(f"{stem}.thresholds.json").write_text(json.dumps(th, indent=2) + "\n")
+        _write_atomic(Path(f"{stem}.flags.csv"), lambda p: flags.to_csv(p, index=False, float_format="%.9g"))
+        _write_atomic(Path(f"{stem}.thresholds.json"), lambda p: p.write_text(json.dumps(th, indent=2) + "\n"))
         summary["flagged"] = {v: float(g["ood"].mean()) for v, g in flags.groupby("variant")}
     return summary

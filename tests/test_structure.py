@@ -13,7 +13,7 @@ import pytest
 
 PKG = Path(__file__).resolve().parents[1] / "dsdtool"
 MAX_MODULE_LINES = 600
-COMMAND_MODULES = ("dsdtool.cli", "dsdtool.commands")
+COMMAND_MODULES = ("dsdtool.cli", "dsdtool.commands", "dsdtool.__main__")
 
 
 def _module_name(path: Path) -> str:

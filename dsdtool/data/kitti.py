@@ -46,7 +46,7 @@ from dsdtool.data.base import (
     read_split_file,
     register,
 )
-from dsdtool.data.io import check_shape, decode_u16_over_256, read_png_u16, read_rgb
+from dsdtool.data.io import check_shape, decode_u16_over_256, load_npz_array, read_png_u16, read_rgb
 from dsdtool.errors import ConfigError, DatasetError
 
 log = logging.getLogger(__name__)
@@ -61,6 +61,7 @@ KITTI_SPLITS = {
     "eigen_full_val": "eigen_full/val_files.txt",
 }
 _ALIASES = {"eigen_test": "eigen", "eigen_benchmark_test": "eigen_benchmark"}
+_TWO_FILE_SPLITS = ("eigen_zhou", "eigen_full")
 
 SIDE_TO_CAM = {"l": 2, "r": 3, "2": 2, "3": 3}
 CAM_TO_SIDE = {2: "l", 3: "r"}
@@ -86,6 +87,10 @@ def resolve_split(split: str) -> tuple[str | None, Path]:
     path = Path(key).expanduser()
     if path.is_file():
         return None, path
+    if norm in _TWO_FILE_SPLITS:
+        raise DatasetError(
+            f"split {split!r}: Monodepth2's {norm} split has two files; pass {norm}_train or {norm}_val"
+        )
     raise DatasetError(
         f"split {split!r}: not a bundled KITTI split ({', '.join(KITTI_SPLITS)}) and no such file; "
         "pass one of those names or a path to a split file with lines '<date>/<drive> <frame> <l|r>'"
@@ -458,17 +463,9 @@ class KITTIRaw(IndexedDataset):
                     f"{path}: gt_depths.npz not found; make it with Monodepth2's "
                     f"`python export_gt_depth.py --data_path <kitti> --split {self.split_name or 'eigen'}`"
                 )
-            try:
-                with np.load(path, allow_pickle=False) as z:
-                    data = z["data"]
-            except ValueError:
-                # Monodepth2 saves a list of differently shaped maps: an object array (pickled).
-                with np.load(path, allow_pickle=True, encoding="latin1") as z:
-                    data = z["data"]
-            except KeyError:
-                raise DatasetError(f"{path}: no 'data' array; expected Monodepth2's gt_depths.npz") from None
-            except Exception as exc:  # noqa: BLE001 - zip/format errors of a user file
-                raise DatasetError(f"{path}: cannot read as .npz ({exc})") from None
+            # Monodepth2 saves a list of differently shaped maps: an object array, i.e. a pickle;
+            # read without allow_pickle (a pickle can run code): only numpy arrays are built.
+            data = load_npz_array(path, "data")
             if len(data) != self._n_lines:
                 raise DatasetError(
                     f"{path}: holds {len(data)} depth maps but split {self.split_file} has {self._n_lines} lines; "

@@ -29,6 +29,7 @@ import numpy as np
 
 from dsdtool import __version__
 from dsdtool.configio import to_dict
+from dsdtool.devices import require_device
 from dsdtool.errors import CacheError, CheckpointError, ConfigError, ScoresError
 
 log = logging.getLogger(__name__)
@@ -152,6 +153,7 @@ class Detector:
         ``work_dir`` holds a per-epoch checkpoint (optimizer state included): an interrupted
         fit with the same config resumes there; ``restart`` ignores it.
         """
+        require_device(device)
         if cfg is not None:
             if not isinstance(cfg, self.config_cls):
                 raise ConfigError(f"{self.name}: expected a {self.config_cls.__name__}, got {type(cfg).__name__}")
@@ -168,6 +170,7 @@ class Detector:
     def score(self, cache, *, device: str = "cpu", batch_size: int = 16, quiet: bool = True,
               maps=None, seed: int = 0) -> dict[str, np.ndarray]:
         """Scores of every sample of ``cache``: variant -> (n,) float64, higher = more OOD."""
+        require_device(device)
         if not self.fit_info:
             raise CheckpointError(f"{self.name}: the detector is not fitted; fit it or load a fitted one")
         self.check_cache(cache)

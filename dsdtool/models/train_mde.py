@@ -28,7 +28,7 @@ import numpy as np
 
 from dsdtool import __version__
 from dsdtool.configio import to_dict, write_config
-from dsdtool.data.base import DatasetRef
+from dsdtool.data.base import DatasetRef, require_intrinsics
 from dsdtool.errors import CheckpointError, ConfigError, DatasetError
 from dsdtool.metrics.depth import MAX_DEPTH_M, MIN_DEPTH_M
 from dsdtool.progress import bar
@@ -210,7 +210,7 @@ class _TrainRows:
         item = {"index": i}
         if cfg.supervision == "stereo":
             right = torch.from_numpy(image_to_input(s.right, h, w))
-            item["fx_px"] = float(s.K[0, 0]) * w / s.image.shape[1]
+            item["fx_px"] = float(require_intrinsics(s, "stereo supervision")[0, 0]) * w / s.image.shape[1]
             item["baseline_m"] = float(s.baseline_m)
         if s.depth_m is not None:
             gt = torch.from_numpy(resize_gt(s.depth_m, h, w))[None]
@@ -423,7 +423,7 @@ def fit_mde(train_ds, val_ds, cfg: TrainMDEConfig, *, quiet: bool = False) -> di
     state_path = out / STATE_FILE
     if state_path.is_file():
         try:
-            state = torch.load(state_path, map_location=device, weights_only=False)
+            state = torch.load(state_path, map_location=device, weights_only=True)  # never run code from a file
         except Exception as exc:  # noqa: BLE001 - a damaged state file is the user's to remove
             raise CheckpointError(f"{state_path}: unreadable training state ({type(exc).__name__}); delete it to start again") from None
         if state.get("identity") != _identity(cfg):

@@ -28,6 +28,7 @@ from dsdtool.configio import write_config
 from dsdtool.data.base import DatasetRef
 from dsdtool.errors import ConfigError, DatasetError
 from dsdtool.metrics import STEREO_KEYS, StereoAccumulator
+from dsdtool.outputs import ensure_out_dir
 from dsdtool.progress import bar
 from dsdtool.stereo.disparity import check_matcher_options, fill_background, make_matcher
 from dsdtool.stereo.pipeline import _jsonable, matcher_options
@@ -97,8 +98,7 @@ def eval_stereo(cfg: EvalStereoConfig) -> pd.DataFrame:
     """Evaluate ``cfg.matcher`` on ``cfg.data.name``; writes the CSV and returns it as a DataFrame."""
     import pandas as pd
 
-    out = Path(cfg.out)
-    out.mkdir(parents=True, exist_ok=True)
+    out = ensure_out_dir(cfg.out)
     write_config(cfg, out)
     ds = _open(cfg)
     n = len(ds) if cfg.limit is None else min(cfg.limit, len(ds))

@@ -23,6 +23,7 @@ from dsdtool.configio import write_config
 from dsdtool.data.base import DatasetRef
 from dsdtool.errors import ConfigError, DatasetError
 from dsdtool.metrics.depth import MAX_DEPTH_M
+from dsdtool.outputs import ensure_out_dir
 from dsdtool.progress import bar
 from dsdtool.stereo.calib import (
     CALIB_FORMATS,
@@ -171,16 +172,18 @@ def _read_pair(cfg: StereoConfig):
     from dsdtool.data.io import read_rgb
 
     if cfg.data is not None:
+        from dsdtool.data.base import require_intrinsics
+
         ds = cfg.data.open()
         if cfg.index >= len(ds):
             raise DatasetError(f"--index {cfg.index}: {cfg.data.name} at {cfg.data.root} has {len(ds)} samples (0..{len(ds) - 1})")
         s = ds[cfg.index]
         if s.right is None:
             raise DatasetError(f"{cfg.data.name} sample {s.key}: no right image; this dataset/loader gives no stereo pair")
-        if s.baseline_m is None or not np.isfinite(s.K).all():
-            raise DatasetError(f"{cfg.data.name} sample {s.key}: no calibration (K or baseline missing); "
+        if s.baseline_m is None:
+            raise DatasetError(f"{cfg.data.name} sample {s.key}: no calibration (baseline missing); "
                                "unpack the dataset's calibration files next to the images")
-        K = s.K
+        K = require_intrinsics(s, "stereo depth")
         calib = calib_from_intrinsics(float(K[0, 0]), float(K[0, 2]), float(K[1, 2]), float(s.baseline_m),
                                       fy_px=float(K[1, 1]), source=f"{cfg.data.name} sample {s.key}")
         return s.image, s.right, calib, s, {"dataset": cfg.data.name, "root": str(cfg.data.root), "key": s.key}
@@ -198,8 +201,7 @@ def _read_pair(cfg: StereoConfig):
 
 def run_stereo(cfg: StereoConfig) -> StereoResult:
     """Run the whole single-pair pipeline of ``cfg`` and write everything into ``cfg.out``."""
-    out = Path(cfg.out)
-    out.mkdir(parents=True, exist_ok=True)
+    out = ensure_out_dir(cfg.out)
     write_config(cfg, out)
     n_stages = 6 + 2 * (cfg.voxel_size_m > 0) + 2 * cfg.density
     with bar("stereo", total=n_stages, quiet=cfg.quiet) as progress:
