@@ -38,8 +38,10 @@ from scipy import ndimage  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from dsdtool.data import corrupt as C  # noqa: E402
-from dsdtool.data.corrupt import CORRUPTIONS, corrupt, corrupt_dataset  # noqa: E402
+from dsdtool.data import corruptions as C  # noqa: E402
+from dsdtool.data.base import DatasetRef  # noqa: E402
+from dsdtool.data.corrupt import DatasetsCorruptConfig, corrupt_dataset  # noqa: E402
+from dsdtool.data.corruptions import CORRUPTIONS, corrupt  # noqa: E402
 
 QUICK = os.environ.get("DSD_BENCH_QUICK") == "1"
 REPEAT = 1 if QUICK else 3
@@ -228,7 +230,9 @@ def bench_dataset() -> None:
 
         def ours():
             k["n"] += 1
-            corrupt_dataset("folder", src, None, "gaussian_noise", SEV, Path(tmp) / f"out{k['n']}", quiet=True)
+            cfg = DatasetsCorruptConfig(data=DatasetRef("folder", src), out=Path(tmp) / f"out{k['n']}",
+                                        corruptions=("gaussian_noise",), severities=(SEV,))
+            corrupt_dataset(cfg, quiet=True)
 
         def base():
             k["n"] += 1

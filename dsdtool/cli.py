@@ -196,22 +196,15 @@ def datasets_corrupt(
 ):
     """Write corrupted copies of a dataset (ImageNet-C / KITTI-C families, severities 1..5) in its own format."""
     from dsdtool.data.base import DatasetRef
-    from dsdtool.data.corrupt import (
-        DatasetsCorruptConfig,
-        corrupt_dataset,
-        parse_corruptions,
-        parse_severities,
-    )
+    from dsdtool.data.corrupt import DatasetsCorruptConfig, corrupt_dataset
+    from dsdtool.data.corruptions import parse_corruptions, parse_severities
 
-    cfg = DatasetsCorruptConfig(
-        name=name, root=root, out=out, corruptions=parse_corruptions(corruption), severities=parse_severities(severity),
-        split=split, seed=seed, options=DatasetRef.parse(name, root, split, option or []).option_dict,
-        fog_model=fog_model, link=link, jpeg_quality=jpeg_quality, workers=workers,
+    cfg = DatasetsCorruptConfig(  # the corruption names are checked first, as before
+        corruptions=parse_corruptions(corruption), severities=parse_severities(severity),
+        data=DatasetRef.parse(name, root, split, option or []), out=out, seed=seed, fog_model=fog_model, link=link,
+        jpeg_quality=jpeg_quality, workers=workers,
     )
-    res = corrupt_dataset(
-        cfg.name, cfg.root, cfg.split, cfg.corruptions, cfg.severities, cfg.out, seed=cfg.seed, quiet=_quiet(quiet),
-        options=cfg.options, fog_model=cfg.fog_model, link=cfg.link, jpeg_quality=cfg.jpeg_quality, workers=cfg.workers,
-    )
+    res = corrupt_dataset(cfg, quiet=_quiet(quiet))
     for line in res.lines():
         typer.echo(line)
 

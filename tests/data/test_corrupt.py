@@ -15,22 +15,22 @@ from PIL import Image, ImageOps
 from typer.testing import CliRunner
 
 from dsdtool.cli import app
-from dsdtool.data import corrupt as C
+from dsdtool.data import corrupt as CD
+from dsdtool.data import corruptions as C
 from dsdtool.data import open_dataset
-from dsdtool.data.corrupt import (
+from dsdtool.data.base import DatasetRef
+from dsdtool.data.corrupt import DatasetsCorruptConfig, corrupt_dataset, sample_seed
+from dsdtool.data.corruptions import (
     CORRUPTIONS,
     DETERMINISTIC,
     SEVERITIES,
     corrupt,
-    corrupt_dataset,
-    fill_depth,
     glass_shuffle,
     motion_kernel,
     parse_corruptions,
     parse_severities,
-    plasma_fractal,
-    sample_seed,
 )
+from dsdtool.data.fog import fill_depth, plasma_fractal
 from dsdtool.errors import ConfigError, DatasetError
 
 H, W = 32, 48
@@ -304,7 +304,7 @@ def test_fill_depth_nearest_inside_far_above_coverage():
 def test_aligned_depth_pads_a_top_left_crop():
     rgb = texture(6)
     sample = SimpleNamespace(key="k", image=rgb[:24], depth_m=np.full((24, W), 7.0, np.float32))
-    d = C._aligned_depth(sample, rgb)
+    d = CD._aligned_depth(sample, rgb)
     assert d.shape == (H, W) and np.all(d[:24] == 7.0) and np.all(d[24:] == 0.0)
 
 
@@ -324,6 +324,14 @@ def make_folder_dataset(root: Path) -> Path:
     return root
 
 
+def corrupt_copy(name, root, split, corruption, severity, out, *, seed=0, quiet=True, options=None, **kw):
+    """corrupt_dataset on a config built from the command's values (names and levels parsed as the CLI does)."""
+    cfg = DatasetsCorruptConfig(data=DatasetRef(name, root, split, options or {}), out=out,
+                                corruptions=parse_corruptions(corruption), severities=parse_severities(severity),
+                                seed=seed, **kw)
+    return corrupt_dataset(cfg, quiet=quiet)
+
+
 def snapshot(root: Path) -> dict:
     return {p.relative_to(root).as_posix(): (p.stat().st_ino, p.read_bytes()) for p in sorted(root.rglob("*")) if p.is_file()}
 
@@ -332,7 +340,7 @@ def test_corrupt_dataset_reads_back_in_the_same_format(tmp_path):
     src = make_folder_dataset(tmp_path / "src")
     before = snapshot(src)
     opts = {"depth_dir": src / "depth"}
-    res = corrupt_dataset("folder", src, None, "fog", "all", tmp_path / "out", seed=4, quiet=True, options=opts)
+    res = corrupt_copy("folder", src, None, "fog", "all", tmp_path / "out", seed=4, quiet=True, options=opts)
     assert snapshot(src) == before  # the source is never written
     clean = open_dataset("folder", src, **opts)
     assert [t.severity for t in res.targets] == [1, 2, 3, 4, 5]
@@ -361,7 +369,7 @@ def test_corrupt_dataset_reads_back_in_the_same_format(tmp_path):
         assert (t.root / "depth/seq/a.png").stat().st_ino == (src / "depth/seq/a.png").stat().st_ino
         assert (t.root / "seq/a.png").stat().st_ino != (src / "seq/a.png").stat().st_ino
         assert cv2.imread(str(t.root / "seq/c.jpg")) is not None and (t.root / "seq/c.jpg").read_bytes()[:2] == b"\xff\xd8"
-        assert json.loads((t.root / C.MANIFEST_NAME).read_text())["complete"] is True
+        assert json.loads((t.root / CD.MANIFEST_NAME).read_text())["complete"] is True
     index = (tmp_path / "out" / "corruptions.csv").read_text().splitlines()
     assert index[0].startswith("corruption,severity,root,split_name") and len(index) == 6
     assert json.loads((tmp_path / "out" / "config.json").read_text())["command"] == "DatasetsCorruptConfig"
@@ -371,7 +379,7 @@ def test_single_job_writes_out_itself_and_keeps_a_split_file_name(tmp_path):
     src = make_folder_dataset(tmp_path / "src")
     split = tmp_path / "test_files.txt"
     split.write_text("seq/b.png\nseq/a.png\n")
-    res = corrupt_dataset("folder", src, str(split), "pixelate", 2, tmp_path / "px", quiet=True, link="copy")
+    res = corrupt_copy("folder", src, str(split), "pixelate", 2, tmp_path / "px", quiet=True, link="copy")
     (t,) = res.targets
     assert t.root == tmp_path / "px" and t.split_name == "test_files_pixelate_s2"
     assert res.mirror["copied"] > 0 and res.mirror["linked"] == 0
@@ -386,9 +394,9 @@ def test_single_job_writes_out_itself_and_keeps_a_split_file_name(tmp_path):
 def test_resume_after_an_interrupted_run(tmp_path, monkeypatch):
     src = make_folder_dataset(tmp_path / "src")
     kw = {"seed": 1, "quiet": True, "options": {"depth_dir": src / "depth"}}
-    full = corrupt_dataset("folder", src, None, "gaussian_noise,snow", 3, tmp_path / "ref", **kw)
+    full = corrupt_copy("folder", src, None, "gaussian_noise,snow", 3, tmp_path / "ref", **kw)
     calls = {"n": 0}
-    real = C._render
+    real = CD._render
 
     def flaky(unit):
         calls["n"] += 1
@@ -396,34 +404,34 @@ def test_resume_after_an_interrupted_run(tmp_path, monkeypatch):
             raise KeyboardInterrupt
         return real(unit)
 
-    monkeypatch.setattr(C, "_render", flaky)
+    monkeypatch.setattr(CD, "_render", flaky)
     with pytest.raises(KeyboardInterrupt):
-        corrupt_dataset("folder", src, None, "gaussian_noise,snow", 3, tmp_path / "out", **kw)
-    manifest = json.loads((tmp_path / "out/gaussian_noise/s3" / C.MANIFEST_NAME).read_text())
+        corrupt_copy("folder", src, None, "gaussian_noise,snow", 3, tmp_path / "out", **kw)
+    manifest = json.loads((tmp_path / "out/gaussian_noise/s3" / CD.MANIFEST_NAME).read_text())
     assert manifest["done"] == ["seq/a.png"] and manifest["complete"] is False
-    monkeypatch.setattr(C, "_render", real)
-    res = corrupt_dataset("folder", src, None, "gaussian_noise,snow", 3, tmp_path / "out", **kw)
+    monkeypatch.setattr(CD, "_render", real)
+    res = corrupt_copy("folder", src, None, "gaussian_noise,snow", 3, tmp_path / "out", **kw)
     assert [(t.written, t.already_done) for t in res.targets] == [(2, 1), (2, 1)]
     for t, r in zip(res.targets, full.targets, strict=True):
         for n in ("a.png", "b.png", "c.jpg"):
             assert (t.root / "seq" / n).read_bytes() == (r.root / "seq" / n).read_bytes()
-    again = corrupt_dataset("folder", src, None, "gaussian_noise,snow", 3, tmp_path / "out", **kw)
+    again = corrupt_copy("folder", src, None, "gaussian_noise,snow", 3, tmp_path / "out", **kw)
     assert [t.written for t in again.targets] == [0, 0]
     with pytest.raises(ConfigError, match="field 'seed' is 1 but this run has 2"):
-        corrupt_dataset("folder", src, None, "gaussian_noise,snow", 3, tmp_path / "out", **{**kw, "seed": 2})
+        corrupt_copy("folder", src, None, "gaussian_noise,snow", 3, tmp_path / "out", **{**kw, "seed": 2})
 
 
 def test_refuses_unsafe_outputs(tmp_path):
     src = make_folder_dataset(tmp_path / "src")
     with pytest.raises(ConfigError, match="outside the dataset root"):
-        corrupt_dataset("folder", src, None, "fog", 1, src / "fog", quiet=True)
+        corrupt_copy("folder", src, None, "fog", 1, src / "fog", quiet=True)
     busy = tmp_path / "busy"
     busy.mkdir()
     (busy / "mine.txt").write_text("keep me")
     with pytest.raises(ConfigError, match="not empty"):
-        corrupt_dataset("folder", src, None, "fog", 1, busy, quiet=True)
+        corrupt_copy("folder", src, None, "fog", 1, busy, quiet=True)
     with pytest.raises(DatasetError, match="--fog-model depth needs it"):
-        corrupt_dataset("folder", src, None, "fog", 1, tmp_path / "f", quiet=True, fog_model="depth",
+        corrupt_copy("folder", src, None, "fog", 1, tmp_path / "f", quiet=True, fog_model="depth",
                         options={"intrinsics": src / "intrinsics.json"})
 
 
@@ -431,22 +439,22 @@ def test_grey_and_16_bit_images_keep_their_layout(tmp_path):
     grey = (texture(7)[..., 1]).copy()
     p = tmp_path / "g.png"
     cv2.imwrite(str(p), grey)
-    raw, rgb = C._read_source(p)
-    data = C._encode_like(corrupt(rgb, "contrast", 2, seed=0), raw, ".png", 95)
+    raw, rgb = CD._read_source(p)
+    data = CD._encode_like(corrupt(rgb, "contrast", 2, seed=0), raw, ".png", 95)
     back = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
     assert back.shape == (H, W) and back.dtype == np.uint8
     p16 = tmp_path / "h.png"
     cv2.imwrite(str(p16), texture(8).astype(np.uint16) * 257)
-    raw, rgb = C._read_source(p16)
-    back = cv2.imdecode(np.frombuffer(C._encode_like(rgb, raw, ".png", 95), np.uint8), cv2.IMREAD_UNCHANGED)
+    raw, rgb = CD._read_source(p16)
+    back = cv2.imdecode(np.frombuffer(CD._encode_like(rgb, raw, ".png", 95), np.uint8), cv2.IMREAD_UNCHANGED)
     assert back.dtype == np.uint16 and np.array_equal(back, raw)
 
 
 def test_workers_give_the_same_files(tmp_path):
     src = make_folder_dataset(tmp_path / "src")
     kw = {"seed": 5, "quiet": True, "options": {"depth_dir": src / "depth"}}
-    a = corrupt_dataset("folder", src, None, "motion_blur", 2, tmp_path / "a", **kw)
-    b = corrupt_dataset("folder", src, None, "motion_blur", 2, tmp_path / "b", workers=1, **kw)
+    a = corrupt_copy("folder", src, None, "motion_blur", 2, tmp_path / "a", **kw)
+    b = corrupt_copy("folder", src, None, "motion_blur", 2, tmp_path / "b", workers=1, **kw)
     for n in ("a.png", "b.png", "c.jpg"):
         assert (a.targets[0].root / "seq" / n).read_bytes() == (b.targets[0].root / "seq" / n).read_bytes()
 
@@ -483,7 +491,7 @@ def test_kitti_raw_copy_keeps_lidar_ground_truth_and_names_a_severity_family(syn
 
     root, split = synth_kitti["root"], str(synth_kitti["splits"]["test_clear"])
     clean = open_dataset("kitti", root, split)
-    res = corrupt_dataset("kitti", root, split, "fog,jpeg_compression", "1,5", tmp_path / "kc", seed=0, quiet=True)
+    res = corrupt_copy("kitti", root, split, "fog,jpeg_compression", "1,5", tmp_path / "kc", seed=0, quiet=True)
     assert len(res.targets) == 4
     for t in res.targets:
         assert t.split_name == f"test_clear_{t.corruption}_s{t.severity}"
@@ -498,3 +506,15 @@ def test_kitti_raw_copy_keeps_lidar_ground_truth_and_names_a_severity_family(syn
             assert mac(a.image, b.image) > 1.0
         if t.corruption == "fog":
             assert t.fog_depth == len(clean)  # every KITTI frame has LiDAR depth
+
+
+def test_manifest_identity_is_the_one_older_runs_wrote(tmp_path):
+    """A half-done run of an earlier version resumes: the identity fields and their JSON are unchanged."""
+    src = make_folder_dataset(tmp_path / "src")
+    res = corrupt_copy("folder", src, None, "shot_noise", 2, tmp_path / "o", seed=3, options={"depth_dir": src / "depth"})
+    doc = json.loads((res.targets[0].root / CD.MANIFEST_NAME).read_text())
+    identity = {"dataset": "folder", "source_root": str(src), "split": None, "seed": 3, "fog_model": "auto",
+                "jpeg_quality": 95, "options": {"depth_dir": str(src / "depth")}, "n": 3, "corruption": "shot_noise",
+                "severity": 2}
+    assert list(doc)[1:len(identity) + 1] == list(identity)
+    assert {k: doc[k] for k in identity} == identity
