@@ -25,7 +25,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from dsdtool.uav.geometry import estimate_scale  # noqa: E402
+from dsdtool.uav.geometry import ScaleOptions, estimate_scale  # noqa: E402
 from dsdtool.uav.matching import FeatureMatcher  # noqa: E402
 from tests.uav import scene  # noqa: E402
 
@@ -158,7 +158,7 @@ def main() -> None:
     c_vec = cpu_single_thread(vec) / n * 1e3
     agree = abs(loop_scale(matches[0].xy_ref, matches[0].xy_cur, rels[0], rels[1], K, poses[0], poses[1])
                 / estimate_scale(matches[0].xy_ref, matches[0].xy_cur, rels[0], rels[1], K, poses[0], poses[1],
-                                 weighting="none").scale - 1)
+                                 ScaleOptions(weighting="none")).scale - 1)
 
     def err(results):
         e = [abs(r.scale / TRUE_SCALE - 1) if r.ok else 1.0 for r in results]

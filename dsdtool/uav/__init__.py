@@ -5,8 +5,8 @@ camera-to-world poses, and returns a :class:`ScaleResult`. ``run_scale`` / ``run
 `dsdtool uav scale` / `uav eval` commands. Method and conventions: docs/uav.md.
 """
 
-from dsdtool.uav.geometry import ESTIMATORS, STATUSES, ScaleResult, estimate_scale
+from dsdtool.uav.geometry import ESTIMATORS, STATUSES, ScaleOptions, ScaleResult, estimate_scale
 from dsdtool.uav.matching import FeatureMatcher
 from dsdtool.uav.scale import recover_scale
 
-__all__ = ["ESTIMATORS", "STATUSES", "FeatureMatcher", "ScaleResult", "estimate_scale", "recover_scale"]
+__all__ = ["ESTIMATORS", "STATUSES", "FeatureMatcher", "ScaleOptions", "ScaleResult", "estimate_scale", "recover_scale"]

@@ -165,33 +165,10 @@ def relative_displacements(
     return X_ref @ R_ref.T - X_cur @ R_cur.T
 
 
-def estimate_scale(
-    xy_ref,
-    xy_cur,
-    rel_depth_ref,
-    rel_depth_cur,
-    K,
-    pose_ref,
-    pose_cur,
-    *,
-    image_shape: tuple[int, int] | None = None,
-    K_cur=None,
-    use_attitude: bool = True,
-    estimator: str = "projected",
-    weighting: str = "inverse_depth",
-    outlier_k: float = 3.0,
-    min_inliers: int = 8,
-    min_baseline_m: float = DEFAULT_MIN_BASELINE_M,
-) -> ScaleResult:
-    """Scale of the current frame from matched pixels, relative depths and two camera poses.
+@dataclass(frozen=True)
+class ScaleOptions:
+    """How :func:`estimate_scale` turns per-match displacements into one scale.
 
-    xy_ref, xy_cur: (N, 2) matched pixel coordinates (x, y) in the reference / current image.
-    rel_depth_ref, rel_depth_cur: (Hd, Wd) relative z-depth maps (same unknown scale in both;
-        <= 0 or non-finite = invalid), sampled bilinearly; any resolution, mapped to the image.
-    K: (3, 3) intrinsics of the images in pixels (``K_cur`` if the current one differs).
-    pose_ref, pose_cur: (4, 4) camera-to-world poses in metres (rotation includes the
-        camera-to-body mounting; translation = camera centre).
-    image_shape: (H, W) of the images the pixels refer to (default: the depth map's shape).
     use_attitude: False = the seed's "image + baseline" ablation: no rotation between frames
         and no attitude at all (only |t_abs| from the positions is used).
     estimator: "projected" (trimmed weighted mean of t_rel_i along the absolute baseline
@@ -203,12 +180,58 @@ def estimate_scale(
         residuals are divided by z_ref and the median and mean weighted by 1/z_ref²) or "none".
     outlier_k: matches farther than outlier_k robust sigmas (1.4826·MAD of the normalised
         residuals) from the (weighted) median are dropped.
+    min_inliers: fewer valid matches or inliers give "no_valid_depth" / "too_few_matches".
+    min_baseline_m: a shorter baseline gives "zero_baseline" (hovering).
+    """
+
+    use_attitude: bool = True
+    estimator: str = "projected"
+    weighting: str = "inverse_depth"
+    outlier_k: float = 3.0
+    min_inliers: int = 8
+    min_baseline_m: float = DEFAULT_MIN_BASELINE_M
+
+    def __post_init__(self):
+        if self.estimator not in ESTIMATORS:
+            raise ValueError(f"estimator must be one of {', '.join(ESTIMATORS)}, got {self.estimator!r}")
+        if self.weighting not in WEIGHTINGS:
+            raise ValueError(f"weighting must be one of {', '.join(WEIGHTINGS)}, got {self.weighting!r}")
+
+
+class _NoScale(Exception):
+    """A step of :func:`estimate_scale` found no scale; ``status`` is one of STATUSES."""
+
+    def __init__(self, status: str):
+        super().__init__(status)
+        self.status = status
+
+
+def estimate_scale(
+    xy_ref,
+    xy_cur,
+    rel_depth_ref,
+    rel_depth_cur,
+    K,
+    pose_ref,
+    pose_cur,
+    options: ScaleOptions | None = None,
+    *,
+    image_shape: tuple[int, int] | None = None,
+    K_cur=None,
+) -> ScaleResult:
+    """Scale of the current frame from matched pixels, relative depths and two camera poses.
+
+    xy_ref, xy_cur: (N, 2) matched pixel coordinates (x, y) in the reference / current image.
+    rel_depth_ref, rel_depth_cur: (Hd, Wd) relative z-depth maps (same unknown scale in both;
+        <= 0 or non-finite = invalid), sampled bilinearly; any resolution, mapped to the image.
+    K: (3, 3) intrinsics of the images in pixels (``K_cur`` if the current one differs).
+    pose_ref, pose_cur: (4, 4) camera-to-world poses in metres (rotation includes the
+        camera-to-body mounting; translation = camera centre).
+    options: a :class:`ScaleOptions` (default: its defaults).
+    image_shape: (H, W) of the images the pixels refer to (default: the depth map's shape).
     Returns a :class:`ScaleResult`.
     """
-    if estimator not in ESTIMATORS:
-        raise ValueError(f"estimator must be one of {', '.join(ESTIMATORS)}, got {estimator!r}")
-    if weighting not in WEIGHTINGS:
-        raise ValueError(f"weighting must be one of {', '.join(WEIGHTINGS)}, got {weighting!r}")
+    opts = ScaleOptions() if options is None else options
     p_ref, p_cur = _check_pose(pose_ref, "pose_ref"), _check_pose(pose_cur, "pose_cur")
     K_ref = np.asarray(K, dtype=np.float64)
     K_cur = K_ref if K_cur is None else np.asarray(K_cur, dtype=np.float64)
@@ -217,42 +240,64 @@ def estimate_scale(
     if xy_ref.shape != xy_cur.shape:
         raise ValueError(f"xy_ref and xy_cur must have the same shape, got {xy_ref.shape} and {xy_cur.shape}")
     n_matches = len(xy_ref)
-
     t_abs = p_cur[:3, 3] - p_ref[:3, 3]
     baseline_m = float(np.linalg.norm(t_abs))
-    if baseline_m < min_baseline_m:
-        return failed("zero_baseline", n_matches=n_matches, baseline_m=baseline_m)
+    try:
+        if baseline_m < opts.min_baseline_m:
+            raise _NoScale("zero_baseline")
+        shape = tuple(np.asarray(rel_depth_cur).shape) if image_shape is None else tuple(image_shape)
+        xy_ref, xy_cur, z_ref, z_cur = _valid_depths(xy_ref, xy_cur, rel_depth_ref, rel_depth_cur, shape,
+                                                     opts.min_inliers)
+        if opts.use_attitude:
+            R_ref, R_cur = p_ref[:3, :3], p_cur[:3, :3]
+        else:
+            R_ref = R_cur = np.eye(3)
+        t_rel = relative_displacements(xy_ref, xy_cur, z_ref, z_cur, K_ref, K_cur, R_ref, R_cur)
+        # The error of t_rel,i grows with the point's depth (matching error x z / f, depth error x z):
+        # inverse_depth normalises residuals by z and weights by 1/z², so that far points (a horizon,
+        # clouds) neither dominate the outlier trim nor the mean.
+        sz = z_ref / np.median(z_ref) if opts.weighting == "inverse_depth" else np.ones(len(z_ref))
+        w = 1.0 / sz**2
+        lengths, keep, rel = _robust_length(t_rel, w, sz, t_abs, baseline_m, opts)
+        if not np.isfinite(rel) or rel <= 1e-12 * float(np.median(z_cur)):
+            raise _NoScale("degenerate")
+    except _NoScale as no:
+        return failed(no.status, n_matches=n_matches, baseline_m=baseline_m)
+    spread = MAD_TO_SIGMA * weighted_median(np.abs(lengths[keep] - rel), w[keep]) / rel
+    return ScaleResult(scale=baseline_m / rel, n_inliers=int(keep.sum()), status=STATUS_OK, spread=float(spread),
+                       n_matches=n_matches, baseline_m=baseline_m, rel_baseline=rel)
 
-    shape = tuple(np.asarray(rel_depth_cur).shape) if image_shape is None else tuple(image_shape)
+
+def _valid_depths(xy_ref, xy_cur, rel_depth_ref, rel_depth_cur, shape, min_inliers: int):
+    """The matches whose relative depth is valid in both frames, with those depths (else _NoScale)."""
     z_ref = sample_depth(rel_depth_ref, xy_ref, shape)
     z_cur = sample_depth(rel_depth_cur, xy_cur, shape)
     ok = np.isfinite(z_ref) & np.isfinite(z_cur)
     if ok.sum() < min_inliers:
-        return failed("no_valid_depth", n_matches=n_matches, baseline_m=baseline_m)
-    xy_ref, xy_cur, z_ref, z_cur = xy_ref[ok], xy_cur[ok], z_ref[ok], z_cur[ok]
+        raise _NoScale("no_valid_depth")
+    return xy_ref[ok], xy_cur[ok], z_ref[ok], z_cur[ok]
 
-    if use_attitude:
-        R_ref, R_cur = p_ref[:3, :3], p_cur[:3, :3]
-    else:
-        R_ref = R_cur = np.eye(3)
-    t_rel = relative_displacements(xy_ref, xy_cur, z_ref, z_cur, K_ref, K_cur, R_ref, R_cur)
-    # The error of t_rel,i grows with the point's depth (matching error x z / f, depth error x z):
-    # inverse_depth normalises residuals by z and weights by 1/z², so that far points (a horizon,
-    # clouds) neither dominate the outlier trim nor the mean.
-    sz = z_ref / np.median(z_ref) if weighting == "inverse_depth" else np.ones(len(z_ref))
-    w = 1.0 / sz**2
 
-    if estimator == "vector" or (estimator == "projected" and not use_attitude):
+def _robust_length(t_rel: np.ndarray, w: np.ndarray, sz: np.ndarray, t_abs: np.ndarray, baseline_m: float,
+                   opts: ScaleOptions) -> tuple[np.ndarray, np.ndarray, float]:
+    """(per-match lengths, inlier mask, trimmed weighted mean length) of the displacements t_rel (N, 3).
+
+    w: (N,) weights; sz: (N,) residual normalisers; t_abs: the absolute displacement (its
+    direction for the "projected" estimator with attitudes). Raises _NoScale when degenerate or
+    too few inliers remain.
+    """
+    estimator = opts.estimator
+    if estimator == "vector" or (estimator == "projected" and not opts.use_attitude):
         centre = np.array([weighted_median(t_rel[:, c], w) for c in range(3)])
     if estimator == "norm":
         lengths = np.linalg.norm(t_rel, axis=1)
     else:
-        if estimator == "projected" and use_attitude:
+        if estimator == "projected" and opts.use_attitude:
             direction = t_abs / baseline_m
         else:
             nm = np.linalg.norm(centre)
             if not nm > 0:
-                return failed("degenerate", n_matches=n_matches, baseline_m=baseline_m)
+                raise _NoScale("degenerate")
             direction = centre / nm
         lengths = t_rel @ direction
     if estimator == "vector":
@@ -262,16 +307,11 @@ def estimate_scale(
         med = weighted_median(lengths, w)
         dev = (lengths - med) / sz
         scale_ref = abs(med)
-    keep = _inliers(dev, outlier_k, 1e-9 * max(scale_ref, 1e-12))
-    n_in = int(keep.sum())
-    if n_in < min_inliers:
-        return failed("too_few_matches", n_matches=n_matches, baseline_m=baseline_m)
+    keep = _inliers(dev, opts.outlier_k, 1e-9 * max(scale_ref, 1e-12))
+    if int(keep.sum()) < opts.min_inliers:
+        raise _NoScale("too_few_matches")
     if estimator == "vector":
         rel = float(np.linalg.norm(_weighted_mean(t_rel[keep], w[keep])))
     else:
         rel = float(_weighted_mean(lengths[keep], w[keep]))
-    if not np.isfinite(rel) or rel <= 1e-12 * float(np.median(z_cur)):
-        return failed("degenerate", n_matches=n_matches, baseline_m=baseline_m)
-    spread = MAD_TO_SIGMA * weighted_median(np.abs(lengths[keep] - rel), w[keep]) / rel
-    return ScaleResult(scale=baseline_m / rel, n_inliers=n_in, status=STATUS_OK, spread=float(spread),
-                       n_matches=n_matches, baseline_m=baseline_m, rel_baseline=rel)
+    return lengths, keep, rel

@@ -22,7 +22,7 @@ from dsdtool.data.base import dataset_fact
 from dsdtool.errors import DatasetError
 from dsdtool.progress import track
 from dsdtool.uav.config import UAVScaleConfig
-from dsdtool.uav.geometry import STATUSES, ScaleResult, estimate_scale, failed
+from dsdtool.uav.geometry import STATUSES, ScaleOptions, ScaleResult, estimate_scale, failed
 from dsdtool.uav.matching import FeatureMatcher, Features
 from dsdtool.uav.navigation import MissingNavigation, Navigation
 from dsdtool.uav.reldepth import make_source
@@ -83,6 +83,9 @@ class _Pipeline:
                                       ransac=cfg.ransac, ransac_px=cfg.ransac_px, seed=cfg.seed)
         self.nav = Navigation(cfg.position, cfg.attitude, dataset=dataset, dataset_name=cfg.data.name)
         self.max_depth = dataset_fact(cfg.data.name, "max_depth_m")
+        self.scale_options = ScaleOptions(use_attitude=cfg.use_attitude, estimator=cfg.estimator,
+                                          weighting=cfg.weighting, outlier_k=cfg.outlier_k,
+                                          min_inliers=cfg.min_matches, min_baseline_m=cfg.min_baseline_m)
 
     def frame(self, sample, *, with_gt: bool) -> _Frame:
         self.nav.check(sample)
@@ -118,14 +121,35 @@ class _Pipeline:
         t1 = time.perf_counter()
         if len(m) < cfg.min_matches:
             return failed("too_few_matches", n_matches=len(m), baseline_m=baseline), 1e3 * (t1 - t0), 0.0
-        res = estimate_scale(
-            m.xy_ref, m.xy_cur, ref.rel_depth, cur.rel_depth, ref.K, ref.pose, cur.pose,
-            image_shape=cur.features.image_shape, K_cur=cur.K, use_attitude=cfg.use_attitude,
-            estimator=cfg.estimator, weighting=cfg.weighting, outlier_k=cfg.outlier_k,
-            min_inliers=cfg.min_matches, min_baseline_m=cfg.min_baseline_m,
-        )
+        res = estimate_scale(m.xy_ref, m.xy_cur, ref.rel_depth, cur.rel_depth, ref.K, ref.pose, cur.pose,
+                             self.scale_options, image_shape=cur.features.image_shape, K_cur=cur.K)
         t2 = time.perf_counter()
         return res, 1e3 * (t1 - t0), 1e3 * (t2 - t1)
+
+
+class _References:
+    """Reference frames by (sequence, frame number): from the split, else from the whole dataset.
+
+    The whole dataset is opened only when the split skips a reference frame; it is looked up by
+    sequence and frame number, so padded and unpadded frame numbers agree.
+    """
+
+    def __init__(self, cfg: UAVScaleConfig, ds, index: dict[str, int], by_frame: dict):
+        self.cfg, self.ds, self.index, self.by_frame = cfg, ds, index, by_frame
+        self.full = None
+        self.full_index: dict = {}
+
+    def sample(self, sequence: str, frame: int):
+        key = self.by_frame.get((sequence, frame))
+        if key is not None:
+            return self.ds[self.index[key]]
+        if self.cfg.data.split is None:
+            return None
+        if self.full is None:
+            self.full = self.cfg.data.with_split(None).open()
+            self.full_index = {(f.sequence, f.frame): i for i, f in enumerate(map(parse_key, self.full.keys))}
+        j = self.full_index.get((sequence, frame))
+        return None if j is None else self.full[j]
 
 
 def run_scale(cfg: UAVScaleConfig) -> pd.DataFrame:
@@ -146,23 +170,7 @@ def run_scale(cfg: UAVScaleConfig) -> pd.DataFrame:
     if cfg.limit is not None:
         order = order[: cfg.limit]
     pipe = _Pipeline(cfg, ds)
-    full: dict = {}
-
-    def load_reference(sequence: str, frame: int):
-        key = by_frame.get((sequence, frame))
-        if key is not None:
-            return ds[index[key]]
-        if cfg.data.split is None:
-            return None
-        if not full:
-            # The split skips the reference frame: look it up among all frames of the dataset
-            # (by sequence and frame number, so padded and unpadded frame numbers agree).
-            fds = cfg.data.with_split(None).open()
-            full["ds"] = fds
-            full["index"] = {(f.sequence, f.frame): i for i, f in enumerate(map(parse_key, fds.keys))}
-        j = full["index"].get((sequence, frame))
-        return None if j is None else full["ds"][j]
-
+    refs = _References(cfg, ds, index, by_frame)
     rows = []
     cache: dict[int, _Frame] = {}  # frame number -> processed frame, of sequence cache_seq
     cache_seq = None
@@ -171,15 +179,7 @@ def run_scale(cfg: UAVScaleConfig) -> pd.DataFrame:
         if cache_seq != fk.sequence:
             cache, cache_seq = {}, fk.sequence
         cur = pipe.frame(ds[index[fk.key]], with_gt=True)
-        ref_frame = fk.frame - cfg.interval
-        ref = cache.get(ref_frame)
-        extra_depth_ms = extra_detect_ms = 0.0
-        if ref is None and ref_frame >= 0:
-            ref_sample = load_reference(fk.sequence, ref_frame)
-            if ref_sample is not None:
-                ref = pipe.frame(ref_sample, with_gt=False)
-                # A reference outside the split costs this frame its own depth and detection.
-                extra_depth_ms, extra_detect_ms = ref.t_depth_ms, ref.t_detect_ms
+        ref, extra_ms = _reference(pipe, refs, cache, fk, cfg.interval)
         if ref is None:
             res, t_match, t_scale = failed("no_reference"), 0.0, 0.0
         else:
@@ -191,18 +191,46 @@ def run_scale(cfg: UAVScaleConfig) -> pd.DataFrame:
         sm = smoothers.setdefault(fk.sequence, CausalSmoother(cfg.smooth, window=cfg.smooth_window,
                                                                alpha=cfg.smooth_alpha))
         s_smooth, held = sm.update(res.scale if res.ok else float("nan"))
-        rows.append({
-            "sequence": fk.sequence, "frame": fk.frame, "key": fk.key,
-            "ref_key": ref.key if ref is not None else "", "status": res.status,
-            "scale": res.scale if res.ok else np.nan, "scale_smooth": s_smooth, "held": held,
-            "n_matches": res.n_matches, "n_inliers": res.n_inliers, "spread": res.spread,
-            "baseline_m": res.baseline_m, "rel_baseline": res.rel_baseline,
-            "scale_gt_median": cur.scale_gt,
-            "t_depth_ms": cur.t_depth_ms + extra_depth_ms, "t_detect_ms": cur.t_detect_ms + extra_detect_ms,
-            "t_match_ms": t_match, "t_scale_ms": t_scale,
-            "t_total_ms": cur.t_depth_ms + extra_depth_ms + cur.t_detect_ms + extra_detect_ms + t_match + t_scale,
-        })
+        rows.append(_row(fk, cur, ref, res, s_smooth, held, extra_ms, t_match, t_scale))
     table = pd.DataFrame(rows, columns=list(FRAME_COLUMNS))
+    _write_frames(cfg, table)
+    return table
+
+
+def _reference(pipe: _Pipeline, refs: _References, cache: dict[int, _Frame], fk, interval: int):
+    """(reference frame or None, (extra depth ms, extra detect ms)) of frame ``fk``.
+
+    A reference outside the split costs this frame its own depth and detection.
+    """
+    ref_frame = fk.frame - interval
+    ref = cache.get(ref_frame)
+    if ref is None and ref_frame >= 0:
+        ref_sample = refs.sample(fk.sequence, ref_frame)
+        if ref_sample is not None:
+            ref = pipe.frame(ref_sample, with_gt=False)
+            return ref, (ref.t_depth_ms, ref.t_detect_ms)
+    return ref, (0.0, 0.0)
+
+
+def _row(fk, cur: _Frame, ref: _Frame | None, res: ScaleResult, s_smooth: float, held: bool,
+         extra_ms: tuple[float, float], t_match: float, t_scale: float) -> dict:
+    """One frames.csv row (FRAME_COLUMNS)."""
+    extra_depth_ms, extra_detect_ms = extra_ms
+    return {
+        "sequence": fk.sequence, "frame": fk.frame, "key": fk.key,
+        "ref_key": ref.key if ref is not None else "", "status": res.status,
+        "scale": res.scale if res.ok else np.nan, "scale_smooth": s_smooth, "held": held,
+        "n_matches": res.n_matches, "n_inliers": res.n_inliers, "spread": res.spread,
+        "baseline_m": res.baseline_m, "rel_baseline": res.rel_baseline,
+        "scale_gt_median": cur.scale_gt,
+        "t_depth_ms": cur.t_depth_ms + extra_depth_ms, "t_detect_ms": cur.t_detect_ms + extra_detect_ms,
+        "t_match_ms": t_match, "t_scale_ms": t_scale,
+        "t_total_ms": cur.t_depth_ms + extra_depth_ms + cur.t_detect_ms + extra_detect_ms + t_match + t_scale,
+    }
+
+
+def _write_frames(cfg: UAVScaleConfig, table: pd.DataFrame) -> None:
+    """frames.csv (atomically) and config.json into cfg.out; logs the status counts."""
     out = cfg.out
     out.mkdir(parents=True, exist_ok=True)
     tmp = out / (FRAMES_CSV + ".tmp")
@@ -212,5 +240,4 @@ def run_scale(cfg: UAVScaleConfig) -> pd.DataFrame:
     counts = Counter(table["status"])
     log.info("uav scale: %d frames; %s", len(table),
              ", ".join(f"{s} {counts[s]}" for s in STATUSES if counts[s]))
-    return table
 

@@ -4,10 +4,16 @@ from __future__ import annotations
 
 import numpy as np
 
-from dsdtool.uav.geometry import DEFAULT_MIN_BASELINE_M, ScaleResult, estimate_scale, failed
+from dsdtool.uav.geometry import (
+    DEFAULT_MIN_BASELINE_M,
+    ScaleOptions,
+    ScaleResult,
+    estimate_scale,
+    failed,
+)
 from dsdtool.uav.matching import FeatureMatcher
 
-# Options of recover_scale that go to the matcher; the rest go to estimate_scale.
+# Options of recover_scale that go to the matcher; the rest are ScaleOptions fields.
 _MATCHER_OPTIONS = ("n_features", "ratio", "ransac", "ransac_px", "ransac_prob", "seed")
 
 
@@ -34,7 +40,7 @@ def recover_scale(
     matcher: "sift", "orb" or a ready :class:`FeatureMatcher`.
     min_matches: fewer matches after the ratio test and RANSAC give status "too_few_matches".
     options: matcher options (n_features, ratio, ransac, ransac_px, ransac_prob, seed) and
-        estimate_scale options (use_attitude, estimator, weighting, outlier_k, min_baseline_m).
+        :class:`ScaleOptions` fields (use_attitude, estimator, weighting, outlier_k, min_baseline_m).
     Returns a ScaleResult: metric depth = result.scale · rel_depth_cur where result.status == "ok".
     """
     m_opts = {k: options.pop(k) for k in _MATCHER_OPTIONS if k in options}
@@ -54,5 +60,5 @@ def recover_scale(
     if len(matches) < min_matches:
         return failed("too_few_matches", n_matches=len(matches), baseline_m=baseline_m)
     return estimate_scale(matches.xy_ref, matches.xy_cur, rel_depth_ref, rel_depth_cur, K,
-                          pose_ref, pose_cur, image_shape=f_cur.image_shape,
-                          min_inliers=min_matches, **options)
+                          pose_ref, pose_cur, ScaleOptions(min_inliers=min_matches, **options),
+                          image_shape=f_cur.image_shape)

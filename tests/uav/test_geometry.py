@@ -7,7 +7,7 @@ import time
 import numpy as np
 import pytest
 
-from dsdtool.uav import ESTIMATORS, STATUSES, estimate_scale
+from dsdtool.uav import ESTIMATORS, STATUSES, ScaleOptions, estimate_scale
 from dsdtool.uav.geometry import back_project, sample_depth
 from dsdtool.uav.run import scale_intrinsics
 from tests.uav import scene
@@ -54,7 +54,8 @@ def rotating_pair():
 def test_exact_data_gives_the_true_scale(estimator, weighting):
     p0, p1 = rotating_pair()
     a, b, d0, d1 = correspondences(p0, p1)
-    r = estimate_scale(a, b, d0 / TRUE_SCALE, d1 / TRUE_SCALE, K, p0, p1, estimator=estimator, weighting=weighting)
+    r = estimate_scale(a, b, d0 / TRUE_SCALE, d1 / TRUE_SCALE, K, p0, p1,
+                       ScaleOptions(estimator=estimator, weighting=weighting))
     assert r.status == "ok"
     # Bilinear sampling of a plane's depth is the only approximation: far below 1e-3.
     assert r.scale == pytest.approx(TRUE_SCALE, rel=1e-3)
@@ -68,7 +69,7 @@ def test_without_attitude_is_exact_on_pure_translation():
     a, b, d0, d1 = correspondences(poses[0], poses[1])
     for est in ESTIMATORS:
         r = estimate_scale(a, b, d0 / TRUE_SCALE, d1 / TRUE_SCALE, K, poses[0], poses[1],
-                           use_attitude=False, estimator=est)
+                           ScaleOptions(use_attitude=False, estimator=est))
         assert r.scale == pytest.approx(TRUE_SCALE, rel=1e-3), est
 
 
@@ -76,7 +77,7 @@ def test_without_attitude_is_wrong_on_rotating_frames():
     p0, p1 = rotating_pair()
     a, b, d0, d1 = correspondences(p0, p1)
     with_att = estimate_scale(a, b, d0 / TRUE_SCALE, d1 / TRUE_SCALE, K, p0, p1)
-    without = estimate_scale(a, b, d0 / TRUE_SCALE, d1 / TRUE_SCALE, K, p0, p1, use_attitude=False)
+    without = estimate_scale(a, b, d0 / TRUE_SCALE, d1 / TRUE_SCALE, K, p0, p1, ScaleOptions(use_attitude=False))
     assert abs(with_att.scale / TRUE_SCALE - 1) < 1e-3
     # Several degrees of rotation at tens of metres dwarf a 0.4 m baseline.
     assert without.status != "ok" or abs(without.scale / TRUE_SCALE - 1) > 0.2
@@ -150,7 +151,7 @@ def test_bad_inputs_raise():
     p0, p1 = rotating_pair()
     a, b, d0, d1 = correspondences(p0, p1, n=20)
     with pytest.raises(ValueError, match="estimator"):
-        estimate_scale(a, b, d0, d1, K, p0, p1, estimator="mean")
+        estimate_scale(a, b, d0, d1, K, p0, p1, ScaleOptions(estimator="mean"))
     with pytest.raises(ValueError, match="pose_cur"):
         estimate_scale(a, b, d0, d1, K, p0, p1[:3])
     with pytest.raises(ValueError, match="same shape"):
