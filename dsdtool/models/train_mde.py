@@ -377,10 +377,7 @@ def fit_mde(train_ds, val_ds, cfg: TrainMDEConfig, *, quiet: bool = False) -> di
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(cfg.seed)
-    indices = range(len(train_ds))
-    if cfg.max_samples is not None and cfg.max_samples < len(train_ds):
-        pick = np.random.default_rng(cfg.seed).choice(len(train_ds), cfg.max_samples, replace=False)
-        indices = sorted(int(i) for i in pick)
+    indices = _train_indices(len(train_ds), cfg)
     rows = _TrainRows(train_ds, indices, cfg, augment=cfg.augment)
     steps_per_epoch = max(1, len(rows) // cfg.batch_size)  # drop_last keeps BatchNorm batches full
     net = Monodepth2(cfg.num_layers, scales=range(cfg.scales))
@@ -388,55 +385,14 @@ def fit_mde(train_ds, val_ds, cfg: TrainMDEConfig, *, quiet: bool = False) -> di
     net.to(device)
     opt = torch.optim.Adam(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     sched = _make_scheduler(opt, cfg, steps_per_epoch)
-    history: list[dict] = []
-    start_epoch = 0
     state_path = out / STATE_FILE
-    if state_path.is_file():
-        try:
-            state = torch.load(state_path, map_location=device, weights_only=False)
-        except Exception as exc:  # noqa: BLE001 - a damaged state file is the user's to remove
-            raise CheckpointError(f"{state_path}: unreadable training state ({type(exc).__name__}); delete it to start again") from None
-        if state.get("identity") != _identity(cfg):
-            raise ConfigError(f"{out}: holds a training run with other settings; pass another --out, or delete {state_path} to start again")
-        net.load_state_dict(state["model"])
-        opt.load_state_dict(state["optimizer"])
-        if sched is not None and state.get("scheduler") is not None:
-            sched.load_state_dict(state["scheduler"])
-        torch.set_rng_state(state["torch_rng"])
-        start_epoch, history = int(state["epoch"]), list(state["history"])
-        log.info("%s: resuming after epoch %d of %d", out, start_epoch, cfg.epochs)
+    start_epoch, history = _resume(state_path, cfg, net, opt, sched, device)
     write_config(cfg, out)
     ssim = SSIM().to(device)
-    use_stereo = cfg.supervision == "stereo"
-    gen = torch.Generator()
     t_start = time.perf_counter()
     for epoch in range(start_epoch, cfg.epochs):
-        rows.epoch = epoch
-        gen.manual_seed(cfg.seed * 1000003 + epoch)
-        crop_rng = np.random.default_rng([cfg.seed, epoch, 17])
-        loader = torch.utils.data.DataLoader(rows, batch_size=cfg.batch_size, shuffle=True, drop_last=len(rows) >= cfg.batch_size,
-                                             num_workers=cfg.workers, generator=gen)
-        net.train()
-        t0, losses = time.perf_counter(), []
-        with bar(f"train-mde epoch {epoch + 1}/{cfg.epochs}", len(loader), quiet=quiet) as b:
-            for batch in loader:
-                if cfg.crop_width is not None and cfg.crop_width < cfg.width:
-                    # one random full-height window per batch: the vertical position cues stay
-                    x0 = int(crop_rng.integers(0, cfg.width - cfg.crop_width + 1))
-                    batch = {k: (v[..., x0:x0 + cfg.crop_width] if torch.is_tensor(v) and v.ndim == 4 else v)
-                             for k, v in batch.items()}
-                batch = {k: (v.to(device) if torch.is_tensor(v) else v) for k, v in batch.items()}
-                outputs = net(batch["color_aug"])
-                loss = _stereo_loss(outputs, batch, cfg, ssim) if use_stereo else _depth_loss(outputs, batch, cfg)
-                if not torch.isfinite(loss):
-                    raise ConfigError(f"train-mde: the loss became {loss.item()} at epoch {epoch + 1}; lower --lr")
-                opt.zero_grad(set_to_none=True)
-                loss.backward()
-                opt.step()
-                if cfg.schedule == "onecycle":
-                    sched.step()
-                losses.append(loss.item())
-                b.advance(1, info=f"loss {np.mean(losses[-20:]):.4f}")
+        t0 = time.perf_counter()
+        losses = _train_epoch(net, rows, opt, sched, ssim, cfg, epoch, device, quiet)
         if cfg.schedule == "step":
             sched.step()
         entry = {"epoch": epoch + 1, "loss": float(np.mean(losses)) if losses else math.nan,
@@ -446,20 +402,89 @@ def fit_mde(train_ds, val_ds, cfg: TrainMDEConfig, *, quiet: bool = False) -> di
         history.append(entry)
         log.info("epoch %d: loss %.4f%s", epoch + 1, entry["loss"],
                  f", val abs_rel {entry['val'].get('abs_rel', math.nan):.4f} (median-scaled {entry['val'].get('abs_rel_median', math.nan):.4f})" if entry.get("val") else "")
-        meta = {"dsdtool_version": __version__, "config": to_dict(cfg), "height": cfg.height, "width": cfg.width,
-                "use_stereo": use_stereo, "supervision": cfg.supervision, "epochs_done": epoch + 1,
-                "history": history, "metric_depth": True,
-                "note": "metric depth: evaluate with --scaling none (or median)"}
-        net.eval()
-        save_monodepth2(net, out, height=cfg.height, width=cfg.width, use_stereo=use_stereo, config=meta)
-        _save_state(state_path, {
-            "epoch": epoch + 1, "epochs": cfg.epochs, "identity": _identity(cfg), "model": net.state_dict(),
-            "optimizer": opt.state_dict(), "scheduler": None if sched is None else sched.state_dict(),
-            "torch_rng": torch.get_rng_state(), "history": history,
-        })
+        _save_epoch(out, state_path, cfg, net, opt, sched, epoch, history)
     summary = json.loads((out / CONFIG_FILE).read_text()) if (out / CONFIG_FILE).is_file() else {}
     summary["seconds_this_run"] = time.perf_counter() - t_start
     return summary
+
+
+def _train_indices(n: int, cfg: TrainMDEConfig):
+    """The training sample indices: all ``n``, or a seeded random subset of ``cfg.max_samples``."""
+    if cfg.max_samples is not None and cfg.max_samples < n:
+        pick = np.random.default_rng(cfg.seed).choice(n, cfg.max_samples, replace=False)
+        return sorted(int(i) for i in pick)
+    return range(n)
+
+
+def _resume(state_path: Path, cfg: TrainMDEConfig, net: Monodepth2, opt, sched, device) -> tuple[int, list[dict]]:
+    """Load the training state of an interrupted run into net/opt/sched; (epochs done, history)."""
+    if not state_path.is_file():
+        return 0, []
+    try:
+        state = torch.load(state_path, map_location=device, weights_only=False)
+    except Exception as exc:  # noqa: BLE001 - a damaged state file is the user's to remove
+        raise CheckpointError(f"{state_path}: unreadable training state ({type(exc).__name__}); delete it to start again") from None
+    if state.get("identity") != _identity(cfg):
+        raise ConfigError(f"{state_path.parent}: holds a training run with other settings; pass another --out, or delete {state_path} to start again")
+    net.load_state_dict(state["model"])
+    opt.load_state_dict(state["optimizer"])
+    if sched is not None and state.get("scheduler") is not None:
+        sched.load_state_dict(state["scheduler"])
+    torch.set_rng_state(state["torch_rng"])
+    start_epoch, history = int(state["epoch"]), list(state["history"])
+    log.info("%s: resuming after epoch %d of %d", state_path.parent, start_epoch, cfg.epochs)
+    return start_epoch, history
+
+
+def _train_epoch(net: Monodepth2, rows: _TrainRows, opt, sched, ssim, cfg: TrainMDEConfig, epoch: int, device,
+                 quiet: bool) -> list[float]:
+    """One pass over ``rows`` (shuffled and cropped from seeds of (cfg.seed, epoch)); the batch losses."""
+    rows.epoch = epoch
+    gen = torch.Generator()
+    gen.manual_seed(cfg.seed * 1000003 + epoch)
+    crop_rng = np.random.default_rng([cfg.seed, epoch, 17])
+    loader = torch.utils.data.DataLoader(rows, batch_size=cfg.batch_size, shuffle=True, drop_last=len(rows) >= cfg.batch_size,
+                                         num_workers=cfg.workers, generator=gen)
+    use_stereo = cfg.supervision == "stereo"
+    net.train()
+    losses = []
+    with bar(f"train-mde epoch {epoch + 1}/{cfg.epochs}", len(loader), quiet=quiet) as b:
+        for batch in loader:
+            if cfg.crop_width is not None and cfg.crop_width < cfg.width:
+                # one random full-height window per batch: the vertical position cues stay
+                x0 = int(crop_rng.integers(0, cfg.width - cfg.crop_width + 1))
+                batch = {k: (v[..., x0:x0 + cfg.crop_width] if torch.is_tensor(v) and v.ndim == 4 else v)
+                         for k, v in batch.items()}
+            batch = {k: (v.to(device) if torch.is_tensor(v) else v) for k, v in batch.items()}
+            outputs = net(batch["color_aug"])
+            loss = _stereo_loss(outputs, batch, cfg, ssim) if use_stereo else _depth_loss(outputs, batch, cfg)
+            if not torch.isfinite(loss):
+                raise ConfigError(f"train-mde: the loss became {loss.item()} at epoch {epoch + 1}; lower --lr")
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            if cfg.schedule == "onecycle":
+                sched.step()
+            losses.append(loss.item())
+            b.advance(1, info=f"loss {np.mean(losses[-20:]):.4f}")
+    return losses
+
+
+def _save_epoch(out: Path, state_path: Path, cfg: TrainMDEConfig, net: Monodepth2, opt, sched, epoch: int,
+                history: list[dict]) -> None:
+    """The checkpoint (weights + metadata) and the resumable training state after ``epoch``."""
+    use_stereo = cfg.supervision == "stereo"
+    meta = {"dsdtool_version": __version__, "config": to_dict(cfg), "height": cfg.height, "width": cfg.width,
+            "use_stereo": use_stereo, "supervision": cfg.supervision, "epochs_done": epoch + 1,
+            "history": history, "metric_depth": True,
+            "note": "metric depth: evaluate with --scaling none (or median)"}
+    net.eval()
+    save_monodepth2(net, out, height=cfg.height, width=cfg.width, use_stereo=use_stereo, config=meta)
+    _save_state(state_path, {
+        "epoch": epoch + 1, "epochs": cfg.epochs, "identity": _identity(cfg), "model": net.state_dict(),
+        "optimizer": opt.state_dict(), "scheduler": None if sched is None else sched.state_dict(),
+        "torch_rng": torch.get_rng_state(), "history": history,
+    })
 
 
 def train_mde(cfg: TrainMDEConfig, *, quiet: bool = False) -> dict:
