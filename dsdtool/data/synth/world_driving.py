@@ -161,136 +161,11 @@ class DrivingWorld:
         return self.seg_type[i]
 
     def _populate(self, rng, prims: Primitives, lamps: list) -> None:
-        road = self.road
-        edge = road.half_road + 0.25 + road.sidewalk_w  # outer edge of the sidewalk
-        inst = [0]
-
-        def car(x, lat, flip):
-            inst[0] += 1
-            px, py, yaw = self._frame(x, lat)
-            yaw += np.pi if flip else 0.0
-            yaw += float(rng.normal(0, 0.03))
-            big = rng.random() < 0.12
-            length = float(rng.uniform(5.0, 6.5) if big else rng.uniform(3.9, 4.8))
-            width = float(rng.uniform(1.9, 2.1) if big else rng.uniform(1.7, 1.9))
-            body_h = float(rng.uniform(1.4, 1.9) if big else rng.uniform(0.6, 0.8))
-            var = float(rng.random())
-            c, s = np.cos(yaw), np.sin(yaw)
-            lab = LABELS["car"]
-            prims.add(BOX, (px, py, 0.17), (length / 2 - 0.35, width / 2 - 0.08, 0.17), yaw=yaw,
-                      material=MAT["car_dark"], variant=var, instance=inst[0], label=lab)
-            prims.add(BOX, (px, py, 0.34 + body_h / 2), (length / 2, width / 2, body_h / 2), yaw=yaw,
-                      material=MAT["car_paint"], variant=var, instance=inst[0], label=lab)
-            if not big or rng.random() < 0.5:
-                cab_l = length * float(rng.uniform(0.45, 0.6))
-                cab_h = float(rng.uniform(0.5, 0.65))
-                off = -length * float(rng.uniform(0.0, 0.1))
-                prims.add(BOX, (px + c * off, py + s * off, 0.34 + body_h + cab_h / 2),
-                          (cab_l / 2, width / 2 - 0.1, cab_h / 2), yaw=yaw,
-                          material=MAT["car_glass"], variant=var, instance=inst[0], label=lab)
-
-        def tree(px, py, big=1.0):
-            var = float(rng.random())
-            lab = LABELS["vegetation"]
-            if rng.random() < 0.3:  # conifer
-                r = float(rng.uniform(1.3, 2.4)) * big
-                h = float(rng.uniform(5.0, 9.0)) * big
-                prims.add(CYLINDER, (px, py, 0.0), (0.2 * big, 1.6, 0), material=MAT["bark"], variant=var, label=lab)
-                prims.add(CONE, (px, py, 1.0), (r, h, 0), material=MAT["foliage"], variant=var, label=lab)
-            else:
-                trunk_h = float(rng.uniform(1.8, 3.5)) * big
-                r = float(rng.uniform(1.5, 3.4)) * big
-                rz = r * float(rng.uniform(0.8, 1.3))
-                prims.add(CYLINDER, (px, py, 0.0), (float(rng.uniform(0.15, 0.3)) * big, trunk_h + rz * 0.5, 0),
-                          material=MAT["bark"], variant=var, label=lab)
-                prims.add(ELLIPSOID, (px, py, trunk_h + rz * 0.8), (r, r, rz), material=MAT["foliage"], variant=var, label=lab)
-
-        def building(x0, x1, side, setback, depth, height, mat="facade"):
-            xm = 0.5 * (x0 + x1)
-            lat = side * (edge + setback + depth / 2)
-            px, py, yaw = self._frame(xm, lat)
-            prims.add(BOX, (px, py, height / 2), ((x1 - x0) / 2, depth / 2, height / 2), yaw=yaw,
-                      material=MAT[mat], variant=float(rng.random()), label=LABELS["building"])
-
+        place = _Placer(self, rng, prims, lamps)
         for x0, x1, kind in zip(self.seg_x, self.seg_end, self.seg_type, strict=True):
-            for side in (-1, 1):
-                x = x0 + float(rng.uniform(0, 4))
-                while x < x1:
-                    if kind == URBAN:
-                        w = float(rng.uniform(10, 26))
-                        if rng.random() < 0.88:
-                            building(x, min(x + w, x1 + 8), side, float(rng.uniform(0, 1.5)),
-                                     float(rng.uniform(10, 18)), float(rng.uniform(9, 26)))
-                        x += w + float(rng.uniform(0, 4))
-                    elif kind == SUBURBAN:
-                        w = float(rng.uniform(8, 13))
-                        setback = float(rng.uniform(3.5, 9))
-                        if rng.random() < 0.8:
-                            building(x, x + w, side, setback, float(rng.uniform(8, 11)), float(rng.uniform(5, 8.5)))
-                        if rng.random() < 0.5:  # hedge or low wall on the property line
-                            px, py, yaw = self._frame(x + w / 2 + 1, side * (edge + 0.6))
-                            hedge = rng.random() < 0.6
-                            prims.add(BOX, (px, py, 0.6), ((w + 2) / 2, 0.35, 0.6 if hedge else 0.5), yaw=yaw,
-                                      material=MAT["hedge" if hedge else "wall"], variant=float(rng.random()),
-                                      label=LABELS["vegetation" if hedge else "wall"])
-                        if rng.random() < 0.6:
-                            px, py, _ = self._frame(x + float(rng.uniform(0, w)), side * (edge + float(rng.uniform(1.5, setback))))
-                            tree(px, py)
-                        x += w + float(rng.uniform(2, 7))
-                    else:
-                        step = float(rng.uniform(6, 16))
-                        if rng.random() < 0.45:
-                            px, py, _ = self._frame(x, side * (edge + float(rng.uniform(1.0, 30.0))))
-                            tree(px, py, big=float(rng.uniform(0.9, 1.4)))
-                        if rng.random() < 0.04:
-                            building(x, x + 14, side, float(rng.uniform(10, 30)), 10.0, float(rng.uniform(5, 9)), mat="wall")
-                        x += step
-            # Street furniture along both curbs.
-            x = x0 + float(rng.uniform(0, 10))
-            while x < x1:
-                for side in (-1, 1):
-                    lat = side * (road.half_road + 0.7)
-                    if kind == RURAL:
-                        if rng.random() < 0.5:
-                            px, py, _ = self._frame(x, side * (edge + 0.5))
-                            prims.add(CYLINDER, (px, py, 0.0), (0.14, 9.0, 0), material=MAT["bark"],
-                                      variant=float(rng.random()), label=LABELS["pole"])
-                    elif rng.random() < 0.7:
-                        px, py, yaw = self._frame(x, lat)
-                        prims.add(CYLINDER, (px, py, 0.0), (0.09, 7.0, 0), material=MAT["metal"], label=LABELS["pole"])
-                        hx, hy, _ = self._frame(x, lat - side * 1.3)
-                        prims.add(BOX, (hx, hy, 7.0), (0.3, 0.16, 0.08), yaw=yaw, material=MAT["lamp"], label=LABELS["pole"])
-                        lamps.append((hx, hy, 6.85))
-                    if rng.random() < 0.25:
-                        sx = x + float(rng.uniform(3, 10))
-                        px, py, yaw = self._frame(sx, lat + side * 0.4)
-                        prims.add(CYLINDER, (px, py, 0.0), (0.04, 2.4, 0), material=MAT["metal"], label=LABELS["sign"])
-                        prims.add(BOX, (px, py, 2.6), (0.03, 0.32, 0.32), yaw=yaw, material=MAT["sign"],
-                                  variant=float(rng.random()), label=LABELS["sign"])
-                    if kind == URBAN and rng.random() < 0.25:
-                        px, py, _ = self._frame(x + 5, side * (road.half_road + 0.25 + road.sidewalk_w * 0.6))
-                        tree(px, py, big=0.8)
-                x += float(rng.uniform(22, 34)) if kind != RURAL else 40.0
-            # Parked cars and stopped traffic (never in the ego lane).
-            for side in (-1, 1):
-                if road.parking_w > 0:
-                    x = x0 + float(rng.uniform(0, 6))
-                    while x < x1:
-                        if rng.random() < (0.65 if kind != RURAL else 0.15):
-                            car(x, side * (road.half_drive + road.parking_w / 2), flip=side > 0)
-                        x += float(rng.uniform(5.6, 8.0))
-            lanes = []
-            for k in range(road.lanes_per_dir):
-                lat = road.lane_w * (k + 0.5)
-                lanes.append((lat, True))
-                if k < road.lanes_per_dir - 1:
-                    lanes.append((-lat, False))
-            for lat, flip in lanes:
-                x = x0 + float(rng.uniform(5, 30))
-                while x < x1:
-                    if rng.random() < 0.55:
-                        car(x, lat + float(rng.normal(0, 0.15)), flip=flip)
-                    x += float(rng.uniform(14, 40))
+            place.roadside(x0, x1, kind)
+            place.furniture(x0, x1, kind)
+            place.traffic(x0, x1, kind)
 
     # --- ground ----------------------------------------------------------------------------
 
@@ -403,3 +278,154 @@ class DrivingWorld:
         """Lateral offset of a camera centre from the road centre line (metres, +left)."""
         x, y = pose[0, 3], pose[1, 3]
         return float(y - self.road.centre(x))
+
+
+class _Placer:
+    """Places the roadside objects of one world; every draw comes from ``rng`` in a fixed order."""
+
+    def __init__(self, world: DrivingWorld, rng, prims: Primitives, lamps: list):
+        self.world, self.rng, self.prims, self.lamps = world, rng, prims, lamps
+        self.road = world.road
+        self.edge = self.road.half_road + 0.25 + self.road.sidewalk_w  # outer edge of the sidewalk
+        self.inst = 0
+
+    def car(self, x, lat, flip):
+        """A car (chassis, body, usually a cabin) at road position x, lateral offset lat."""
+        rng, prims = self.rng, self.prims
+        self.inst += 1
+        px, py, yaw = self.world._frame(x, lat)
+        yaw += np.pi if flip else 0.0
+        yaw += float(rng.normal(0, 0.03))
+        big = rng.random() < 0.12
+        length = float(rng.uniform(5.0, 6.5) if big else rng.uniform(3.9, 4.8))
+        width = float(rng.uniform(1.9, 2.1) if big else rng.uniform(1.7, 1.9))
+        body_h = float(rng.uniform(1.4, 1.9) if big else rng.uniform(0.6, 0.8))
+        var = float(rng.random())
+        c, s = np.cos(yaw), np.sin(yaw)
+        lab = LABELS["car"]
+        prims.add(BOX, (px, py, 0.17), (length / 2 - 0.35, width / 2 - 0.08, 0.17), yaw=yaw,
+                  material=MAT["car_dark"], variant=var, instance=self.inst, label=lab)
+        prims.add(BOX, (px, py, 0.34 + body_h / 2), (length / 2, width / 2, body_h / 2), yaw=yaw,
+                  material=MAT["car_paint"], variant=var, instance=self.inst, label=lab)
+        if not big or rng.random() < 0.5:
+            cab_l = length * float(rng.uniform(0.45, 0.6))
+            cab_h = float(rng.uniform(0.5, 0.65))
+            off = -length * float(rng.uniform(0.0, 0.1))
+            prims.add(BOX, (px + c * off, py + s * off, 0.34 + body_h + cab_h / 2),
+                      (cab_l / 2, width / 2 - 0.1, cab_h / 2), yaw=yaw,
+                      material=MAT["car_glass"], variant=var, instance=self.inst, label=lab)
+
+    def tree(self, px, py, big=1.0):
+        """A conifer (30 %) or a broadleaf tree at world (px, py), sizes times ``big``."""
+        rng, prims = self.rng, self.prims
+        var = float(rng.random())
+        lab = LABELS["vegetation"]
+        if rng.random() < 0.3:  # conifer
+            r = float(rng.uniform(1.3, 2.4)) * big
+            h = float(rng.uniform(5.0, 9.0)) * big
+            prims.add(CYLINDER, (px, py, 0.0), (0.2 * big, 1.6, 0), material=MAT["bark"], variant=var, label=lab)
+            prims.add(CONE, (px, py, 1.0), (r, h, 0), material=MAT["foliage"], variant=var, label=lab)
+        else:
+            trunk_h = float(rng.uniform(1.8, 3.5)) * big
+            r = float(rng.uniform(1.5, 3.4)) * big
+            rz = r * float(rng.uniform(0.8, 1.3))
+            prims.add(CYLINDER, (px, py, 0.0), (float(rng.uniform(0.15, 0.3)) * big, trunk_h + rz * 0.5, 0),
+                      material=MAT["bark"], variant=var, label=lab)
+            prims.add(ELLIPSOID, (px, py, trunk_h + rz * 0.8), (r, r, rz), material=MAT["foliage"], variant=var, label=lab)
+
+    def building(self, x0, x1, side, setback, depth, height, mat="facade"):
+        """A facade box from road position x0 to x1 on ``side``, ``setback`` behind the sidewalk."""
+        rng, prims = self.rng, self.prims
+        xm = 0.5 * (x0 + x1)
+        lat = side * (self.edge + setback + depth / 2)
+        px, py, yaw = self.world._frame(xm, lat)
+        prims.add(BOX, (px, py, height / 2), ((x1 - x0) / 2, depth / 2, height / 2), yaw=yaw,
+                  material=MAT[mat], variant=float(rng.random()), label=LABELS["building"])
+
+    def roadside(self, x0, x1, kind) -> None:
+        """Buildings, hedges and trees on both sides of a stretch, by its kind."""
+        rng, prims = self.rng, self.prims
+        for side in (-1, 1):
+            x = x0 + float(rng.uniform(0, 4))
+            while x < x1:
+                if kind == URBAN:
+                    w = float(rng.uniform(10, 26))
+                    if rng.random() < 0.88:
+                        self.building(x, min(x + w, x1 + 8), side, float(rng.uniform(0, 1.5)),
+                                 float(rng.uniform(10, 18)), float(rng.uniform(9, 26)))
+                    x += w + float(rng.uniform(0, 4))
+                elif kind == SUBURBAN:
+                    w = float(rng.uniform(8, 13))
+                    setback = float(rng.uniform(3.5, 9))
+                    if rng.random() < 0.8:
+                        self.building(x, x + w, side, setback, float(rng.uniform(8, 11)), float(rng.uniform(5, 8.5)))
+                    if rng.random() < 0.5:  # hedge or low wall on the property line
+                        px, py, yaw = self.world._frame(x + w / 2 + 1, side * (self.edge + 0.6))
+                        hedge = rng.random() < 0.6
+                        prims.add(BOX, (px, py, 0.6), ((w + 2) / 2, 0.35, 0.6 if hedge else 0.5), yaw=yaw,
+                                  material=MAT["hedge" if hedge else "wall"], variant=float(rng.random()),
+                                  label=LABELS["vegetation" if hedge else "wall"])
+                    if rng.random() < 0.6:
+                        px, py, _ = self.world._frame(x + float(rng.uniform(0, w)), side * (self.edge + float(rng.uniform(1.5, setback))))
+                        self.tree(px, py)
+                    x += w + float(rng.uniform(2, 7))
+                else:
+                    step = float(rng.uniform(6, 16))
+                    if rng.random() < 0.45:
+                        px, py, _ = self.world._frame(x, side * (self.edge + float(rng.uniform(1.0, 30.0))))
+                        self.tree(px, py, big=float(rng.uniform(0.9, 1.4)))
+                    if rng.random() < 0.04:
+                        self.building(x, x + 14, side, float(rng.uniform(10, 30)), 10.0, float(rng.uniform(5, 9)), mat="wall")
+                    x += step
+
+    def furniture(self, x0, x1, kind) -> None:
+        """Street furniture along both curbs: lamps, utility poles, signs, urban curb trees."""
+        rng, prims = self.rng, self.prims
+        x = x0 + float(rng.uniform(0, 10))
+        while x < x1:
+            for side in (-1, 1):
+                lat = side * (self.road.half_road + 0.7)
+                if kind == RURAL:
+                    if rng.random() < 0.5:
+                        px, py, _ = self.world._frame(x, side * (self.edge + 0.5))
+                        prims.add(CYLINDER, (px, py, 0.0), (0.14, 9.0, 0), material=MAT["bark"],
+                                  variant=float(rng.random()), label=LABELS["pole"])
+                elif rng.random() < 0.7:
+                    px, py, yaw = self.world._frame(x, lat)
+                    prims.add(CYLINDER, (px, py, 0.0), (0.09, 7.0, 0), material=MAT["metal"], label=LABELS["pole"])
+                    hx, hy, _ = self.world._frame(x, lat - side * 1.3)
+                    prims.add(BOX, (hx, hy, 7.0), (0.3, 0.16, 0.08), yaw=yaw, material=MAT["lamp"], label=LABELS["pole"])
+                    self.lamps.append((hx, hy, 6.85))
+                if rng.random() < 0.25:
+                    sx = x + float(rng.uniform(3, 10))
+                    px, py, yaw = self.world._frame(sx, lat + side * 0.4)
+                    prims.add(CYLINDER, (px, py, 0.0), (0.04, 2.4, 0), material=MAT["metal"], label=LABELS["sign"])
+                    prims.add(BOX, (px, py, 2.6), (0.03, 0.32, 0.32), yaw=yaw, material=MAT["sign"],
+                              variant=float(rng.random()), label=LABELS["sign"])
+                if kind == URBAN and rng.random() < 0.25:
+                    px, py, _ = self.world._frame(x + 5, side * (self.road.half_road + 0.25 + self.road.sidewalk_w * 0.6))
+                    self.tree(px, py, big=0.8)
+            x += float(rng.uniform(22, 34)) if kind != RURAL else 40.0
+
+    def traffic(self, x0, x1, kind) -> None:
+        """Parked cars and stopped traffic (never in the ego lane)."""
+        rng = self.rng
+        for side in (-1, 1):
+            if self.road.parking_w > 0:
+                x = x0 + float(rng.uniform(0, 6))
+                while x < x1:
+                    if rng.random() < (0.65 if kind != RURAL else 0.15):
+                        self.car(x, side * (self.road.half_drive + self.road.parking_w / 2), flip=side > 0)
+                    x += float(rng.uniform(5.6, 8.0))
+        lanes = []
+        for k in range(self.road.lanes_per_dir):
+            lat = self.road.lane_w * (k + 0.5)
+            lanes.append((lat, True))
+            if k < self.road.lanes_per_dir - 1:
+                lanes.append((-lat, False))
+        for lat, flip in lanes:
+            x = x0 + float(rng.uniform(5, 30))
+            while x < x1:
+                if rng.random() < 0.55:
+                    self.car(x, lat + float(rng.normal(0, 0.15)), flip=flip)
+                x += float(rng.uniform(14, 40))
