@@ -152,81 +152,98 @@ def depth_table(cfg) -> pd.DataFrame:
     native-resolution ground truth (``gt="native"``), the scaled disparity resized bilinearly
     to it and inverted, as Monodepth2's evaluate_depth.py does.
     """
-    import json
-
-    import numpy as np
-
     from dsdtool.cache import FeatureCache
-    from dsdtool.errors import CacheError, DatasetError
+    from dsdtool.errors import CacheError
     from dsdtool.metrics.depth import DepthAccumulator
-    from dsdtool.models.monodepth2 import disp_to_depth, disp_to_native_depth
 
     opts, scaling = _depth_options(cfg)
     acc = DepthAccumulator(options=opts)
-    rows, skipped = [], []
     with FeatureCache.open(cfg.cache) as cache:
         a = cache.attrs
-        if cfg.gt == "cache":
-            if not cache.has_gt:
-                raise CacheError(f"{cfg.cache}: no ground truth in this cache ({a.get('dataset')}/{a.get('split')}); "
-                                 "evaluate a split with depth ground truth, or use --gt native --gt-root DIR")
-            gt_label = f"cache {cache.height}x{cache.width} ({a.get('gt_resize', '')}); {a.get('gt_source', '')}".strip()
-            gt_source = None
-        else:
-            from dsdtool.data import open_dataset
-            from dsdtool.data.base import coerce_options
-
-            split_ref = a.get("split_ref", a.get("split")) or None
-            overrides = coerce_options(a["dataset"], dict(cfg.dataset_options)) if cfg.dataset_options else {}
-            options = {**json.loads(a.get("dataset_options", "{}") or "{}"), **overrides}
-            ds = open_dataset(a["dataset"], cfg.gt_root, None if split_ref == "all" else split_ref, **options)
-            index = {k: i for i, k in enumerate(ds.keys)}
-            absent = [k for k in cache.keys if k not in index]
-            if absent:
-                raise DatasetError(f"{cfg.gt_root}: {len(absent)} cached keys are not in {a['dataset']} split {split_ref} "
-                                   f"(first {absent[0]!r}); pass the root the cache was extracted from")
-            gt_source = (ds, index)
-            gt_label = "native resolution (disparity resized bilinearly, Monodepth2 order)"
-        for idx, disp in cache.iter_batches("disp", 32):
-            gts = cache.read("gt_depth", slice(int(idx[0]), int(idx[-1]) + 1)) if gt_source is None else None
-            for j, i in enumerate(idx):
-                key = cache.keys[int(i)]
-                d = disp[j, 0]
-                if gt_source is None:
-                    gt = gts[j, 0]
-                    pred = disp_to_depth(d)[1]
-                else:
-                    ds, index = gt_source
-                    sample = ds[index[key]]
-                    if sample.depth_m is None:
-                        skipped.append(key)
-                        continue
-                    gt = sample.depth_m
-                    pred = disp_to_native_depth(d, gt.shape)
-                try:
-                    m = acc.update(gt, pred)
-                except ValueError as exc:
-                    if "no valid ground-truth pixel" not in str(exc):
-                        raise
-                    skipped.append(key)
-                    continue
-                rows.append({"key": key, **m, "scale": acc.ratios[-1]})
+        gt_source, gt_label = _gt_source(cache, cfg)
+        rows, skipped = _depth_rows(cache, gt_source, acc)
         if skipped:
             log.warning("%s: %d images without valid ground truth were skipped (first %s)", cfg.cache, len(skipped), skipped[0])
         if not rows:
             raise CacheError(f"{cfg.cache}: no image has valid ground truth in ({cfg.min_depth}, {cfg.max_depth}) m; check --min-depth/--max-depth")
-        mean = {"key": "mean", **acc.compute(), "scale": float(np.median(acc.ratios))}
-        df = pd.DataFrame([*rows, mean])
-        df.insert(0, "split", a.get("split"))
-        df.insert(0, "dataset", a.get("dataset"))
-        df["scaling"] = scaling
-        df["gt"] = gt_label
-        df["crop"] = cfg.crop or "none"
-        df["min_depth"] = cfg.min_depth
-        df["max_depth"] = cfg.max_depth
-        df["model_sha256"] = a.get("model_sha256")
-        if len(acc.ratios) > 1 and cfg.scaling == "median":
-            log.info("scaling ratios | med: %.3f | std: %.3f", np.median(acc.ratios), np.std(np.asarray(acc.ratios) / np.median(acc.ratios)))
+        return _depth_frame(rows, acc, a, cfg, scaling, gt_label)
+
+
+def _gt_source(cache, cfg) -> tuple[tuple | None, str]:
+    """(None for the cached ground truth, else (dataset, key -> index)) and the ``gt`` column's text."""
+    import json
+
+    from dsdtool.errors import CacheError, DatasetError
+
+    a = cache.attrs
+    if cfg.gt == "cache":
+        if not cache.has_gt:
+            raise CacheError(f"{cfg.cache}: no ground truth in this cache ({a.get('dataset')}/{a.get('split')}); "
+                             "evaluate a split with depth ground truth, or use --gt native --gt-root DIR")
+        return None, f"cache {cache.height}x{cache.width} ({a.get('gt_resize', '')}); {a.get('gt_source', '')}".strip()
+    from dsdtool.data import open_dataset
+    from dsdtool.data.base import coerce_options
+
+    split_ref = a.get("split_ref", a.get("split")) or None
+    overrides = coerce_options(a["dataset"], dict(cfg.dataset_options)) if cfg.dataset_options else {}
+    options = {**json.loads(a.get("dataset_options", "{}") or "{}"), **overrides}
+    ds = open_dataset(a["dataset"], cfg.gt_root, None if split_ref == "all" else split_ref, **options)
+    index = {k: i for i, k in enumerate(ds.keys)}
+    absent = [k for k in cache.keys if k not in index]
+    if absent:
+        raise DatasetError(f"{cfg.gt_root}: {len(absent)} cached keys are not in {a['dataset']} split {split_ref} "
+                           f"(first {absent[0]!r}); pass the root the cache was extracted from")
+    return (ds, index), "native resolution (disparity resized bilinearly, Monodepth2 order)"
+
+
+def _depth_rows(cache, gt_source: tuple | None, acc) -> tuple[list[dict], list[str]]:
+    """Per-image metric rows (accumulated into ``acc``) and the keys skipped for lack of valid GT."""
+    from dsdtool.models.monodepth2 import disp_to_depth, disp_to_native_depth
+
+    rows, skipped = [], []
+    for idx, disp in cache.iter_batches("disp", 32):
+        gts = cache.read("gt_depth", slice(int(idx[0]), int(idx[-1]) + 1)) if gt_source is None else None
+        for j, i in enumerate(idx):
+            key = cache.keys[int(i)]
+            d = disp[j, 0]
+            if gt_source is None:
+                gt = gts[j, 0]
+                pred = disp_to_depth(d)[1]
+            else:
+                ds, index = gt_source
+                sample = ds[index[key]]
+                if sample.depth_m is None:
+                    skipped.append(key)
+                    continue
+                gt = sample.depth_m
+                pred = disp_to_native_depth(d, gt.shape)
+            try:
+                m = acc.update(gt, pred)
+            except ValueError as exc:
+                if "no valid ground-truth pixel" not in str(exc):
+                    raise
+                skipped.append(key)
+                continue
+            rows.append({"key": key, **m, "scale": acc.ratios[-1]})
+    return rows, skipped
+
+
+def _depth_frame(rows: list[dict], acc, a, cfg, scaling: str, gt_label: str) -> pd.DataFrame:
+    """The rows plus the mean row, with the cache's and the evaluation's columns (DEPTH_CSV_COLUMNS)."""
+    import numpy as np
+
+    mean = {"key": "mean", **acc.compute(), "scale": float(np.median(acc.ratios))}
+    df = pd.DataFrame([*rows, mean])
+    df.insert(0, "split", a.get("split"))
+    df.insert(0, "dataset", a.get("dataset"))
+    df["scaling"] = scaling
+    df["gt"] = gt_label
+    df["crop"] = cfg.crop or "none"
+    df["min_depth"] = cfg.min_depth
+    df["max_depth"] = cfg.max_depth
+    df["model_sha256"] = a.get("model_sha256")
+    if len(acc.ratios) > 1 and cfg.scaling == "median":
+        log.info("scaling ratios | med: %.3f | std: %.3f", np.median(acc.ratios), np.std(np.asarray(acc.ratios) / np.median(acc.ratios)))
     return df[list(DEPTH_CSV_COLUMNS)]
 
 
