@@ -105,6 +105,7 @@ MANIFEST_NAME = "dsdtool_corrupt.json"
 INDEX_NAME = "corruptions.csv"
 SPLITS_DIR = "splits"
 MANIFEST_SCHEMA = 1
+_CONFIG_ASIDE = "dsdtool_corrupt_config.json"  # the config's name where the dataset has its own config.json
 _SAVE_EVERY_S = 5.0
 
 
@@ -324,8 +325,6 @@ def _verify(t: _Target, name: str, keys: list[str], options: dict) -> None:
             "point at absolute paths of the source, so the corrupted images would not be read"
         )
 
-
-_CONFIG_ASIDE = "dsdtool_corrupt_config.json"  # the config's name where the dataset has its own config.json
 
 
 def corrupt_dataset(cfg: DatasetsCorruptConfig, *, quiet: bool = False) -> CorruptResult:
