@@ -20,15 +20,9 @@ import numpy as np
 import pandas as pd
 
 from dsdtool.errors import DsdError
-from dsdtool.report.tables import (
-    LOWER_IS_BETTER,
-    METHOD_ORDER,
-    OOD_COLUMNS,
-    _marks,
-    _wrap,
-    markdown_grid,
-    pair_name,
-)
+from dsdtool.report.columns import LOWER_IS_BETTER, METHOD_ORDER, OOD_COLUMNS
+from dsdtool.report.markdown import best_marks, markdown_grid, wrap_mark
+from dsdtool.report.tables import pair_name
 
 log = logging.getLogger(__name__)
 
@@ -90,7 +84,7 @@ def run_seeds(out: Path, seeds: list[int], size: str, world: str = "driving", qu
 def _grid(labels: list[str], cells: list[list[float | None]], stds: list[list[float]] | None = None) -> str:
     """Markdown table of METRICS columns with best/second marks per column (on the means)."""
     vals = np.array([[np.nan if v is None else v for v in row] for row in cells], dtype=float)
-    marks = [_marks(vals[:, j], m in LOWER_IS_BETTER) for j, m in enumerate(METRICS)]
+    marks = [best_marks(vals[:, j], m in LOWER_IS_BETTER) for j, m in enumerate(METRICS)]
     rows = []
     for i, label in enumerate(labels):
         row = [label]
@@ -99,7 +93,7 @@ def _grid(labels: list[str], cells: list[list[float | None]], stds: list[list[fl
                 row.append("n/a")
                 continue
             text = f"{vals[i, j]:.2f}" if stds is None else f"{vals[i, j]:.1f} ± {stds[i][j]:.1f}"
-            row.append(_wrap(text, marks[j][i]))
+            row.append(wrap_mark(text, marks[j][i]))
         rows.append(row)
     header = ["", *(f"{m}{'↓' if m in LOWER_IS_BETTER else '↑'}" for m in METRICS)]
     return markdown_grid(header, rows, ["l"] + ["r"] * len(METRICS))

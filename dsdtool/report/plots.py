@@ -19,12 +19,10 @@ import pandas as pd
 from dsdtool.configio import write_config
 from dsdtool.errors import ConfigError, ScoresError
 from dsdtool.progress import track
+from dsdtool.report.columns import LOWER_IS_BETTER, METHOD_ORDER, OOD_COLUMNS
 from dsdtool.report.figures import colour, new_figure, save_png
 from dsdtool.report.staging import StagedFolder
 from dsdtool.report.tables import (
-    LOWER_IS_BETTER,
-    METHOD_ORDER,
-    OOD_COLUMNS,
     RowSpec,
     check_both_classes,
     check_report_common,

@@ -1,8 +1,9 @@
 """Report tables: per-layer (Table S1) and per-method (Table S2) OOD tables, metric-CSV tables.
 
-This module owns the table column names and their order. The table functions return
-fractions (as the metrics API does); the files written by :func:`write_tables` hold
-percentages for the OOD and fraction columns, as the seeds print them (docs/report.md).
+The column names and their order are :mod:`dsdtool.report.columns`, their Markdown
+:mod:`dsdtool.report.markdown`. The table functions return fractions (as the metrics API
+does); the files written by :func:`write_tables` hold percentages for the OOD and fraction
+columns, as the seeds print them (docs/report.md).
 
 Rows of the per-layer table are the I2I variants ``X{i}-{aggregate}`` (i = 0..4) of detector
 ``i2i``; rows of the per-method table are ``ts, lr, ssd, vae, i2i`` (the Table S2 order), then
@@ -13,7 +14,6 @@ from __future__ import annotations
 
 import dataclasses
 import logging
-import math
 import re
 import zlib
 from collections import defaultdict
@@ -26,11 +26,19 @@ import pandas as pd
 from dsdtool.configio import write_config
 from dsdtool.errors import ConfigError, ScoresError
 from dsdtool.evaluate import ood_table
-from dsdtool.metrics.depth import DEPTH_KEYS
-from dsdtool.metrics.ood import OOD_KEYS
-from dsdtool.metrics.stereo import STEREO_KEYS
 from dsdtool.progress import track
 from dsdtool.report.bootstrap import bootstrap_ood_metrics
+from dsdtool.report.columns import (
+    KIND_METRICS,
+    LAYERS,
+    METHOD_ORDER,
+    METRIC_KEY,
+    OOD_COLUMNS,
+    ci_columns,
+    metric_format,
+    std_column,
+)
+from dsdtool.report.markdown import metric_markdown, ood_markdown
 from dsdtool.report.staging import StagedFolder
 from dsdtool.scores import read_scores, select
 
@@ -95,27 +103,11 @@ class ReportTablesConfig:
 
 log = logging.getLogger(__name__)
 
-# --- column names and order -----------------------------------------------------------------
+# --- names -------------------------------------------------------------------------------------
 
-OOD_COLUMNS = ("FPR", "DTERR", "AUROC", "AUIN", "AUOUT")  # Table S1 / S2 headers
-METRIC_KEY = dict(zip(OOD_COLUMNS, OOD_KEYS, strict=True))  # FPR -> FPR95, DTERR -> DERR
-LOWER_IS_BETTER = frozenset({"FPR", "DTERR"})
-ROW_COLUMNS = ("id", "ood", "row", "detector", "variant", "n_id", "n_ood")
-LAYERS = tuple(f"X{i}" for i in range(5))
-METHOD_ORDER = ("ts", "lr", "ssd", "vae", "i2i")  # Table S2: [29], [35], [32], [33], ours
 I2I = "i2i"
 # The variant a per-method row shows when a detector writes several (override with --variant).
 DEFAULT_VARIANTS = {"ssd": "contrastive"}  # SSD's own method; "pooled" is an ablation
-
-
-def ci_columns(col: str) -> tuple[str, str]:
-    """Names of the lower / upper bootstrap-interval columns of metric ``col``."""
-    return f"{col}_lo", f"{col}_hi"
-
-
-def std_column(col: str) -> str:
-    """Name of the std-over-runs column of metric ``col``."""
-    return f"{col}_std"
 
 
 def i2i_variant(layer: int, aggregate: str) -> str:
@@ -349,43 +341,11 @@ def runs_table(tables: list[pd.DataFrame], sources: list) -> pd.DataFrame:
 
 # --- metric CSV tables (depth, stereo, scale) --------------------------------------------------
 
-# name -> (kind, lower_is_better); "fraction" columns are shown as %, the others as is.
-METRIC_FORMATS: dict[str, tuple[str, bool]] = {
-    **{k: ("error", True) for k in ("abs_rel", "sq_rel", "rmse", "rmse_log", "log10", "silog")},
-    **{k: ("fraction", False) for k in ("a1", "a2", "a3")},
-    "EPE": ("error", True),
-    **{k: ("fraction", True) for k in ("D1", "D1_bg", "D1_fg", "Thres1", "Thres2", "Thres3")},
-    "density": ("fraction", False),  # stereo: valid predictions / ground-truth pixels
-    "scale_err_median": ("error", True),  # uav: median |scale / GT-median scale - 1|
-}
-KIND_METRICS: dict[str, tuple[str, ...]] = {
-    "depth": (*DEPTH_KEYS, "log10", "silog"),
-    "stereo": (*STEREO_KEYS, "D1_bg", "D1_fg", "density"),
-    "scale": (*DEPTH_KEYS, "scale_err_median"),
-}
-# Timing columns count as metrics of every kind: *_ms (t_match_ms, mean_ms, p90_ms) and
-# seconds named runtime_s / time_s / t_<stage>_s.
-TIME_MS_PATTERN = re.compile(r"^\w+_ms$")
-TIME_S_PATTERN = re.compile(r"^(?:runtime|time|t_\w+|\w+_time)_s$")
 KIND_SOURCES = {
     "depth": "`dsdtool eval depth --out` (depth_metrics.csv)",
     "stereo": "`dsdtool eval stereo --out` (stereo_metrics.csv)",
     "scale": "`dsdtool uav eval --out` (metrics.csv, timing.csv)",
 }
-# Best / second best are marked within the groups of these columns (those present).
-MARK_GROUP_COLUMNS = ("dataset", "split", "sequence", "stage")
-DECIMALS = {"fraction": 2, "error": 4, "time_ms": 1, "time_s": 4}
-
-
-def metric_format(column: str, kind: str) -> tuple[str, bool] | None:
-    """(format kind, lower is better) of a metric column of a ``kind`` table; None if not one."""
-    if column in KIND_METRICS[kind]:
-        return METRIC_FORMATS[column]
-    if TIME_MS_PATTERN.match(str(column)):
-        return ("time_ms", True)
-    if TIME_S_PATTERN.match(str(column)):
-        return ("time_s", True)
-    return None
 
 
 def summary_rows(df: pd.DataFrame) -> pd.DataFrame:
@@ -483,146 +443,6 @@ def metric_tables(paths, kind: str) -> list[tuple[str, pd.DataFrame]]:
         stems.add(stem)
         out.append((stem, metric_csv_table(group, kind)))
     return out
-
-
-# --- formatting ------------------------------------------------------------------------------
-
-
-def _marks(values: np.ndarray, lower_better: bool) -> list[str | None]:
-    """'best' / 'second' per value (ties share a mark); best needs 2 rows, second needs 3."""
-    ok = np.isfinite(values)
-    out: list[str | None] = [None] * len(values)
-    if ok.sum() < 2:
-        return out
-    distinct = np.unique(values[ok])
-    if not lower_better:
-        distinct = distinct[::-1]
-    for i, v in enumerate(values):
-        if ok[i] and v == distinct[0]:
-            out[i] = "best"
-        elif ok[i] and ok.sum() >= 3 and len(distinct) > 1 and v == distinct[1]:
-            out[i] = "second"
-    return out
-
-
-def _wrap(text: str, mark: str | None) -> str:
-    if mark == "best":
-        return f"**{text}**"
-    if mark == "second":
-        return f"<ins>{text}</ins>"
-    return text
-
-
-def _md_escape(text: str) -> str:
-    return str(text).replace("|", "\\|")
-
-
-def markdown_grid(headers: list[str], rows: list[list[str]], align: list[str]) -> str:
-    """A pipe table; ``align`` holds 'l' or 'r' per column."""
-    rule = ["---:" if a == "r" else "---" for a in align]
-    lines = ["| " + " | ".join(map(_md_escape, headers)) + " |", "| " + " | ".join(rule) + " |"]
-    lines += ["| " + " | ".join(map(_md_escape, r)) + " |" for r in rows]
-    return "\n".join(lines)
-
-
-def _pct(v: float) -> float:
-    return round(100.0 * v, 2)
-
-
-def ood_markdown(table: pd.DataFrame, *, title: str, label_header: str, show_variant: bool) -> str:
-    """Markdown of one pair's OOD table: %, 2 decimals, best **bold**, second <ins>underlined</ins>."""
-    arrows = {c: ("↓" if c in LOWER_IS_BETTER else "↑") for c in OOD_COLUMNS}
-    headers = [label_header] + (["variant"] if show_variant else []) + [c + arrows[c] for c in OOD_COLUMNS]
-    shown = {c: np.array([_pct(v) for v in table[c]]) for c in OOD_COLUMNS}
-    marks = {c: _marks(shown[c], c in LOWER_IS_BETTER) for c in OOD_COLUMNS}
-    boot = ci_columns("FPR")[0] in table.columns
-    runs = std_column("FPR") in table.columns
-    body = []
-    for i, r in enumerate(table.itertuples(index=False)):
-        cells = [r.row] + ([r.variant] if show_variant else [])
-        for c in OOD_COLUMNS:
-            text = _wrap(f"{shown[c][i]:.2f}", marks[c][i])
-            if boot:
-                lo, hi = table[ci_columns(c)[0]].iloc[i], table[ci_columns(c)[1]].iloc[i]
-                text += f" [{100 * lo:.2f}, {100 * hi:.2f}]"
-            if runs:
-                sd = table[std_column(c)].iloc[i]
-                text += f" ± {100 * sd:.2f}"
-            cells.append(text)
-        body.append(cells)
-    grid = markdown_grid(headers, body, ["l"] * (len(headers) - len(OOD_COLUMNS)) + ["r"] * len(OOD_COLUMNS))
-    n_id = sorted(set(table["n_id"]))
-    n_ood = sorted(set(table["n_ood"]))
-    notes = [f"Values in %. FPR = FPR at 95 % TPR, DTERR = detection error (convention "
-             f"{table['convention'].iloc[0]}). Best **bold**, second best <ins>underlined</ins> "
-             "(↓ lower is better, ↑ higher)."]
-    notes.append(f"n_id = {', '.join(map(str, n_id))}; n_ood = {', '.join(map(str, n_ood))}.")
-    if boot:
-        notes.append(f"[lo, hi]: {100 * table['ci'].iloc[0]:.0f} % percentile bootstrap interval, "
-                     f"{int(table['n_boot'].iloc[0])} resamples of ID and OOD scores apart.")
-    if runs:
-        notes.append(f"Mean ± sample std over {int(table['n_runs'].iloc[0])} runs.")
-    return f"### {title}\n\n{grid}\n\n" + " ".join(notes) + "\n"
-
-
-def _fmt_plain(v) -> str:
-    """A non-metric cell: integers as integers, other numbers with 4 significant digits."""
-    if v is None:
-        return "–"
-    if isinstance(v, float | np.floating):
-        if not math.isfinite(v):
-            return "–"
-        return str(int(v)) if float(v).is_integer() and abs(v) < 1e15 else f"{v:.4g}"
-    return str(v)
-
-
-def metric_markdown(table: pd.DataFrame, kind: str, *, title: str) -> str:
-    """Markdown of a metric-CSV table: fractions in %, errors with 3 decimals, best marked."""
-    fmt = {c: metric_format(c, kind) for c in table.columns}
-    known = [c for c in table.columns if fmt[c] is not None]
-    groups = [c for c in MARK_GROUP_COLUMNS if c in table.columns]
-    marks: dict[str, list[str | None]] = {c: [None] * len(table) for c in known}
-    shown: dict[str, np.ndarray] = {}
-    decimals = DECIMALS
-    for c in known:
-        vals = table[c].to_numpy(dtype=float)
-        shown[c] = np.round(100 * vals if fmt[c][0] == "fraction" else vals, decimals[fmt[c][0]])
-    # Missing group cells (a column only some files have) form their own group.
-    keys = pd.Series(["|".join("" if pd.isna(v) else str(v) for v in row)
-                      for row in table[groups].itertuples(index=False, name=None)] if groups else [""] * len(table))
-    for g in keys.unique():
-        idx = np.flatnonzero((keys == g).to_numpy())
-        for c in known:
-            for i, m in zip(idx, _marks(shown[c][idx], fmt[c][1]), strict=True):
-                marks[c][i] = m
-    headers, align = [], []
-    for c in table.columns:
-        if c in known:
-            k, lower = fmt[c]
-            headers.append(f"{c}{' %' if k == 'fraction' else ''}{'↓' if lower else '↑'}")
-            align.append("r")
-        else:
-            headers.append(str(c))
-            align.append("r" if pd.api.types.is_numeric_dtype(table[c]) else "l")
-    body = []
-    for i in range(len(table)):
-        cells = []
-        for c in table.columns:
-            v = table[c].iloc[i]
-            if c in known:
-                s = shown[c][i]
-                text = f"{s:.{decimals[fmt[c][0]]}f}" if np.isfinite(s) else "–"
-                cells.append(_wrap(text, marks[c][i]))
-            elif str(c).endswith("sha256") and isinstance(v, str) and len(v) > 12:
-                cells.append(v[:12] + "…")  # a checksum: its head identifies it, the CSV keeps it whole
-            else:
-                cells.append(_fmt_plain(v))
-        body.append(cells)
-    note = "Fractions (a1..a3, D1, ThresK, density) in %; errors as computed (rmse in m, EPE in px); "
-    note += "*_ms in ms, *_s in s. "
-    note += "Best **bold**, second best <ins>underlined</ins>"
-    note += f" within each {'/'.join(groups)}." if groups else "."
-    return f"### {title}\n\n{markdown_grid(headers, body, align)}\n\n{note}\n"
 
 
 def to_percent(table: pd.DataFrame, kind: str = "ood") -> pd.DataFrame:

@@ -10,7 +10,8 @@ import pytest
 
 from dsdtool.metrics import CONVENTIONS, OOD_KEYS, ood_metrics
 from dsdtool.report.bootstrap import bootstrap_ood_metrics, group_counts, metrics_from_counts
-from dsdtool.report.tables import OOD_COLUMNS, ReportTablesConfig, method_table, write_tables
+from dsdtool.report.columns import OOD_COLUMNS
+from dsdtool.report.tables import ReportTablesConfig, method_table, write_tables
 from dsdtool.scores import read_scores
 from tests.report.conftest import FOG, ID_REF
 

@@ -10,11 +10,10 @@ import pytest
 from sklearn.metrics import average_precision_score, roc_auc_score
 
 from dsdtool.errors import ConfigError, ScoresError
+from dsdtool.report.columns import OOD_COLUMNS, ROW_COLUMNS
+from dsdtool.report.markdown import best_marks
 from dsdtool.report.tables import (
-    OOD_COLUMNS,
-    ROW_COLUMNS,
     ReportTablesConfig,
-    _marks,
     layer_table,
     method_table,
     metric_csv_table,
@@ -76,12 +75,12 @@ def test_method_rows_order_and_variant_choice(toy_scores):
 
 
 def test_marks_best_second_and_ties():
-    assert _marks(np.array([3.0, 1.0, 2.0]), lower_better=True) == [None, "best", "second"]
-    assert _marks(np.array([3.0, 1.0, 2.0]), lower_better=False) == ["best", None, "second"]
-    assert _marks(np.array([5.0, 5.0, 4.0, 1.0]), lower_better=False) == ["best", "best", "second", None]
-    assert _marks(np.array([1.0, 2.0]), lower_better=True) == ["best", None]  # no 2nd of two
-    assert _marks(np.array([1.0]), lower_better=True) == [None]
-    assert _marks(np.array([np.nan, 2.0, 1.0]), lower_better=True) == [None, None, "best"]
+    assert best_marks(np.array([3.0, 1.0, 2.0]), lower_better=True) == [None, "best", "second"]
+    assert best_marks(np.array([3.0, 1.0, 2.0]), lower_better=False) == ["best", None, "second"]
+    assert best_marks(np.array([5.0, 5.0, 4.0, 1.0]), lower_better=False) == ["best", "best", "second", None]
+    assert best_marks(np.array([1.0, 2.0]), lower_better=True) == ["best", None]  # no 2nd of two
+    assert best_marks(np.array([1.0]), lower_better=True) == [None]
+    assert best_marks(np.array([np.nan, 2.0, 1.0]), lower_better=True) == [None, None, "best"]
 
 
 def test_written_files_percent_and_markdown(hand_scores, tmp_path):
