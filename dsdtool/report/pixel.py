@@ -48,18 +48,18 @@ def read_uncertainty(paths):
 
 def pixel_markdown(table) -> str:
     """Markdown of the pixel-level table, one grid per split, marks within the split."""
-    from dsdtool.report.tables import _marks, _wrap, markdown_grid
+    from dsdtool.report.markdown import best_marks, markdown_grid, wrap_mark
 
     cols = [c for c in PIXEL_COLUMNS if c in table.columns]
     parts = []
     for (dataset, split), g in table.groupby(["dataset", "split"], sort=True):
         arrows = {c: "↓" if c.startswith("AUSE") else "↑" for c in cols}
         headers = ["detector", "map", *[c.replace("_", " ", 1) + arrows[c] for c in cols]]
-        marks = {c: _marks(g[c].to_numpy(dtype=float), c.startswith("AUSE")) for c in cols}
+        marks = {c: best_marks(g[c].to_numpy(dtype=float), c.startswith("AUSE")) for c in cols}
         body = []
         for i, (_, r) in enumerate(g.iterrows()):
             body.append([str(r["detector"]), str(r["variant"]),
-                         *[_wrap(f"{r[c]:.4f}", marks[c][i]) for c in cols]])
+                         *[wrap_mark(f"{r[c]:.4f}", marks[c][i]) for c in cols]])
         n = int(g["n_images"].max()) if "n_images" in g.columns else 0
         parts.append(f"### Pixel level: {dataset}:{split}\n\n"
                      + markdown_grid(headers, body, ["l", "l"] + ["r"] * len(cols))
