@@ -12,7 +12,8 @@ Stages (each resumable; a rerun with the same options reuses what is finished):
 7. ``score``     score every test split with every detector into ``scores.csv``;
 8. ``report``    tables (Table S1 per layer, Table S2 per method, depth) and plots.
 
-Everything lands under ``cfg.out``. The sizes of each preset are in :data:`PRESETS`.
+Everything lands under ``cfg.out``. The world, data and MDE numbers of each size are in
+:data:`PRESETS`; each detector's options per size are its class's ``presets``.
 """
 
 from __future__ import annotations
@@ -28,7 +29,7 @@ from pathlib import Path
 
 from dsdtool.configio import write_config
 from dsdtool.data.base import DatasetRef
-from dsdtool.detectors.base import DETECTORS, SEED_DETECTORS
+from dsdtool.detectors.base import DETECTORS, SEED_DETECTORS, get_detector
 from dsdtool.errors import ConfigError
 from dsdtool.features import LAYER_NAMES
 
@@ -42,7 +43,8 @@ class DemoConfig:
 
     size: ``small`` (default; 320x96 driving / 128x128 drone, CPU budget <= 10 min on 2 cores),
     ``paper`` (640x192 and the seed's epochs, for a machine with a GPU), ``tiny`` (seconds; the
-    test suite's smoke run). The per-size numbers live in ``dsdtool.demo.PRESETS``.
+    test suite's smoke run). The per-size numbers live in ``dsdtool.demo.PRESETS`` and in
+    each detector class's ``presets``.
     detectors: which detectors to run; the default is the seed's comparison (i2i and the four
     baselines of Table S2), ``imgdec``, ``post``, ``drop`` and ``log`` can be added (each costs
     minutes of CPU at size small). layers: the I2I inputs.
@@ -82,7 +84,8 @@ class DemoConfig:
 
 log = logging.getLogger(__name__)
 
-# Per size and world: how much data, what resolution, how long each model trains.
+# Per size and world: how much data, what resolution, how long the MDE trains. How long each
+# detector trains is its class's ``presets`` (e.g. ``VAEDetector.presets``; :func:`detector_preset`).
 # ``small`` is sized for <= 10 minutes on a 2-core CPU; ``paper`` uses 640x192 and the seed's
 # epochs (pix2pix: 100 + 100) for a machine with a GPU; ``tiny`` is the test suite's smoke run.
 PRESETS: dict[str, dict] = {
@@ -90,14 +93,6 @@ PRESETS: dict[str, dict] = {
         "frames": 24, "val_frames": 8, "test_frames": 8, "seq_frames": 8,
         "driving_hw": (64, 96), "drone_hw": (64, 64),
         "mde_epochs": 1, "mde_batch": 8, "mde_lr": 3e-4,
-        "i2i": {"epochs": 1, "decay_epochs": 0, "ngf": 8, "ndf": 8, "adapter_channels": 8, "batch_size": 8},
-        "vae": {"epochs": 1, "image_height": 16, "image_width": 32, "hidden": 32},
-        "lr": {"epochs": 1, "image_height": 16, "image_width": 16, "nz": 8, "ngf": 8, "steps": 2,
-               "importance_samples": 8, "sample_chunk": 8, "batch_size": 16},
-        "ssd": {"epochs": 1, "image_height": 32, "image_width": 64, "width": 8, "batch_size": 16},
-        "ts": {"epochs": 1, "step_epochs": 1, "batch_size": 8},
-        "imgdec": {"epochs": 1, "batch_size": 8}, "drop": {"epochs": 1, "batch_size": 8, "passes": 2},
-        "log": {"epochs": 1, "batch_size": 8},
         "fog_betas": (0.02, 0.08),
     },
     "small": {
@@ -105,27 +100,12 @@ PRESETS: dict[str, dict] = {
         "frames": 320, "val_frames": 32, "test_frames": 40, "seq_frames": 40,
         "driving_hw": (96, 320), "drone_hw": (128, 128),
         "mde_epochs": 2, "mde_batch": 8, "mde_lr": 1e-3, "mde_crop_width": 160,
-        # a few dozen steps per model: the learning rates of i2i (seed: 2e-4) and ts (reference:
-        # 1e-4) are raised so that they leave the start of training (docs/demo.md, measured)
-        "i2i": {"epochs": 2, "decay_epochs": 1, "lr": 1e-3, "ngf": 8, "ndf": 8, "adapter_channels": 8,
-                "batch_size": 8, "disp_scale": "auto"},
-        "vae": {"epochs": 8},
-        "lr": {"epochs": 8, "image_height": 16, "image_width": 16, "steps": 5, "importance_samples": 16,
-               "sample_chunk": 16},
-        "ssd": {"epochs": 3, "image_height": 32, "image_width": 96, "width": 16, "batch_size": 32},
-        "ts": {"epochs": 1, "step_epochs": 1, "batch_size": 8, "lr": 1e-3},
-        "imgdec": {"epochs": 2}, "drop": {"epochs": 2}, "log": {"epochs": 2},
         "fog_betas": (0.01, 0.04, 0.16),
     },
     "paper": {
         "frames": 4000, "val_frames": 400, "test_frames": 500, "seq_frames": 100,
         "driving_hw": (192, 640), "drone_hw": (384, 384),
         "mde_epochs": 20, "mde_batch": 12, "mde_lr": 1e-4,
-        "i2i": {"epochs": 200, "decay_epochs": 100, "disp_scale": "auto"},
-        "vae": {},
-        "lr": {"epochs": 100},
-        "ssd": {"epochs": 100},
-        "ts": {},
         "fog_betas": (0.01, 0.02, 0.04, 0.08, 0.16),
     },
 }
@@ -192,17 +172,25 @@ class _Stages:
         return result
 
 
+def detector_preset(name: str, size: str) -> dict:
+    """The options detector ``name`` trains with at demo size ``size`` (its class's ``presets``)."""
+    return get_detector(name).presets.get(size, {})
+
+
 def _detector_config(name: str, overrides: dict):
     """The detector's config dataclass with the preset's overrides applied."""
-    from dsdtool.detectors.base import get_detector
-
-    cls = get_detector(name)
-    base = cls().cfg
+    base = get_detector(name)().cfg
     fields = {f.name for f in dataclasses.fields(base)}
     unknown = sorted(set(overrides) - fields)
-    if unknown:  # a typo in PRESETS must not be dropped silently
+    if unknown:  # a typo in a preset must not be dropped silently
         raise ConfigError(f"demo preset for {name}: unknown option(s) {', '.join(unknown)}")
     return dataclasses.replace(base, **overrides)
+
+
+def _preset_record(size: str) -> dict:
+    """``OUT/preset.json``: the size's world, data and MDE numbers, then each detector's preset."""
+    presets = {name: get_detector(name).presets for name in DETECTORS}
+    return {"size": size, **PRESETS[size], **{n: p[size] for n, p in presets.items() if size in p}}
 
 
 def run_demo(cfg: DemoConfig, *, quiet: bool = False) -> dict:
@@ -210,7 +198,6 @@ def run_demo(cfg: DemoConfig, *, quiet: bool = False) -> dict:
     from dsdtool.cache import FeatureCache
     from dsdtool.data.synth.build import SynthConfig, synthesize
     from dsdtool.detectors.fitting import BaselineFitConfig, TrainI2IConfig, fit_baseline, train_i2i
-    from dsdtool.detectors.i2i import I2IConfig
     from dsdtool.evaluate import EvalDepthConfig, eval_depth
     from dsdtool.extract import ExtractConfig, extract
     from dsdtool.models.train_mde import TrainMDEConfig, train_mde
@@ -222,7 +209,7 @@ def run_demo(cfg: DemoConfig, *, quiet: bool = False) -> dict:
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
     write_config(cfg, out)
-    (out / "preset.json").write_text(json.dumps({"size": cfg.size, **p}, indent=2, default=list) + "\n")
+    (out / "preset.json").write_text(json.dumps(_preset_record(cfg.size), indent=2, default=list) + "\n")
     stages = _Stages(out)
     total = 8
     fmt = FORMAT[cfg.world]
@@ -291,29 +278,31 @@ def run_demo(cfg: DemoConfig, *, quiet: bool = False) -> dict:
     models = out / "models"
     detectors = [d for d in cfg.detectors]
     if "i2i" in detectors:
+        i2i_preset = detector_preset("i2i", cfg.size)
+
         def stage_i2i():
-            i2i_cfg = dataclasses.replace(I2IConfig(), **p["i2i"])
+            i2i_cfg = _detector_config("i2i", i2i_preset)
             res = train_i2i(TrainI2IConfig(
                 cache=caches["train"], out=models / "i2i", layers=tuple(cfg.layers), i2i=i2i_cfg,
                 val_cache=caches["val"], device=cfg.device, seed=cfg.seed), quiet=quiet)
             return json.loads(json.dumps(res, default=str))
 
         stages.run("i2i", stage_i2i, index=5, total=total, outputs=[models / "i2i"],
-                   key={"up": stages.fps["extract"], "i2i": p["i2i"], "layers": list(cfg.layers)})
+                   key={"up": stages.fps["extract"], "i2i": i2i_preset, "layers": list(cfg.layers)})
 
     baselines = [d for d in detectors if d != "i2i"]
 
     baseline_seconds = 0.0
     for name in baselines:
         def stage_baseline(name=name):
-            det_cfg = _detector_config(name, p.get(name, {}))
+            det_cfg = _detector_config(name, detector_preset(name, cfg.size))
             res = fit_baseline(BaselineFitConfig(
                 name=name, cache=caches["train"], out=models / name, detector=det_cfg,
                 val_cache=caches["val"], device=cfg.device, seed=cfg.seed), quiet=quiet)
             return json.loads(json.dumps(res, default=str))
 
         stages.run(f"baseline_{name}", stage_baseline, index=6, total=total, outputs=[models / name],
-                   key={"up": stages.fps["extract"], "detector": name, "preset": p.get(name, {})})
+                   key={"up": stages.fps["extract"], "detector": name, "preset": detector_preset(name, cfg.size)})
         baseline_seconds += stages.timings[f"baseline_{name}"]
     stages.timings["baselines"] = baseline_seconds
     stages.recorded["baselines"] = sum(stages.recorded[f"baseline_{n}"] for n in baselines)

@@ -176,7 +176,7 @@ def test_every_preset_builds_valid_configs(size, world):
     """A preset that only a GPU runs (paper) must not fail on a config error hours in."""
     import dataclasses
 
-    from dsdtool.demo import _detector_config
+    from dsdtool.demo import _detector_config, detector_preset
     from dsdtool.detectors.i2i import I2IConfig
     from dsdtool.models.train_mde import TrainMDEConfig
 
@@ -185,6 +185,6 @@ def test_every_preset_builds_valid_configs(size, world):
     crop = p.get("mde_crop_width")
     TrainMDEConfig(data=DatasetRef("kitti", "."), out=".", epochs=p["mde_epochs"], lr=p["mde_lr"], height=height,
                    width=width, batch_size=p["mde_batch"], crop_width=crop if crop and crop < width else None)
-    dataclasses.replace(I2IConfig(), **p["i2i"])
+    dataclasses.replace(I2IConfig(), **detector_preset("i2i", size))
     for name in ("vae", "lr", "ssd", "ts", "imgdec", "post", "drop", "log"):
-        _detector_config(name, p.get(name, {}))
+        _detector_config(name, detector_preset(name, size))

@@ -104,7 +104,8 @@ class Detector:
     Class attributes: ``name`` (registry key), ``config_cls`` (its config dataclass in
     dsdtool.config), ``has_maps`` (writes per-pixel maps), ``mde_bound`` (its scores depend on
     the MDE's outputs, so the cache's model sha256 must match the training cache's),
-    ``score_options`` (config fields that may be changed at score time).
+    ``score_options`` (config fields that may be changed at score time), ``presets`` (per
+    ``dsdtool demo --size``: config fields that differ from the defaults; none by default).
     """
 
     name: ClassVar[str] = ""
@@ -112,6 +113,7 @@ class Detector:
     has_maps: ClassVar[bool] = False
     mde_bound: ClassVar[bool] = True
     score_options: ClassVar[tuple[str, ...]] = ()
+    presets: ClassVar[dict[str, dict]] = {}
 
     def __init__(self, cfg=None):
         self.cfg = cfg if cfg is not None else self.config_cls()

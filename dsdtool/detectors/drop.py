@@ -22,6 +22,7 @@ image pairs are in a feature cache).
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import ClassVar
 
 import torch
 
@@ -79,6 +80,12 @@ class DropDetector(FeatureDecoderDetector):
     config_cls = DropConfig
     score_options = ("passes", "aggregations")
     map_name = "variance"
+
+    # The demo's options per size (``dsdtool demo --size``); fields of the config, defaults otherwise.
+    presets: ClassVar[dict[str, dict]] = {  # paper: the config's defaults
+        "tiny": {"epochs": 1, "batch_size": 8, "passes": 2},
+        "small": {"epochs": 2},
+    }
 
     def _targets(self) -> tuple[str, ...]:
         return ("disp",)

@@ -28,6 +28,7 @@ import copy
 import logging
 from dataclasses import dataclass
 from pathlib import Path
+from typing import ClassVar
 
 import numpy as np
 import torch
@@ -147,6 +148,16 @@ class I2IDetector(Detector):
     has_maps = True
     mde_bound = True
     score_options = ("test_mode", "aggregations")
+
+    # The demo's options per size (``dsdtool demo --size``); fields of the config, defaults otherwise.
+    presets: ClassVar[dict[str, dict]] = {
+        "tiny": {"epochs": 1, "decay_epochs": 0, "ngf": 8, "ndf": 8, "adapter_channels": 8, "batch_size": 8},
+        # a few dozen steps at size small: the learning rate (seed: 2e-4) is raised so that the
+        # I2I leaves the start of training (docs/demo.md, measured)
+        "small": {"epochs": 2, "decay_epochs": 1, "lr": 1e-3, "ngf": 8, "ndf": 8, "adapter_channels": 8,
+                  "batch_size": 8, "disp_scale": "auto"},
+        "paper": {"epochs": 200, "decay_epochs": 100, "disp_scale": "auto"},
+    }
 
     def __init__(self, cfg: I2IConfig | None = None, init_from: Path | None = None):
         super().__init__(cfg)

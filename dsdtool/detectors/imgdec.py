@@ -23,6 +23,7 @@ from __future__ import annotations
 import logging
 from dataclasses import dataclass
 from pathlib import Path
+from typing import ClassVar
 
 import numpy as np
 import torch
@@ -350,6 +351,12 @@ class ImgDecDetector(FeatureDecoderDetector):
     config_cls = ImgDecConfig
     score_options = ("aggregations",)
     map_name = "error"
+
+    # The demo's options per size (``dsdtool demo --size``); fields of the config, defaults otherwise.
+    presets: ClassVar[dict[str, dict]] = {  # paper: the config's defaults
+        "tiny": {"epochs": 1, "batch_size": 8},
+        "small": {"epochs": 2},
+    }
 
     def _extra_inputs(self) -> tuple[str, ...]:
         return ("X0",)

@@ -23,6 +23,7 @@ MDE's own features, so it measures the MDE encoder's view of the input.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import ClassVar
 
 import torch
 
@@ -95,6 +96,12 @@ class LogDetector(FeatureDecoderDetector):
     config_cls = LogConfig
     score_options = ("aggregations",)
     map_name = "b"
+
+    # The demo's options per size (``dsdtool demo --size``); fields of the config, defaults otherwise.
+    presets: ClassVar[dict[str, dict]] = {  # paper: the config's defaults
+        "tiny": {"epochs": 1, "batch_size": 8},
+        "small": {"epochs": 2},
+    }
 
     def _targets(self) -> tuple[str, ...]:
         return (self.cfg.target,)

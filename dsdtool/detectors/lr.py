@@ -29,6 +29,7 @@ import logging
 import math
 import time
 from dataclasses import dataclass
+from typing import ClassVar
 
 import numpy as np
 import torch
@@ -120,6 +121,15 @@ class LRDetector(Detector):
     config_cls = LRConfig
     mde_bound = False
     score_options = ("steps", "step_lr", "step_weight_decay", "importance_samples", "sample_chunk", "parallel_images")
+
+    # The demo's options per size (``dsdtool demo --size``); fields of the config, defaults otherwise.
+    presets: ClassVar[dict[str, dict]] = {
+        "tiny": {"epochs": 1, "image_height": 16, "image_width": 16, "nz": 8, "ngf": 8, "steps": 2,
+                 "importance_samples": 8, "sample_chunk": 8, "batch_size": 16},
+        "small": {"epochs": 8, "image_height": 16, "image_width": 16, "steps": 5, "importance_samples": 16,
+                  "sample_chunk": 16},
+        "paper": {"epochs": 100},
+    }
 
     def __init__(self, cfg: LRConfig | None = None):
         super().__init__(cfg)

@@ -21,6 +21,7 @@ from __future__ import annotations
 import logging
 import warnings
 from dataclasses import dataclass
+from typing import ClassVar
 
 import numpy as np
 import torch
@@ -155,6 +156,13 @@ class SSDDetector(Detector):
     config_cls = SSDConfig
     mde_bound = True
     score_options = ()
+
+    # The demo's options per size (``dsdtool demo --size``); fields of the config, defaults otherwise.
+    presets: ClassVar[dict[str, dict]] = {
+        "tiny": {"epochs": 1, "image_height": 32, "image_width": 64, "width": 8, "batch_size": 16},
+        "small": {"epochs": 3, "image_height": 32, "image_width": 96, "width": 16, "batch_size": 32},
+        "paper": {"epochs": 100},
+    }
 
     def __init__(self, cfg: SSDConfig | None = None):
         super().__init__(cfg)

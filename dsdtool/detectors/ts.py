@@ -19,6 +19,7 @@ needs, so the raw sigma is used.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import ClassVar
 
 import numpy as np
 import torch
@@ -72,6 +73,15 @@ class TSDetector(Detector):
     has_maps = True
     mde_bound = False  # scores read the image only; the teacher matters only when fitting
     score_options = ()
+
+    # The demo's options per size (``dsdtool demo --size``); fields of the config, defaults otherwise.
+    presets: ClassVar[dict[str, dict]] = {
+        "tiny": {"epochs": 1, "step_epochs": 1, "batch_size": 8},
+        # a few dozen steps at size small: the learning rate (reference: 1e-4) is raised so that
+        # the student leaves the start of training (docs/demo.md, measured)
+        "small": {"epochs": 1, "step_epochs": 1, "batch_size": 8, "lr": 1e-3},
+        "paper": {},
+    }
 
     def __init__(self, cfg: TSConfig | None = None):
         super().__init__(cfg)

@@ -14,6 +14,7 @@ Optional: Gamma-fit thresholds of the training scores (``gamma_thresholds``).
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import ClassVar
 
 import numpy as np
 import torch
@@ -76,6 +77,13 @@ class VAEDetector(Detector):
     config_cls = VAEConfig
     mde_bound = False  # reads the image only
     score_options = ()
+
+    # The demo's options per size (``dsdtool demo --size``); fields of the config, defaults otherwise.
+    presets: ClassVar[dict[str, dict]] = {
+        "tiny": {"epochs": 1, "image_height": 16, "image_width": 32, "hidden": 32},
+        "small": {"epochs": 8},
+        "paper": {},
+    }
 
     def __init__(self, cfg: VAEConfig | None = None):
         super().__init__(cfg)
