@@ -1,16 +1,17 @@
 """`dsdtool demo`: the whole seed-000 evaluation on the built-in synthetic data, one command.
 
-Stages (each resumable; a rerun with the same options reuses what is finished):
+Stages (:func:`demo_stages` declares them, :func:`run_stages` numbers, fingerprints, resumes
+and times them; a rerun with the same options reuses what is finished):
 
-1. ``data``      render the synthetic world in a real format (driving: KITTI raw; drone: Mid-Air)
-                 with an ID training/validation set and paired test splits per condition;
-2. ``mde``       train the Monodepth2-architecture depth network on the ID training split;
-3. ``extract``   cache X0..X4 and the disparity of every split to HDF5;
-4. ``depth``     depth metrics of every test split (the MDE degrades under the shifts);
-5. ``i2i``       one pix2pix I2I per layer (the seed method);
-6. ``baseline_<name>`` fit each baseline (vae, lr, ssd, ts, and any other detector asked for);
-7. ``score``     score every test split with every detector into ``scores.csv``;
-8. ``report``    tables (Table S1 per layer, Table S2 per method, depth) and plots.
+- ``data``      render the synthetic world in a real format (driving: KITTI raw; drone: Mid-Air)
+                with an ID training/validation set and paired test splits per condition;
+- ``mde``       train the Monodepth2-architecture depth network on the ID training split;
+- ``extract``   cache X0..X4 and the disparity of every split to HDF5;
+- ``depth``     depth metrics of every test split (the MDE degrades under the shifts);
+- ``i2i``       one pix2pix I2I per layer (the seed method), if asked for;
+- ``baseline_<name>`` one stage per other detector asked for (vae, lr, ssd, ts, ...);
+- ``score``     score every test split with every detector into ``scores.csv``;
+- ``report``    tables (Table S1 per layer, Table S2 per method, depth) and plots.
 
 Everything lands under ``cfg.out``. The world, data and MDE numbers of each size are in
 :data:`PRESETS`; each detector's options per size are its class's ``presets``.
@@ -24,8 +25,11 @@ import json
 import logging
 import shutil
 import time
-from dataclasses import dataclass
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from functools import partial
 from pathlib import Path
+from typing import Any
 
 from dsdtool.configio import write_config
 from dsdtool.data.base import DatasetRef
@@ -124,52 +128,119 @@ def _fingerprint(payload: dict) -> str:
     return hashlib.sha256(json.dumps(payload, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
 
-class _Stages:
-    """Markers under ``out/stages/`` so a rerun skips finished stages.
+def _jsonable(value):
+    """``value`` as it reads back from a stage marker (paths and the like become strings)."""
+    return json.loads(json.dumps(value, default=str))
 
-    A stage's fingerprint covers the options it uses and the fingerprints of the stages it
-    reads, so changing one detector's preset refits that detector only, and a retrained MDE
-    re-extracts every cache. A stage whose marker holds another fingerprint is stale: its
-    outputs and marker are removed before it runs again (a stage killed midway has no marker,
-    and keeps its partial outputs, which its own resume picks up).
+
+# --- the stage runner ------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Stage:
+    """One resumable step of the demo, as :func:`run_stages` runs it.
+
+    name: its marker (``OUT/stages/<name>.json``) and the key of its result and seconds.
+    run: the results of the earlier stages by name -> this stage's result (JSON-able, paths as
+    strings: it is stored in the marker and read back from there when the stage is reused).
+    reads: the stage whose fingerprint this one's covers (a name), or the stages whose
+    fingerprints it covers in that order (a tuple); every stage it takes results from reaches
+    it through these. options: the rest of what its fingerprint covers (JSON-able).
+    outputs: the files and folders it owns, removed when its marker is stale.
     """
 
-    def __init__(self, out: Path):
-        self.dir = out / "stages"
-        self.dir.mkdir(parents=True, exist_ok=True)
-        self.timings: dict[str, float] = {}  # this run (0 for a reused stage)
-        self.recorded: dict[str, float] = {}  # when each stage ran
-        self.fps: dict[str, str] = {}
+    name: str
+    run: Callable[[dict[str, Any]], Any]
+    reads: str | tuple[str, ...] = ()
+    options: dict = field(default_factory=dict)
+    outputs: tuple[Path, ...] = ()
 
-    def run(self, name: str, fn, *, index: int, total: int, key: dict, outputs=()):
-        fp = _fingerprint({"stage": name, **key})
-        self.fps[name] = fp
-        marker = self.dir / f"{name}.json"
-        if marker.is_file():
-            rec = json.loads(marker.read_text())
-            if rec.get("fingerprint") == fp:
-                log.info("demo stage %d/%d %s: done before, reused", index, total, name)
-                self.timings[name] = 0.0
-                self.recorded[name] = float(rec.get("seconds", 0.0))
-                return rec.get("result")
-            log.info("demo stage %d/%d %s: options changed since the last run; removing its outputs", index, total, name)
-            for path in map(Path, outputs):
-                if path.is_dir():
-                    shutil.rmtree(path)
-                elif path.exists():
-                    path.unlink()
-            marker.unlink()
-        log.info("demo stage %d/%d %s ...", index, total, name)
+    def upstream(self) -> tuple[str, ...]:
+        return (self.reads,) if isinstance(self.reads, str) else tuple(self.reads)
+
+    def fingerprint(self, fingerprints: dict[str, str]) -> str:
+        """16 hex digits of sha256 over the name, the options and the fingerprints it reads."""
+        if isinstance(self.reads, str):
+            up = {"up": fingerprints[self.reads]}
+        else:
+            up = {"up": [fingerprints[r] for r in self.reads]} if self.reads else {}
+        return _fingerprint({"stage": self.name, **up, **self.options})
+
+
+@dataclass
+class StageRun:
+    """What :func:`run_stages` did, per stage name in running order."""
+
+    results: dict[str, Any] = field(default_factory=dict)
+    fingerprints: dict[str, str] = field(default_factory=dict)
+    seconds: dict[str, float] = field(default_factory=dict)  # this run (0 for a reused stage)
+    seconds_when_run: dict[str, float] = field(default_factory=dict)  # the run that did it
+
+
+def _check_stages(stages: list[Stage]) -> None:
+    seen: set[str] = set()
+    for stage in stages:
+        if stage.name in seen:
+            raise ValueError(f"demo stages: {stage.name!r} is listed twice")
+        missing = [r for r in stage.upstream() if r not in seen]
+        if missing:
+            raise ValueError(f"demo stage {stage.name!r} reads {', '.join(missing)}, which does not run before it")
+        seen.add(stage.name)
+
+
+def _reusable(marker: Path, fp: str, stage: Stage, tag: str) -> dict | None:
+    """The marker's record if it holds ``fp``; a stale marker goes, with the stage's outputs."""
+    if not marker.is_file():
+        return None  # never run, or killed midway: its partial outputs stay for its own resume
+    rec = json.loads(marker.read_text())
+    if rec.get("fingerprint") == fp:
+        return rec
+    log.info("%s: options changed since the last run; removing its outputs", tag)
+    for path in map(Path, stage.outputs):
+        if path.is_dir():
+            shutil.rmtree(path)
+        elif path.exists():
+            path.unlink()
+    marker.unlink()
+    return None
+
+
+def run_stages(stages: list[Stage], out: Path) -> StageRun:
+    """Run ``stages`` in order with markers under ``out/stages/``; numbers, resumes and times them.
+
+    A stage's fingerprint covers its options and the fingerprints of the stages it reads, so a
+    changed option reruns that stage and every stage downstream of it, and nothing else. A stage
+    whose marker holds its fingerprint is reused (its result read back, 0 s this run).
+    """
+    _check_stages(stages)
+    marker_dir = Path(out) / "stages"
+    marker_dir.mkdir(parents=True, exist_ok=True)
+    run = StageRun()
+    for index, stage in enumerate(stages, 1):
+        fp = run.fingerprints[stage.name] = stage.fingerprint(run.fingerprints)
+        tag = f"demo stage {index}/{len(stages)} {stage.name}"
+        marker = marker_dir / f"{stage.name}.json"
+        rec = _reusable(marker, fp, stage, tag)
+        if rec is not None:
+            log.info("%s: done before, reused", tag)
+            run.results[stage.name], run.seconds[stage.name] = rec.get("result"), 0.0
+            run.seconds_when_run[stage.name] = float(rec.get("seconds", 0.0))
+            continue
+        log.info("%s ...", tag)
         t0 = time.perf_counter()
-        result = fn()
+        result = _jsonable(stage.run(run.results))  # what a later run reads back from the marker
         dt = time.perf_counter() - t0
-        self.timings[name] = self.recorded[name] = dt
         tmp = marker.with_suffix(".tmp")
         tmp.write_text(json.dumps({"fingerprint": fp, "seconds": round(dt, 2), "result": result},
                                   indent=2, default=str) + "\n")
         tmp.replace(marker)
-        log.info("demo stage %d/%d %s: %.1f s", index, total, name, dt)
-        return result
+        run.results[stage.name] = result
+        run.seconds[stage.name] = run.seconds_when_run[stage.name] = dt
+        log.info("%s: %.1f s", tag, dt)
+    return run
+
+
+# --- the demo's stages -----------------------------------------------------------------------
 
 
 def detector_preset(name: str, size: str) -> dict:
@@ -187,6 +258,205 @@ def _detector_config(name: str, overrides: dict):
     return dataclasses.replace(base, **overrides)
 
 
+@dataclass(frozen=True)
+class _Demo:
+    """What the stage functions of one demo share: its config and the paths it writes."""
+
+    cfg: DemoConfig
+    quiet: bool
+
+    @property
+    def preset(self) -> dict:
+        return PRESETS[self.cfg.size]
+
+    @property
+    def fmt(self) -> str:
+        return FORMAT[self.cfg.world]
+
+    @property
+    def out(self) -> Path:
+        return Path(self.cfg.out)
+
+    @property
+    def data_root(self) -> Path:
+        return self.out / "data" / f"{self.cfg.world}_{self.fmt}"
+
+    @property
+    def scores(self) -> Path:
+        return self.out / "scores.csv"
+
+
+def _test_splits(done: dict) -> list[str]:
+    return [s for s in done["data"]["splits"] if s.startswith("test_")]
+
+
+def _caches(done: dict) -> dict[str, Path]:
+    return {k: Path(v) for k, v in done["extract"].items()}
+
+
+def _refs(d: _Demo, done: dict) -> tuple[tuple, tuple, tuple]:
+    """(ID split, every OOD split, the OOD splits of the tables: not the fog sweep)."""
+    from dsdtool.cache import FeatureCache
+
+    ds_name = str(FeatureCache.open(_caches(done)["train"]).attrs.get("dataset", d.fmt))
+    ood_refs = tuple((ds_name, s) for s in _test_splits(done) if s != "test_clear")
+    return (ds_name, "test_clear"), ood_refs, tuple(r for r in ood_refs if not r[1].startswith("test_fog_b"))
+
+
+def _data(d: _Demo, done: dict) -> dict:
+    from dsdtool.data.synth.build import SynthConfig, synthesize
+
+    p, cfg = d.preset, d.cfg
+    height, width = p[f"{cfg.world}_hw"]
+    m = synthesize(SynthConfig(
+        out=d.data_root, world=cfg.world, fmt=d.fmt, frames=p["frames"], val_frames=p["val_frames"],
+        test_frames=p["test_frames"], seq_frames=p["seq_frames"], height=height, width=width,
+        conditions=CONDITIONS[cfg.world], fog_betas=tuple(p["fog_betas"]), stereo=False, seed=cfg.seed,
+        workers=cfg.workers, quiet=d.quiet))
+    return {"root": str(m["root"]), "splits": {k: str(v) for k, v in m["splits"].items()},
+            "frames": m.get("frames", {})}
+
+
+def _mde(d: _Demo, done: dict) -> dict:
+    from dsdtool.models.train_mde import TrainMDEConfig, train_mde
+
+    p, cfg, splits = d.preset, d.cfg, done["data"]["splits"]
+    height, width = p[f"{cfg.world}_hw"]
+    crop = p.get("mde_crop_width")  # driving only: the drone frames are narrower than the crop
+    res = train_mde(TrainMDEConfig(
+        data=DatasetRef(d.fmt, d.data_root, splits["train"]), out=d.out / "mde", val_split=splits["val"],
+        epochs=p["mde_epochs"], lr=p["mde_lr"], height=height, width=width, batch_size=p["mde_batch"],
+        crop_width=crop if crop and crop < width else None,
+        device=cfg.device, seed=cfg.seed, workers=0), quiet=d.quiet)
+    return res
+
+
+def _extract(d: _Demo, done: dict) -> dict[str, str]:
+    from dsdtool.extract import ExtractConfig, extract
+
+    splits = done["data"]["splits"]
+    written = {}
+    for name in ("train", "val", *_test_splits(done)):
+        path = extract(ExtractConfig(
+            data=DatasetRef(d.fmt, d.data_root, splits[name]), out=d.out / "cache", mde=d.out / "mde",
+            layers=tuple(d.cfg.layers), batch_size=16, device=d.cfg.device), quiet=d.quiet)
+        written[name] = str(path)
+    return written
+
+
+def _depth(d: _Demo, done: dict) -> list[str]:
+    from dsdtool.evaluate import EvalDepthConfig, eval_depth
+
+    caches, written = _caches(done), []
+    for name in _test_splits(done):
+        path = d.out / "depth" / f"{name}.csv"
+        eval_depth(EvalDepthConfig(cache=caches[name], out=path, scaling="none"))
+        written.append(str(path))
+    return written
+
+
+def _fit_i2i(d: _Demo, i2i_cfg, done: dict) -> list:
+    from dsdtool.detectors.fitting import TrainI2IConfig, train_i2i
+
+    caches = _caches(done)
+    res = train_i2i(TrainI2IConfig(
+        cache=caches["train"], out=d.out / "models" / "i2i", layers=tuple(d.cfg.layers), i2i=i2i_cfg,
+        val_cache=caches["val"], device=d.cfg.device, seed=d.cfg.seed), quiet=d.quiet)
+    return res
+
+
+def _fit_baseline(d: _Demo, name: str, det_cfg, done: dict) -> dict:
+    from dsdtool.detectors.fitting import BaselineFitConfig, fit_baseline
+
+    caches = _caches(done)
+    res = fit_baseline(BaselineFitConfig(
+        name=name, cache=caches["train"], out=d.out / "models" / name, detector=det_cfg,
+        val_cache=caches["val"], device=d.cfg.device, seed=d.cfg.seed), quiet=d.quiet)
+    return res
+
+
+def _score(d: _Demo, done: dict) -> dict:
+    from dsdtool.scoring import ScoreConfig, run_score
+
+    caches, timing = _caches(done), {}
+    for det in d.cfg.detectors:
+        for name in ("val", *_test_splits(done)):
+            maps = d.out / "maps" / name if det == "i2i" and name in ("test_clear", "test_fog") else None
+            res = run_score(ScoreConfig(
+                cache=caches[name], detector=det, model=d.out / "models" / det, out=d.scores, maps=maps,
+                device=d.cfg.device, seed=d.cfg.seed), quiet=d.quiet)
+            timing[f"{det}/{name}"] = res.get("images_per_s")
+    return timing
+
+
+def _report(d: _Demo, done: dict) -> dict:
+    from dsdtool.report.plots import ReportPlotsConfig, write_plots
+    from dsdtool.report.tables import ReportTablesConfig, write_tables
+
+    id_ref, ood_refs, main_ood = _refs(d, done)
+    tables = write_tables(ReportTablesConfig(
+        out=d.out / "tables", scores=d.scores, id_ref=id_ref, ood_refs=main_ood,
+        layer=d.cfg.table_layer, depth=tuple(Path(x) for x in done["depth"])), quiet=d.quiet)
+    plots = write_plots(ReportPlotsConfig(
+        out=d.out / "plots", scores=d.scores, id_ref=id_ref, ood_refs=ood_refs, layer=d.cfg.table_layer,
+        examples=d.out / "maps" if "i2i" in d.cfg.detectors else None), quiet=d.quiet)
+    return {"tables": {k: str(v) for k, v in tables.items()}, "plots": [str(x) for x in plots]}
+
+
+def _fit_stage_name(detector: str) -> str:
+    return "i2i" if detector == "i2i" else f"baseline_{detector}"
+
+
+def _fit_stages(d: _Demo) -> list[Stage]:
+    """One stage per detector, each with its preset: ``i2i`` (an I2I per layer) first, then the baselines."""
+    cfg, models = d.cfg, d.out / "models"
+    stages = []
+    for name in sorted(cfg.detectors, key=lambda n: n != "i2i"):  # stable: the baselines keep their order
+        preset = detector_preset(name, cfg.size)
+        det_cfg = _detector_config(name, preset)  # a bad preset fails here, before any stage runs
+        if name == "i2i":
+            stages.append(Stage("i2i", partial(_fit_i2i, d, det_cfg), reads="extract", outputs=(models / "i2i",),
+                                options={"i2i": preset, "layers": list(cfg.layers)}))
+        else:
+            stages.append(Stage(f"baseline_{name}", partial(_fit_baseline, d, name, det_cfg), reads="extract",
+                                outputs=(models / name,), options={"detector": name, "preset": preset}))
+    return stages
+
+
+def demo_stages(cfg: DemoConfig, *, quiet: bool = False) -> list[Stage]:
+    """The demo's stages for ``cfg``, in running order (:func:`run_stages` numbers them)."""
+    d = _Demo(cfg, quiet)
+    p, out = d.preset, d.out
+    data_keys = ("frames", "val_frames", "test_frames", "seq_frames", f"{cfg.world}_hw", "fog_betas")
+    mde_keys = ("mde_epochs", "mde_batch", "mde_lr", "mde_crop_width")
+    return [
+        Stage("data", partial(_data, d), outputs=(d.data_root,),
+              options={"world": cfg.world, "seed": cfg.seed, **{k: p[k] for k in data_keys}}),
+        Stage("mde", partial(_mde, d), reads="data", outputs=(out / "mde",),
+              options={k: p.get(k) for k in mde_keys}),
+        Stage("extract", partial(_extract, d), reads="mde", outputs=(out / "cache",),
+              options={"layers": list(cfg.layers)}),
+        Stage("depth", partial(_depth, d), reads="extract", outputs=(out / "depth",)),
+        *_fit_stages(d),
+        Stage("score", partial(_score, d), reads=tuple(map(_fit_stage_name, cfg.detectors)),
+              outputs=(d.scores, d.scores.with_name(d.scores.name + ".runs.jsonl"), out / "maps"),
+              options={"detectors": list(cfg.detectors)}),
+        Stage("report", partial(_report, d), reads=("score", "depth"), outputs=(out / "tables", out / "plots"),
+              options={"layer": cfg.table_layer}),
+    ]
+
+
+def _with_baselines(seconds: dict[str, float], cfg: DemoConfig) -> dict[str, float]:
+    """``seconds`` rounded, with the baselines' sum as ``baselines`` (just before ``score``)."""
+    total = sum(seconds[f"baseline_{n}"] for n in cfg.detectors if n != "i2i")
+    out = {}
+    for name, s in seconds.items():
+        if name == "score":
+            out["baselines"] = round(total, 1)
+        out[name] = round(s, 1)
+    return out
+
+
 def _preset_record(size: str) -> dict:
     """``OUT/preset.json``: the size's world, data and MDE numbers, then each detector's preset."""
     presets = {name: get_detector(name).presets for name in DETECTORS}
@@ -195,156 +465,19 @@ def _preset_record(size: str) -> dict:
 
 def run_demo(cfg: DemoConfig, *, quiet: bool = False) -> dict:
     """Run the demo into ``cfg.out``; returns a summary with the table paths and Markdown."""
-    from dsdtool.cache import FeatureCache
-    from dsdtool.data.synth.build import SynthConfig, synthesize
-    from dsdtool.detectors.fitting import BaselineFitConfig, TrainI2IConfig, fit_baseline, train_i2i
-    from dsdtool.evaluate import EvalDepthConfig, eval_depth
-    from dsdtool.extract import ExtractConfig, extract
-    from dsdtool.models.train_mde import TrainMDEConfig, train_mde
-    from dsdtool.report.plots import ReportPlotsConfig, write_plots
-    from dsdtool.report.tables import ReportTablesConfig, write_tables
-    from dsdtool.scoring import ScoreConfig, run_score
-
-    p = PRESETS[cfg.size]
+    stages = demo_stages(cfg, quiet=quiet)
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
     write_config(cfg, out)
     (out / "preset.json").write_text(json.dumps(_preset_record(cfg.size), indent=2, default=list) + "\n")
-    stages = _Stages(out)
-    total = 8
-    fmt = FORMAT[cfg.world]
-    height, width = p[f"{cfg.world}_hw"]
-    data_root = out / "data" / f"{cfg.world}_{fmt}"
-    conditions = CONDITIONS[cfg.world]
-
-    def stage_data():
-        m = synthesize(SynthConfig(
-            out=data_root, world=cfg.world, fmt=fmt, frames=p["frames"], val_frames=p["val_frames"],
-            test_frames=p["test_frames"], seq_frames=p["seq_frames"], height=height, width=width,
-            conditions=conditions, fog_betas=tuple(p["fog_betas"]), stereo=False, seed=cfg.seed,
-            workers=cfg.workers, quiet=quiet))
-        return {"root": str(m["root"]), "splits": {k: str(v) for k, v in m["splits"].items()},
-                "frames": m.get("frames", {})}
-
-    data_keys = ("frames", "val_frames", "test_frames", "seq_frames", f"{cfg.world}_hw", "fog_betas")
-    data = stages.run("data", stage_data, index=1, total=total, outputs=[data_root],
-                      key={"world": cfg.world, "seed": cfg.seed, **{k: p[k] for k in data_keys}})
-    splits = data["splits"]
-    test_splits = [s for s in splits if s.startswith("test_")]
-
-    mde_dir = out / "mde"
-
-    crop = p.get("mde_crop_width")  # driving only: the drone frames are narrower than the crop
-
-    def stage_mde():
-        res = train_mde(TrainMDEConfig(
-            data=DatasetRef(fmt, data_root, splits["train"]), out=mde_dir, val_split=splits["val"],
-            epochs=p["mde_epochs"], lr=p["mde_lr"], height=height, width=width, batch_size=p["mde_batch"],
-            crop_width=crop if crop and crop < width else None,
-            device=cfg.device, seed=cfg.seed, workers=0), quiet=quiet)
-        return json.loads(json.dumps(res, default=str))
-
-    stages.run("mde", stage_mde, index=2, total=total, outputs=[mde_dir],
-               key={"up": stages.fps["data"], **{k: p.get(k) for k in ("mde_epochs", "mde_batch", "mde_lr", "mde_crop_width")}})
-
-    cache_dir = out / "cache"
-    caches: dict[str, Path] = {}
-
-    def stage_extract():
-        done = {}
-        for name in ("train", "val", *test_splits):
-            path = extract(ExtractConfig(
-                data=DatasetRef(fmt, data_root, splits[name]), out=cache_dir, mde=mde_dir,
-                layers=tuple(cfg.layers), batch_size=16, device=cfg.device), quiet=quiet)
-            done[name] = str(path)
-        return done
-
-    caches = {k: Path(v) for k, v in stages.run("extract", stage_extract, index=3, total=total, outputs=[cache_dir],
-                                                  key={"up": stages.fps["mde"], "layers": list(cfg.layers)}).items()}
-    ds_name = str(FeatureCache.open(caches["train"]).attrs.get("dataset", fmt))
-
-    def stage_depth():
-        written = []
-        depth_dir = out / "depth"
-        for name in test_splits:
-            path = depth_dir / f"{name}.csv"
-            eval_depth(EvalDepthConfig(cache=caches[name], out=path, scaling="none"))
-            written.append(str(path))
-        return written
-
-    depth_csvs = [Path(x) for x in stages.run("depth", stage_depth, index=4, total=total, outputs=[out / "depth"],
-                                              key={"up": stages.fps["extract"]})]
-
-    models = out / "models"
-    detectors = [d for d in cfg.detectors]
-    if "i2i" in detectors:
-        i2i_preset = detector_preset("i2i", cfg.size)
-
-        def stage_i2i():
-            i2i_cfg = _detector_config("i2i", i2i_preset)
-            res = train_i2i(TrainI2IConfig(
-                cache=caches["train"], out=models / "i2i", layers=tuple(cfg.layers), i2i=i2i_cfg,
-                val_cache=caches["val"], device=cfg.device, seed=cfg.seed), quiet=quiet)
-            return json.loads(json.dumps(res, default=str))
-
-        stages.run("i2i", stage_i2i, index=5, total=total, outputs=[models / "i2i"],
-                   key={"up": stages.fps["extract"], "i2i": i2i_preset, "layers": list(cfg.layers)})
-
-    baselines = [d for d in detectors if d != "i2i"]
-
-    baseline_seconds = 0.0
-    for name in baselines:
-        def stage_baseline(name=name):
-            det_cfg = _detector_config(name, detector_preset(name, cfg.size))
-            res = fit_baseline(BaselineFitConfig(
-                name=name, cache=caches["train"], out=models / name, detector=det_cfg,
-                val_cache=caches["val"], device=cfg.device, seed=cfg.seed), quiet=quiet)
-            return json.loads(json.dumps(res, default=str))
-
-        stages.run(f"baseline_{name}", stage_baseline, index=6, total=total, outputs=[models / name],
-                   key={"up": stages.fps["extract"], "detector": name, "preset": detector_preset(name, cfg.size)})
-        baseline_seconds += stages.timings[f"baseline_{name}"]
-    stages.timings["baselines"] = baseline_seconds
-    stages.recorded["baselines"] = sum(stages.recorded[f"baseline_{n}"] for n in baselines)
-
-    scores = out / "scores.csv"
-
-    def stage_score():
-        timing = {}
-        for det in detectors:
-            for name in ("val", *test_splits):
-                maps = out / "maps" / name if det == "i2i" and name in ("test_clear", "test_fog") else None
-                res = run_score(ScoreConfig(
-                    cache=caches[name], detector=det, model=models / det, out=scores, maps=maps,
-                    device=cfg.device, seed=cfg.seed), quiet=quiet)
-                timing[f"{det}/{name}"] = res.get("images_per_s")
-        return timing
-
-    stages.run("score", stage_score, index=7, total=total,
-               outputs=[scores, scores.with_name(scores.name + ".runs.jsonl"), out / "maps"],
-               key={"up": [stages.fps["i2i" if d == "i2i" else f"baseline_{d}"] for d in detectors],
-                    "detectors": detectors})
-
-    id_ref = (ds_name, "test_clear")
-    ood_refs = tuple((ds_name, s) for s in test_splits if s != "test_clear")
-    main_ood = tuple(r for r in ood_refs if not r[1].startswith("test_fog_b"))
-
-    def stage_report():
-        tables = write_tables(ReportTablesConfig(
-            out=out / "tables", scores=scores, id_ref=id_ref, ood_refs=main_ood,
-            layer=cfg.table_layer, depth=tuple(depth_csvs)), quiet=quiet)
-        plots = write_plots(ReportPlotsConfig(
-            out=out / "plots", scores=scores, id_ref=id_ref, ood_refs=ood_refs, layer=cfg.table_layer,
-            examples=out / "maps" if "i2i" in detectors else None), quiet=quiet)
-        return {"tables": {k: str(v) for k, v in tables.items()}, "plots": [str(x) for x in plots]}
-
-    report = stages.run("report", stage_report, index=8, total=total, outputs=[out / "tables", out / "plots"],
-                        key={"up": [stages.fps["score"], stages.fps["depth"]], "layer": cfg.table_layer})
+    run = run_stages(stages, out)
+    id_ref, _, main_ood = _refs(_Demo(cfg, quiet), run.results)
+    report = run.results["report"]
     summary = {
         "out": str(out), "world": cfg.world, "size": cfg.size, "id": f"{id_ref[0]}:{id_ref[1]}",
         "ood": [f"{d}:{s}" for d, s in main_ood], "tables": report["tables"], "plots": report["plots"],
-        "stage_seconds": {k: round(v, 1) for k, v in stages.timings.items()},
-        "stage_seconds_when_run": {k: round(v, 1) for k, v in stages.recorded.items()},
+        "stage_seconds": _with_baselines(run.seconds, cfg),
+        "stage_seconds_when_run": _with_baselines(run.seconds_when_run, cfg),
     }
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     return summary

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import pandas as pd
@@ -11,6 +12,7 @@ from typer.testing import CliRunner
 from dsdtool.cli import app
 from dsdtool.data.base import DatasetRef
 from dsdtool.demo import CONDITIONS, PRESETS, DemoConfig
+from dsdtool.detectors.base import DETECTORS, Detector, get_detector
 from dsdtool.errors import ConfigError
 
 runner = CliRunner()
@@ -88,37 +90,118 @@ def test_default_detectors_are_the_seed_set():
 
 
 def test_stage_markers_reuse_redo_and_keep_partial_work(tmp_path):
-    from dsdtool.demo import _Stages
+    from dsdtool.demo import Stage, run_stages
 
     out = tmp_path / "o"
     product = out / "models" / "x"
     calls = []
 
     def fn(tag):
-        def run():
+        def run(done):
             calls.append(tag)
             product.mkdir(parents=True, exist_ok=True)
             (product / f"{tag}.txt").write_text(tag)
             return {"tag": tag}
         return run
 
-    st = _Stages(out)
-    assert st.run("fit", fn("a"), index=1, total=1, key={"epochs": 1}, outputs=[product]) == {"tag": "a"}
+    def fit(tag, epochs):
+        return [Stage("fit", fn(tag), options={"epochs": epochs}, outputs=(product,))]
+
+    assert run_stages(fit("a", 1), out).results["fit"] == {"tag": "a"}
     # same options: reused, nothing runs
-    assert _Stages(out).run("fit", fn("b"), index=1, total=1, key={"epochs": 1}, outputs=[product]) == {"tag": "a"}
+    assert run_stages(fit("b", 1), out).results["fit"] == {"tag": "a"}
     assert calls == ["a"]
     # other options: the stale outputs go, the stage runs again
-    assert _Stages(out).run("fit", fn("c"), index=1, total=1, key={"epochs": 2}, outputs=[product]) == {"tag": "c"}
+    assert run_stages(fit("c", 2), out).results["fit"] == {"tag": "c"}
     assert calls == ["a", "c"] and sorted(p.name for p in product.iterdir()) == ["c.txt"]
     # a stage killed midway leaves no marker: its partial outputs stay for its own resume
     (out / "stages" / "fit.json").unlink()
-    _Stages(out).run("fit", fn("d"), index=1, total=1, key={"epochs": 3}, outputs=[product])
+    run_stages(fit("d", 3), out)
     assert sorted(p.name for p in product.iterdir()) == ["c.txt", "d.txt"]
     # the fingerprint of a stage chains into the stages that read it
-    s1, s2 = _Stages(tmp_path / "p"), _Stages(tmp_path / "q")
-    s1.run("up", lambda: 1, index=1, total=2, key={"k": 1})
-    s2.run("up", lambda: 1, index=1, total=2, key={"k": 2})
-    assert s1.fps["up"] != s2.fps["up"]
+    s1 = run_stages([Stage("up", lambda done: 1, options={"k": 1})], tmp_path / "p")
+    s2 = run_stages([Stage("up", lambda done: 1, options={"k": 2})], tmp_path / "q")
+    assert s1.fingerprints["up"] != s2.fingerprints["up"]
+
+
+def test_stage_runner_numbers_the_list_and_reruns_what_reads_a_changed_stage(tmp_path, caplog):
+    import logging
+
+    from dsdtool.demo import Stage, run_stages
+
+    ran = []
+
+    def fn(name):
+        def run(done):
+            ran.append(name)
+            return {"saw": sorted(done)}
+        return run
+
+    def stages(k):
+        return [Stage("a", fn("a"), options={"k": k}), Stage("b", fn("b")), Stage("c", fn("c"), reads="a"),
+                Stage("d", fn("d"), reads=("b", "c"))]
+
+    with caplog.at_level(logging.INFO, logger="dsdtool.demo"):
+        first = run_stages(stages(1), tmp_path)
+    assert [m for m in caplog.messages if m.endswith(" ...")] == [
+        "demo stage 1/4 a ...", "demo stage 2/4 b ...", "demo stage 3/4 c ...", "demo stage 4/4 d ..."]
+    assert first.results["d"] == {"saw": ["a", "b", "c"]}  # every earlier result, not only what it reads
+    ran.clear()
+    second = run_stages(stages(2), tmp_path)
+    assert ran == ["a", "c", "d"]  # b reads nothing that changed
+    assert second.seconds["b"] == 0.0 and second.results["b"] == first.results["b"]
+    assert second.seconds_when_run["b"] == pytest.approx(first.seconds["b"], abs=0.01)
+    with pytest.raises(ValueError, match="does not run before it"):
+        run_stages([Stage("c", fn("c"), reads="a"), Stage("a", fn("a"))], tmp_path / "x")
+
+
+def test_demo_stage_list():
+    from dsdtool.demo import demo_stages
+
+    stages = demo_stages(DemoConfig(size="tiny", detectors=("vae", "i2i", "lr")))
+    assert [s.name for s in stages] == ["data", "mde", "extract", "depth", "i2i", "baseline_vae", "baseline_lr",
+                                        "score", "report"]
+    by_name = {s.name: s for s in stages}
+    assert by_name["score"].reads == ("baseline_vae", "i2i", "baseline_lr")  # in the order asked
+    assert by_name["baseline_lr"].options == {"detector": "lr", "preset": get_detector("lr").presets["tiny"]}
+
+
+@dataclasses.dataclass(frozen=True)
+class ToyConfig:
+    epochs: int = 10
+    width: int = 64
+
+
+class ToyDetector(Detector):
+    """A detector registered by the test only: the demo must take its preset from the class."""
+
+    name = "toy"
+    config_cls = ToyConfig
+    presets = {"tiny": {"epochs": 1, "width": 4}, "small": {"epochs": 3}}
+
+
+def test_a_registered_detector_brings_its_own_preset(tmp_path, monkeypatch):
+    import dsdtool.detectors.fitting as fitting
+    from dsdtool.demo import demo_stages
+
+    monkeypatch.setitem(DETECTORS, "toy", f"{__name__}:ToyDetector")
+    cfg = DemoConfig(out=tmp_path, size="tiny", detectors=("i2i", "toy"))
+    stages = {s.name: s for s in demo_stages(cfg)}
+    toy = stages["baseline_toy"]
+    assert toy.options == {"detector": "toy", "preset": {"epochs": 1, "width": 4}}
+    assert toy.reads == "extract" and toy.outputs == (tmp_path / "models" / "toy",)
+    assert stages["score"].reads == ("i2i", "baseline_toy")
+    # its stage fits it with those options
+    fitted = []
+    monkeypatch.setattr(fitting, "fit_baseline", lambda c, quiet: fitted.append(c) or {})
+    toy.run({"extract": {"train": "train.h5", "val": "val.h5"}})
+    assert fitted[0].name == "toy" and fitted[0].detector == ToyConfig(epochs=1, width=4)
+    # a size without a preset: the config's defaults; a preset option the config lacks: an error
+    paper = {s.name: s for s in demo_stages(dataclasses.replace(cfg, size="paper"))}
+    assert paper["baseline_toy"].options["preset"] == {}
+    monkeypatch.setattr(ToyDetector, "presets", {"tiny": {"epoch": 1}})
+    with pytest.raises(ConfigError, match="demo preset for toy: unknown option"):
+        demo_stages(cfg)
 
 
 def test_reproduction_report_from_finished_runs(demo_run, tmp_path):
@@ -174,8 +257,6 @@ def test_demo_drone_world_end_to_end(tmp_path):
 @pytest.mark.parametrize("world", sorted(CONDITIONS))
 def test_every_preset_builds_valid_configs(size, world):
     """A preset that only a GPU runs (paper) must not fail on a config error hours in."""
-    import dataclasses
-
     from dsdtool.demo import _detector_config, detector_preset
     from dsdtool.detectors.i2i import I2IConfig
     from dsdtool.models.train_mde import TrainMDEConfig
