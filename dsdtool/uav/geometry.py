@@ -18,6 +18,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from dsdtool.data.base import require_intrinsics
+
 # Robust standard deviation of a normal sample from its median absolute deviation.
 MAD_TO_SIGMA = 1.4826
 
@@ -117,7 +119,7 @@ def sample_depth(depth: np.ndarray, xy: np.ndarray, image_shape: tuple[int, int]
 
 def back_project(xy: np.ndarray, depth: np.ndarray, K: np.ndarray) -> np.ndarray:
     """Camera-frame points X = z · K⁻¹ [x, y, 1] from pixels (N, 2) and z-depths (N,); (N, 3)."""
-    K = np.asarray(K, dtype=np.float64)
+    K = require_intrinsics(K, "back-projection")
     fx, fy, cx, cy, skew = K[0, 0], K[1, 1], K[0, 2], K[1, 2], K[0, 1]
     yn = (xy[:, 1] - cy) / fy
     xn = (xy[:, 0] - cx - skew * yn) / fx

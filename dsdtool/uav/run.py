@@ -18,7 +18,7 @@ import numpy as np
 import pandas as pd
 
 from dsdtool.configio import write_config
-from dsdtool.data.base import dataset_fact
+from dsdtool.data.base import dataset_fact, require_intrinsics
 from dsdtool.errors import DatasetError
 from dsdtool.progress import track
 from dsdtool.uav.config import UAVScaleConfig
@@ -105,7 +105,7 @@ class _Pipeline:
         except MissingNavigation:
             pose = None
         scale_gt = gt_median_ratio(sample.depth_m, rel, self.max_depth) if with_gt else float("nan")
-        return _Frame(sample.key, feats, rel_w, scale_intrinsics(sample.K, native, work), pose,
+        return _Frame(sample.key, feats, rel_w, scale_intrinsics(require_intrinsics(sample, "uav scale"), native, work), pose,
                       1e3 * (t1 - t0), 1e3 * (t2 - t1), scale_gt)
 
     def scale(self, ref: _Frame, cur: _Frame) -> tuple[ScaleResult, float, float]:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from dsdtool.data.base import require_intrinsics
 from dsdtool.uav.geometry import (
     DEFAULT_MIN_BASELINE_M,
     ScaleOptions,
@@ -43,6 +44,7 @@ def recover_scale(
         :class:`ScaleOptions` fields (use_attitude, estimator, weighting, outlier_k, min_baseline_m).
     Returns a ScaleResult: metric depth = result.scale · rel_depth_cur where result.status == "ok".
     """
+    K = require_intrinsics(K, "scale recovery")
     m_opts = {k: options.pop(k) for k in _MATCHER_OPTIONS if k in options}
     if isinstance(matcher, FeatureMatcher):
         if m_opts:

@@ -107,6 +107,7 @@ CASES = [
     ("uav-scale-limit-0", ["uav", "scale", "--dataset", "midair", "--root", "{empty_dir}", "--limit", "0", "--out", "{out}/u"], r"--limit: expected a number of frames >= 1, got 0"),
     ("eval-stereo-limit-0", ["eval", "stereo", "--root", "{empty_dir}", "--limit", "0", "--out", "{out}/e"], r"--limit: expected >= 1, got 0"),
     ("synth-negative-frames", ["datasets", "synth", "--out", "{out}/s", "--frames", "-1"], r"--frames: expected >= 0, got -1"),
+    ("synth-zero-frames", ["datasets", "synth", "--out", "{out}/s", "--frames", "0"], r"--frames: 0 training frames"),
     ("eval-depth-min-above-max", ["eval", "depth", "--cache", "{cache}", "--min-depth", "90"], r"--min-depth/--max-depth: need 0 <= min < max"),
     ("stereo-negative-max-disp", ["stereo", "--left", "{left}", "--right", "{right}", "--fx", "50", "--cx", "32", "--cy", "24", "--baseline", "0.5", "--max-disp", "-16", "--out", "{out}/st"], r"--max-disp: expected at least 16 px, got -16"),
     # --- outputs

@@ -56,6 +56,9 @@ class SynthConfig:
             raise ConfigError(f"--format: expected one of {', '.join(FORMATS)}, got {self.fmt!r}")
         if self.frames < 0:
             raise ConfigError(f"--frames: expected >= 0, got {self.frames}")
+        if self.frames == 0 and not (self.val_frames or self.test_frames):
+            raise ConfigError("--frames: 0 training frames and no --val-frames/--test-frames would write a dataset "
+                              "with nothing to train on; give --frames >= 1, or --test-frames N for a test-only dataset")
         if self.seq_frames < 1:
             raise ConfigError(f"--seq-frames: expected >= 1, got {self.seq_frames}")
         if self.workers < 1:
