@@ -1,7 +1,7 @@
 """The HDF5 feature cache: its schema, its reader and its crash-safe, resumable writer.
 
 This is the only module of dsdtool that imports ``h5py``. One file per (dataset, split), at
-``<out>/<dataset>/<split>.h5`` (:func:`cache_path`).
+``<out>/<dataset>/<split>.h5`` (:func:`dsdtool.shards.cache_path`).
 
 Schema (``SCHEMA`` = 1)
 -----------------------
@@ -27,36 +27,18 @@ Datasets (row i = sample ``keys[i]``; every per-sample dataset is chunked one sa
     ``native_hw`` [n, 2] int32, (height, width) of each sample's original image / ground truth
     ``K``         [n, 3, 3] float64, intrinsics scaled to the model resolution
 
-Reading
--------
-``FeatureCache.open(path)`` checks the schema and completeness and returns a reader with
-``.keys``, ``.layers``, ``.attrs``, ``.n`` (also ``len``), ``.has_gt``, ``.height``,
-``.width``, ``.shape(name)``, ``.read(name, rows)`` (rows: int, slice or index array ->
-float32 ndarray; ``name`` is a layer, ``disp``, ``gt_depth``, ``native_hw`` or ``K``),
-``.iter_batches(names, batch_size, rows=None)`` yielding ``(row_indices, data)`` (data an
-ndarray for one name, a dict for a list of names) and ``.check_compatible(other)``. A reader
-is safe to pickle into DataLoader workers (it reopens the file in the new process).
+Reading: ``FeatureCache.open(path)`` checks the schema and completeness; its methods say the rest
+(a reader is safe to pickle into DataLoader workers: it reopens the file there).
 
-Writing and crash safety
-------------------------
-:class:`CacheWriter` writes ``<file>.partial`` with every dataset allocated up front (early
-allocation, no fill, no compression), so writing rows only overwrites raw chunk bytes and
-never touches HDF5 metadata. After each batch the committed row count goes to
-``<file>.partial.done`` (a small JSON replaced atomically). A process killed at any moment
-therefore leaves a partial file whose rows below ``done`` are final; rerunning resumes
-there. Finishing sets ``complete`` and renames the partial to the final name, so a file
-under the final name is always complete. A partial or final file made with another model,
-resolution, layer set, dtype, split or row range is refused (:class:`CacheError`), never
-mixed. Shards (``K/N``) are separate files, :func:`merge_shards` joins them (itself
-resumable) into the file an unsharded run would have written. Safe against process crashes
-(kill -9); not against power loss (no fsync).
-
-One writer per file: a writer (and a merge) holds an ``flock`` on ``<file>.lock``
-(:mod:`dsdtool.lock`) from opening the partial file to publishing it. A second process aimed
-at the same file while the first is alive gets :class:`~dsdtool.errors.BusyError` (exit 2,
-naming the first one's pid) or, with ``wait_s``, waits and then reuses the finished file; it
-never restarts or deletes the first one's work. A killed writer's lock is released by the
-kernel, so the rerun takes it over and resumes.
+Writing: :class:`CacheWriter` writes ``<file>.partial`` with every dataset allocated up front (no
+fill, no compression), commits the row count after each batch to ``<file>.partial.done``
+(atomically), and renames the partial to the final name when complete: a process killed at any
+moment (not a power loss) leaves rows that a rerun resumes from, and a file under the final name
+is always complete. A file made with other settings is refused, never mixed. One writer per
+file: an ``flock`` on ``<file>.lock`` (:mod:`dsdtool.lock`); a second live writer gets
+:class:`~dsdtool.errors.BusyError` (or waits, ``wait_s``); a killed one's lock is released by the
+kernel and the rerun takes over. Shards: :mod:`dsdtool.shards`. The whole story with its
+reasons: docs/mde_and_cache.md.
 """
 
 from __future__ import annotations
@@ -66,7 +48,6 @@ import hashlib
 import json
 import logging
 import os
-import re
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -78,6 +59,7 @@ from dsdtool import __version__
 from dsdtool.errors import BusyError, CacheError
 from dsdtool.features import FEATURE_NAMES
 from dsdtool.lock import OutputLock
+from dsdtool.outputs import atomic_write_text, remove_files
 
 log = logging.getLogger(__name__)
 
@@ -91,33 +73,6 @@ IDENTITY_ATTRS = (
 )
 PARTIAL_SUFFIX = ".partial"
 DONE_SUFFIX = ".partial.done"
-_SHARD_RE = re.compile(r"^(?P<stem>.+)\.shard-(?P<k>\d+)-of-(?P<n>\d+)\.h5$")
-
-
-def cache_path(out, dataset: str, split: str) -> Path:
-    """The cache file of (dataset, split) under output folder ``out``: ``out/dataset/split.h5``."""
-    return Path(out) / dataset / f"{split}.h5"
-
-
-def shard_path(path, k: int, n: int) -> Path:
-    """The file of shard ``k`` (1-based) of ``n`` of the cache at ``path``."""
-    path = Path(path)
-    return path.with_name(f"{path.stem}.shard-{k}-of-{n}.h5")
-
-
-def shard_rows(n_total: int, batch_size: int, k: int, n: int) -> tuple[int, int]:
-    """Row range [start, stop) of shard ``k`` (1-based) of ``n``, aligned to whole batches.
-
-    Aligning to batches makes a merged sharded run bit-identical to an unsharded one with the
-    same batch size (each sample sees the same batch).
-    """
-    if not (1 <= k <= n):
-        raise CacheError(f"--shard: expected K/N with 1 <= K <= N, got {k}/{n}")
-    n_batches = -(-n_total // batch_size)
-    b0, b1 = (k - 1) * n_batches // n, k * n_batches // n
-    return min(b0 * batch_size, n_total), min(b1 * batch_size, n_total)
-
-
 # --- spec ------------------------------------------------------------------------------
 
 
@@ -424,19 +379,6 @@ def _new_dataset(f, name: str, row_shape: tuple[int, ...], dtype: str, n: int):
     return f.create_dataset(name, shape=(n, *row_shape), dtype=dtype, dcpl=dcpl, track_times=False)
 
 
-def _atomic_write_text(path: Path, text: str) -> None:
-    # a per-process temporary name: two processes never write the same temporary file
-    tmp = path.with_name(f"{path.name}.tmp{os.getpid()}")
-    tmp.write_text(text)
-    os.replace(tmp, path)
-
-
-def _remove(*paths: Path) -> None:
-    for p in paths:
-        with contextlib.suppress(FileNotFoundError):
-            p.unlink()
-
-
 class CacheWriter:
     """Resumable writer of one cache file; rows are appended in order, batch by batch.
 
@@ -517,11 +459,11 @@ class CacheWriter:
         if not leftovers:
             return
         if lock is not None:
-            _remove(*leftovers)
+            remove_files(*leftovers)
             return
         try:
             with OutputLock(path, what="feature cache"):
-                _remove(*leftovers)
+                remove_files(*leftovers)
         except BusyError:
             pass  # its holder cleans up
 
@@ -537,10 +479,10 @@ class CacheWriter:
                      overwrite: bool) -> CacheWriter:
         partial, done_file = Path(str(path) + PARTIAL_SUFFIX), Path(str(path) + DONE_SUFFIX)
         if overwrite:
-            _remove(path, partial, done_file)
+            remove_files(path, partial, done_file)
         if path.exists():  # finished by the writer that held the lock before us
             writer = cls._reuse(path, spec, keys, identity, fp)
-            _remove(partial, done_file)
+            remove_files(partial, done_file)
             return writer
         f = None
         if partial.exists():
@@ -549,7 +491,7 @@ class CacheWriter:
                 f = h5py.File(partial, "r+", rdcc_nbytes=0)
             except OSError as exc:
                 log.warning("%s: unreadable partial file (%s); starting it again", partial, exc)
-                _remove(partial, done_file)
+                remove_files(partial, done_file)
             if f is not None:
                 found = _file_identity(f)
                 if found.get("fingerprint") != fp:
@@ -560,7 +502,7 @@ class CacheWriter:
                     )
         if f is None:
             cls._create(partial, spec, keys, identity, fp)
-            _atomic_write_text(done_file, json.dumps({"done": 0, "fingerprint": fp}))
+            atomic_write_text(done_file, json.dumps({"done": 0, "fingerprint": fp}))
             f = h5py.File(partial, "r+", rdcc_nbytes=0)
         done = cls._read_done(done_file, fp, spec.n)
         if done:
@@ -592,7 +534,7 @@ class CacheWriter:
     @staticmethod
     def _create(partial: Path, spec: CacheSpec, keys: list[str], identity: dict, fp: str) -> None:
         tmp = partial.with_name(f"{partial.name}.tmp{os.getpid()}")
-        _remove(tmp)
+        remove_files(tmp)
         with h5py.File(tmp, "w", libver="earliest") as f:
             attrs = {
                 **{k: identity[k] for k in IDENTITY_ATTRS},
@@ -626,7 +568,7 @@ class CacheWriter:
         self._f.flush()
         self.done += b
         # the commit point: rows below `done` are on disk before the counter says so
-        _atomic_write_text(self.done_path, json.dumps({"done": self.done, "fingerprint": self._f.attrs["fingerprint"]}))
+        atomic_write_text(self.done_path, json.dumps({"done": self.done, "fingerprint": self._f.attrs["fingerprint"]}))
 
     def finalize(self) -> Path:
         """Mark complete and rename to the final name (atomic); returns the final path."""
@@ -638,7 +580,7 @@ class CacheWriter:
         self._f.close()
         self._f = None
         os.replace(self.partial_path, self.path)
-        _remove(self.done_path)
+        remove_files(self.done_path)
         self.complete = True
         return self.path
 
@@ -651,105 +593,3 @@ class CacheWriter:
         if self._lock is not None:
             self._lock.release()
             self._lock = None
-
-
-# --- shards ----------------------------------------------------------------------------
-
-
-def find_shards(path) -> tuple[int, list[Path]]:
-    """(N, complete shard files) next to the cache ``path`` (N = 0 when there are none)."""
-    path = Path(path)
-    found: dict[int, dict[int, Path]] = {}
-    if path.parent.exists():
-        for p in path.parent.iterdir():
-            m = _SHARD_RE.match(p.name)
-            if m and m.group("stem") == path.stem:
-                found.setdefault(int(m.group("n")), {})[int(m.group("k"))] = p
-    if not found:
-        return 0, []
-    if len(found) > 1:
-        raise CacheError(f"{path.parent}: shards of {path.stem} with different N ({sorted(found)}); delete the stale ones")
-    (total, files), = found.items()
-    return total, [files[k] for k in sorted(files)]
-
-
-@contextlib.contextmanager
-def _merge_lock(path: Path):
-    # the writer lock of the merged file; flock is released by the kernel when a process dies
-    lock = OutputLock(path, what="feature cache")
-    try:
-        lock.acquire()
-    except BusyError:
-        yield None
-        return
-    try:
-        yield lock
-    finally:
-        lock.release()
-
-
-def merge_shards(path, *, batch_size: int = 64, remove: bool = True, wait: bool = False) -> Path | None:
-    """Join the complete shard files of ``path`` into ``path`` (resumable, atomic).
-
-    Returns the final path, or None if shards are missing or another process holds the
-    merge. The merged file has exactly the content of an unsharded run.
-    """
-    path = Path(path)
-    if path.exists():
-        return path
-    total, files = find_shards(path)
-    if total == 0:
-        raise CacheError(f"{path.parent}: no shard files {path.stem}.shard-K-of-N.h5 to merge; run `dsdtool extract --shard K/N` first")
-    if len(files) < total:
-        have = sorted(int(_SHARD_RE.match(p.name).group("k")) for p in files)
-        missing = [k for k in range(1, total + 1) if k not in have]
-        if wait:
-            return None
-        raise CacheError(f"{path.parent}: shards {missing} of {total} of {path.stem} are not finished; run them, then merge")
-    with _merge_lock(path) as got:
-        if got is None or path.exists():
-            return path if path.exists() else None
-        caches = [FeatureCache.open(p) for p in files]
-        try:
-            first = caches[0]
-            ident0 = {k: first.attrs.get(k) for k in IDENTITY_ATTRS if k not in ("row_start", "row_stop")}
-            rows = 0
-            for c in caches:
-                ident = {k: c.attrs.get(k) for k in ident0}
-                if ident != ident0:
-                    raise CacheError(f"{c.path}: made with other settings than {first.path}; re-extract the shards with one command line")
-                if int(c.attrs["row_start"]) != rows:
-                    raise CacheError(f"{c.path}: starts at row {c.attrs['row_start']}, expected {rows}; the shards were run with different --batch-size, re-extract them")
-                rows = int(c.attrs["row_stop"])
-            if rows != int(first.attrs["n_total"]):
-                raise CacheError(f"{path}: shards cover {rows} of {first.attrs['n_total']} rows; re-extract the shards")
-            spec = CacheSpec(
-                dataset=first.attrs["dataset"], split=first.attrs["split"], model=first.attrs["model"],
-                model_sha256=first.attrs["model_sha256"], height=first.height, width=first.width,
-                layer_shapes={name: first.shape(name) for name in first.layers}, has_gt=first.has_gt,
-                dtype=first.dtype, row_start=0, row_stop=rows, n_total=rows, shard="",
-                dataset_options=first.attrs.get("dataset_options", "{}"),
-                provenance={k: v for k, v in first.attrs.items() if k not in IDENTITY_ATTRS and k not in
-                            ("dsdtool_version", "model", "n", "shard", "fingerprint", "complete")},
-            )
-            keys = [k for c in caches for k in c.keys]
-            writer = CacheWriter.open(path, spec, keys, lock=got)
-            try:
-                names = list(writer._columns)
-                offset = 0
-                for c in caches:
-                    for idx, data in c.iter_batches(names, batch_size):
-                        if offset + idx[-1] + 1 <= writer.done:
-                            continue
-                        skip = max(0, writer.done - offset - int(idx[0]))
-                        writer.append({k: v[skip:] for k, v in data.items()})
-                    offset += c.n
-                writer.finalize()
-            finally:
-                writer.close()
-        finally:
-            for c in caches:
-                c.close()
-        if remove:
-            _remove(*files)
-    return path

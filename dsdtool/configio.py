@@ -13,11 +13,10 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import os
 from pathlib import Path
 
 from dsdtool.errors import ConfigError
-from dsdtool.outputs import ensure_out_dir
+from dsdtool.outputs import atomic_write_text, ensure_out_dir
 from dsdtool.provenance import provenance
 
 
@@ -47,11 +46,9 @@ def write_config(cfg, folder: Path, name: str = "config.json") -> Path:
     """
     folder = ensure_out_dir(folder)
     path = folder / name
-    tmp = path.with_name(f"{path.name}.tmp{os.getpid()}")  # per process: two writers never share it
     payload = {"command": type(cfg).__name__, **to_dict(cfg),
                "provenance": provenance(device=getattr(cfg, "device", None))}
-    tmp.write_text(json.dumps(payload, indent=2, sort_keys=True) + "\n")
-    tmp.replace(path)
+    atomic_write_text(path, json.dumps(payload, indent=2, sort_keys=True) + "\n")
     return path
 
 

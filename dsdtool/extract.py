@@ -24,15 +24,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from dsdtool.cache import (
-    LAYER_DTYPES,
-    CacheSpec,
-    CacheWriter,
-    cache_path,
-    merge_shards,
-    shard_path,
-    shard_rows,
-)
+from dsdtool.cache import LAYER_DTYPES, CacheSpec, CacheWriter
 from dsdtool.data.base import DatasetRef, split_name
 from dsdtool.errors import BusyError, ConfigError, DatasetError
 from dsdtool.features import FEATURE_NAMES
@@ -40,6 +32,7 @@ from dsdtool.lock import lock_path, read_holder
 from dsdtool.outputs import ensure_out_dir
 from dsdtool.prefetch import prefetch
 from dsdtool.progress import bar
+from dsdtool.shards import cache_path, merge_shards, shard_path, shard_rows
 
 if TYPE_CHECKING:
     import torch

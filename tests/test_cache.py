@@ -8,18 +8,9 @@ import h5py
 import numpy as np
 import pytest
 
-from dsdtool.cache import (
-    SCHEMA,
-    CacheSpec,
-    CacheWriter,
-    FeatureCache,
-    cache_path,
-    find_shards,
-    merge_shards,
-    shard_path,
-    shard_rows,
-)
+from dsdtool.cache import SCHEMA, CacheSpec, CacheWriter, FeatureCache
 from dsdtool.errors import CacheError
+from dsdtool.shards import cache_path, find_shards, merge_shards, shard_path, shard_rows
 
 H, W = 32, 64
 

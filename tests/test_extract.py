@@ -16,7 +16,7 @@ import pytest
 import torch
 from typer.testing import CliRunner
 
-from dsdtool.cache import CacheSpec, CacheWriter, FeatureCache, cache_path
+from dsdtool.cache import CacheSpec, CacheWriter, FeatureCache
 from dsdtool.cli import app
 from dsdtool.data.base import split_name
 from dsdtool.errors import CacheError
@@ -25,6 +25,7 @@ from dsdtool.extract import write_features
 from dsdtool.metrics.depth import DepthAccumulator
 from dsdtool.models import Monodepth2, load_mde, save_monodepth2
 from dsdtool.models.monodepth2 import disp_to_depth, disp_to_native_depth, resize_gt
+from dsdtool.shards import cache_path
 from tests import mem_dataset
 from tests.mem_dataset import make_root
 
@@ -348,7 +349,7 @@ def test_split_name():
     assert split_name("eigen") == "eigen" and split_name(None) == "all"
     assert split_name("/data/splits/my_test_files.txt") == "my_test_files"
     with pytest.raises(CacheError):
-        from dsdtool.cache import shard_rows
+        from dsdtool.shards import shard_rows
 
         shard_rows(10, 2, 0, 2)
 

@@ -29,14 +29,9 @@ import numpy as np
 from dsdtool.data.base import DatasetRef
 from dsdtool.data.corruptions import CORRUPTIONS, check_corruption, check_severity, corrupt
 from dsdtool.data.fog import fill_depth
-from dsdtool.data.mirror import (
-    atomic_write_bytes,
-    atomic_write_text,
-    is_within,
-    mirror_tree,
-    remap_options,
-)
+from dsdtool.data.mirror import is_within, mirror_tree, remap_options
 from dsdtool.errors import ConfigError, DatasetError
+from dsdtool.outputs import atomic_write_bytes, atomic_write_text
 
 FOG_MODELS = ("auto", "depth", "image")
 LINK_MODES = ("hard", "symlink", "copy")

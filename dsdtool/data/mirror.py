@@ -1,7 +1,7 @@
 """Mirroring a dataset tree for a corrupted copy: hard links (or symlinks / copies), atomic writes.
 
 The source is never written: every file of the copy is a new directory entry, and
-:func:`atomic_write_bytes` replaces an entry (a link to the source) instead of writing through it.
+:func:`dsdtool.outputs.atomic_write_bytes` replaces an entry (a link to the source) instead of writing through it.
 """
 
 from __future__ import annotations
@@ -13,21 +13,6 @@ import shutil
 from pathlib import Path
 
 log = logging.getLogger(__name__)
-
-
-def atomic_write_bytes(path: Path, data: bytes) -> None:
-    """Write ``data`` to ``path`` through a per-process temporary file and one rename."""
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    with open(tmp, "wb") as fh:
-        fh.write(data)
-    # os.replace swaps the directory entry: a hard-linked or symlinked mirror entry is replaced,
-    # the source file it pointed to is never written.
-    os.replace(tmp, path)
-
-
-def atomic_write_text(path: Path, text: str) -> None:
-    """:func:`atomic_write_bytes` of UTF-8 text."""
-    atomic_write_bytes(path, text.encode("utf-8"))
 
 
 def is_within(path: Path, folder: Path) -> bool:
@@ -96,4 +81,4 @@ def remap_options(options: dict, src: Path, dst: Path) -> dict:
     return out
 
 
-__all__ = ["atomic_write_bytes", "atomic_write_text", "is_within", "mirror_tree", "remap_options"]
+__all__ = ["is_within", "mirror_tree", "remap_options"]

@@ -31,6 +31,7 @@ from dsdtool import __version__
 from dsdtool.configio import to_dict
 from dsdtool.devices import require_device
 from dsdtool.errors import CacheError, CheckpointError, ConfigError, ScoresError
+from dsdtool.outputs import atomic_write_text
 
 log = logging.getLogger(__name__)
 
@@ -280,9 +281,7 @@ class Detector:
 
 
 def _atomic_json(path: Path, payload: dict) -> None:
-    tmp = path.with_name(path.name + f".tmp{os.getpid()}")
-    tmp.write_text(json.dumps(payload, indent=2, sort_keys=True, default=_json_default) + "\n")
-    tmp.replace(path)
+    atomic_write_text(path, json.dumps(payload, indent=2, sort_keys=True, default=_json_default) + "\n")
 
 
 def _json_default(v: Any):
