@@ -125,7 +125,7 @@ def eval_ood(cfg: EvalOODConfig) -> pd.DataFrame:
     table = ood_table(df, cfg.id_ref, cfg.ood_refs, convention=cfg.convention,
                       detector=cfg.detector, source=cfg.scores)
     if cfg.out is not None:
-        write_table(table, cfg, "ood_metrics.csv")
+        write_table(table.assign(unit="fraction"), cfg, "ood_metrics.csv")  # the API's unit, said in the file
     return table
 
 

@@ -212,8 +212,9 @@ def uncertainty_tables(cfg: EvalUncertaintyConfig):
     table["n_images"] = table.groupby(["detector", "variant"])["key"].transform(lambda k: int((k != "mean").sum()))
     table["scaling"], table["crop"] = cfg.scaling, cfg.crop or "none"
     table["min_depth"], table["max_depth"], table["intervals"] = cfg.min_depth, cfg.max_depth, cfg.intervals
+    table["unit"] = "fraction (abs_rel, a1); m (rmse)"
     order = ["dataset", "split", "key", "detector", "variant", *value_cols, "n_pixels", "n_images",
-             "scaling", "crop", "min_depth", "max_depth", "intervals"]
+             "scaling", "crop", "min_depth", "max_depth", "intervals", "unit"]
     curve_rows = []
     for (det, var, m), (n, model, oracle, random, x) in curves.items():
         for xi, mo, orc, ra in zip(x, model / n, oracle / n, random / n, strict=True):

@@ -201,7 +201,6 @@ class I2IDetector(Detector):
         from dsdtool.models.pix2pix import (
             ConditionalDiscriminator,
             init_weights,
-            load_unet_state,
             read_pix2pix_generator,
         )
 
@@ -223,13 +222,7 @@ class I2IDetector(Detector):
         init_weights(G)
         init_weights(D)
         if init is not None:
-            if init["output_nc"] != 1:
-                # a 3-channel (RGB) target: average the outermost up conv over its output channels,
-                # which makes the generator emit the grey value of what it learnt
-                init_sd = dict(init_sd)
-                init_sd["model.model.3.weight"] = init_sd["model.model.3.weight"].mean(dim=1, keepdim=True)
-                init_sd["model.model.3.bias"] = init_sd["model.model.3.bias"].mean().reshape(1)
-            load_unet_state(G.unet, init_sd, self.init_from)
+            self._load_published(G, init, init_sd)
         G.to(device)
         D.to(device)
         opt_g = torch.optim.Adam(G.parameters(), lr=cfg.lr, betas=(cfg.beta1, 0.999))
@@ -279,6 +272,18 @@ class I2IDetector(Detector):
             self.fit_info["init_from"] = str(self.init_from)
 
     # --- published weights -----------------------------------------------------------------
+
+    def _load_published(self, G, init: dict, init_sd: dict) -> None:
+        """Start generator ``G`` from a published pix2pix generator (``--init-from``)."""
+        from dsdtool.models.pix2pix import load_unet_state
+
+        if init["output_nc"] != 1:
+            # a 3-channel (RGB) target: average the outermost up conv over its output channels,
+            # which makes the generator emit the grey value of what it learnt
+            init_sd = dict(init_sd)
+            init_sd["model.model.3.weight"] = init_sd["model.model.3.weight"].mean(dim=1, keepdim=True)
+            init_sd["model.model.3.bias"] = init_sd["model.model.3.bias"].mean().reshape(1)
+        load_unet_state(G.unet, init_sd, self.init_from)
 
     @classmethod
     def from_pix2pix(cls, path: Path, cfg: I2IConfig | None = None) -> I2IDetector:

@@ -92,6 +92,31 @@ def _check_options(metrics, intervals) -> tuple[str, ...]:
     return names
 
 
+def _valid_values(gt, pred, uncert, valid) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The valid pixels of gt, pred and uncert as flat float64 arrays (ValueError on bad input)."""
+    g = as_finite_map(gt, "gt")
+    p = as_finite_map(pred, "pred")
+    u = as_finite_map(uncert, "uncert")
+    if g.ndim not in (1, 2):
+        raise ValueError(f"gt must be (H, W) or flat, got shape {g.shape}")
+    same_shape(g, p, "gt", "pred")
+    same_shape(g, u, "gt", "uncert")
+    if valid is None:
+        mask = g > 0
+    else:
+        mask = np.asarray(valid, dtype=bool)
+        same_shape(g, mask, "gt", "valid")
+    if not mask.any():
+        raise ValueError("no valid pixel (gt > 0 and the valid mask); check the ground truth and mask")
+    g, p, u = g[mask], p[mask], u[mask]
+    if np.any(g <= 0) or np.any(p <= 0):
+        raise ValueError(
+            "gt and pred must be > 0 on every valid pixel (abs_rel and a1 divide by them); "
+            "clamp the prediction to [min_depth, max_depth] and drop gt <= 0 from the mask"
+        )
+    return g, p, u
+
+
 def sparsification(
     gt,
     pred,
@@ -124,26 +149,7 @@ def sparsification(
             pixel, an unknown metric, or intervals < 1.
     """
     names = _check_options(metrics, intervals)
-    g = as_finite_map(gt, "gt")
-    p = as_finite_map(pred, "pred")
-    u = as_finite_map(uncert, "uncert")
-    if g.ndim not in (1, 2):
-        raise ValueError(f"gt must be (H, W) or flat, got shape {g.shape}")
-    same_shape(g, p, "gt", "pred")
-    same_shape(g, u, "gt", "uncert")
-    if valid is None:
-        mask = g > 0
-    else:
-        mask = np.asarray(valid, dtype=bool)
-        same_shape(g, mask, "gt", "valid")
-    if not mask.any():
-        raise ValueError("no valid pixel (gt > 0 and the valid mask); check the ground truth and mask")
-    g, p, u = g[mask], p[mask], u[mask]
-    if np.any(g <= 0) or np.any(p <= 0):
-        raise ValueError(
-            "gt and pred must be > 0 on every valid pixel (abs_rel and a1 divide by them); "
-            "clamp the prediction to [min_depth, max_depth] and drop gt <= 0 from the mask"
-        )
+    g, p, u = _valid_values(gt, pred, uncert, valid)
 
     # The reference's steps and plot abscissae, written as it computes them.
     quants = np.array([100.0 / intervals * t for t in range(intervals)])

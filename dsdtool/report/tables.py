@@ -84,6 +84,7 @@ class ReportTablesConfig:
     depth: tuple[Path, ...] = ()
     stereo: tuple[Path, ...] = ()
     scale: tuple[Path, ...] = ()
+    uncertainty: tuple[Path, ...] = ()  # `eval uncertainty` CSVs: the pixel-level table
 
     def __post_init__(self):
         check_report_common(self, "report tables")
@@ -99,12 +100,15 @@ class ReportTablesConfig:
             raise ConfigError("--bootstrap and --runs: choose one kind of spread (CI of one run, or std over runs)")
         if not 0.0 < self.ci < 1.0:
             raise ConfigError(f"--ci: expected a coverage in (0, 1) such as 0.95, got {self.ci}")
-        if self.scores is None and not self.runs and not (self.depth or self.stereo or self.scale):
-            raise ConfigError("`dsdtool report tables`: nothing to tabulate; give --scores (or --runs) and/or --depth, --stereo, --scale CSVs")
+        if self.scores is None and not self.runs and not (self.depth or self.stereo or self.scale or self.uncertainty):
+            raise ConfigError("`dsdtool report tables`: nothing to tabulate; give --scores (or --runs) and/or "
+                              "--depth, --stereo, --scale, --uncertainty CSVs")
 
 
 
 log = logging.getLogger(__name__)
+
+PIXEL_UNIT = "fraction (abs_rel, a1); m (rmse)"
 
 # --- names -------------------------------------------------------------------------------------
 
@@ -457,8 +461,13 @@ def metric_tables(paths, kind: str) -> list[tuple[str, pd.DataFrame]]:
 
 
 def to_percent(table: pd.DataFrame, kind: str = "ood") -> pd.DataFrame:
-    """A copy with the fraction columns multiplied by 100 (what the CSV files hold)."""
+    """A copy with the fraction columns multiplied by 100 (what the CSV files hold), and a ``unit``
+    column saying so (the API and `eval ood` keep fractions: their files say ``fraction``)."""
     out = table.copy()
+    if kind == "pixel":  # AUSE / AURG keep the metric's units, as Poggi et al. report them
+        out["unit"] = PIXEL_UNIT
+        return out
+    out["unit"] = "percent" if kind == "ood" else "percent (fractions); errors as computed (m, px, ms)"
     if kind == "ood":
         cols = [c for c in out.columns if c in OOD_COLUMNS or c.rsplit("_", 1)[0] in OOD_COLUMNS]
     else:
@@ -532,10 +541,15 @@ def write_tables(cfg: ReportTablesConfig, *, quiet: bool = False) -> dict[str, P
         for stem, t in metric_tables(paths, kind) if paths else ():
             title = f"{kind.capitalize()} metrics" + (f" ({stem.split('__', 1)[1]})" if "__" in stem else "")
             sections.append((stem, metric_markdown(t, kind, title=title), t, kind))
+    if cfg.uncertainty:
+        from dsdtool.report.pixel import pixel_markdown, read_uncertainty
+
+        pixel = read_uncertainty(cfg.uncertainty)
+        sections.append(("pixel_level", pixel_markdown(pixel), pixel, "pixel"))
 
     with StagedFolder(cfg.out) as staged:
         for stem, md, frame, kind in sections:
-            to_percent(frame, kind).to_csv(staged.path(f"{stem}.csv"), index=False, float_format="%.4f")
+            to_percent(frame, kind).to_csv(staged.path(f"{stem}.csv"), index=False, float_format="%.6g" if kind == "pixel" else "%.4f")
             staged.path(f"{stem}.md").write_text(md)
         doc = "# dsdtool report tables\n\n" + "\n".join(md for _, md, _, _ in sections)
         staged.path("tables.md").write_text(doc)
