@@ -25,6 +25,7 @@ from dataclasses import dataclass
 
 import torch
 
+from dsdtool.detectors.base import TRAINING_FLAGS
 from dsdtool.detectors.imgdec import (
     DECODER_INITS,
     WIDER_AGGREGATIONS,
@@ -76,6 +77,7 @@ class DropDetector(FeatureDecoderDetector):
     """MC dropout: score = mean per-pixel variance of the disparity over N dropout passes."""
 
     name = "drop"
+    cli_flags = TRAINING_FLAGS
     config_cls = DropConfig
     score_options = ("passes", "aggregations")
     map_name = "variance"

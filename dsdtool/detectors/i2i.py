@@ -33,8 +33,8 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from dsdtool.configio import check_positive
-from dsdtool.detectors.base import Detector
+from dsdtool.configio import apply_options, check_positive
+from dsdtool.detectors.base import CliFlag, Detector
 from dsdtool.detectors.training import CacheBatches, TrainTask, fingerprint, run_training
 from dsdtool.errors import CheckpointError, ConfigError
 from dsdtool.features import LAYER_NAMES
@@ -98,6 +98,15 @@ class I2IConfig:
         if bad or not self.aggregations:
             raise ConfigError(f"aggregations: expected some of {', '.join(I2I_AGGREGATIONS)}, got {list(self.aggregations)}")
 
+    @classmethod
+    def from_options(cls, options: dict) -> I2IConfig:
+        """The defaults with ``options`` (field -> str or value) applied; ``epochs`` given without
+        ``decay_epochs`` decays over its last half (pix2pix: half constant, half linear decay)."""
+        if "epochs" in options and "decay_epochs" not in options:
+            epochs = apply_options(cls(decay_epochs=0), {"epochs": options["epochs"]}).epochs
+            options = {**options, "decay_epochs": epochs // 2}
+        return apply_options(cls(), options)
+
 
 
 log = logging.getLogger(__name__)
@@ -143,6 +152,16 @@ class I2IDetector(Detector):
     """pix2pix I2I on one layer (``cfg.layer``); score = aggregated |X_N - I2I(X_i)|."""
 
     name = "i2i"
+    cli_flags = (
+        CliFlag("--epochs", ("epochs",), "Total epochs; given without --decay-epochs, the last half decay.", type=int),
+        CliFlag("--decay-epochs", ("decay_epochs",), "Last epochs with linear LR decay.", type=int),
+        CliFlag("--batch-size", ("batch_size",), "Samples per batch.", type=int),
+        CliFlag("--lr", ("lr",), "Adam learning rate.", type=float),
+        CliFlag("--lambda-l1", ("lambda_l1",), "Weight of the L1 term.", type=float),
+        CliFlag("--num-downs", ("num_downs",), "U-Net downsamplings (0 = auto from the size; 8 = unet_256).", type=int),
+        CliFlag("--test-mode", ("test_mode",), f"Scoring mode: {', '.join(I2I_TEST_MODES)} (eval: running BN stats, "
+                "no dropout; pix2pix: batch stats, seeded dropout, batch 1).", "score"),
+    )
     config_cls = I2IConfig
     has_maps = True
     mde_bound = True

@@ -29,7 +29,7 @@ import torch
 import torch.nn.functional as F
 
 from dsdtool.configio import check_positive
-from dsdtool.detectors.base import Detector
+from dsdtool.detectors.base import TRAINING_FLAGS, Detector
 from dsdtool.detectors.training import CacheBatches, TrainTask, fingerprint, run_training
 from dsdtool.errors import CacheError, CheckpointError, ConfigError
 from dsdtool.models.imgdec import EncoderStem, image_decoder
@@ -347,6 +347,7 @@ class ImgDecDetector(FeatureDecoderDetector):
     """Image decoder: score = mean (or min-max-normalised mean) of max_c |X0 - decoder(features)|."""
 
     name = "imgdec"
+    cli_flags = TRAINING_FLAGS
     config_cls = ImgDecConfig
     score_options = ("aggregations",)
     map_name = "error"

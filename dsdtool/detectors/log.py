@@ -26,6 +26,7 @@ from dataclasses import dataclass
 
 import torch
 
+from dsdtool.detectors.base import TRAINING_FLAGS
 from dsdtool.detectors.imgdec import (
     DECODER_INITS,
     WIDER_AGGREGATIONS,
@@ -92,6 +93,7 @@ class LogDetector(FeatureDecoderDetector):
     """Log-likelihood head: score = mean predicted Laplacian scale b over the image."""
 
     name = "log"
+    cli_flags = TRAINING_FLAGS
     config_cls = LogConfig
     score_options = ("aggregations",)
     map_name = "b"

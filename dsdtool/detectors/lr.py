@@ -35,7 +35,7 @@ import torch
 from torch.func import functional_call, vmap
 
 from dsdtool.configio import check_positive
-from dsdtool.detectors.base import Detector
+from dsdtool.detectors.base import IMAGE_SIZE_FLAG, TRAINING_FLAGS, CliFlag, Detector
 from dsdtool.detectors.training import CacheBatches, TrainTask, fingerprint, run_training
 from dsdtool.detectors.vae import resize_images
 from dsdtool.errors import CheckpointError, ConfigError
@@ -117,6 +117,10 @@ class LRDetector(Detector):
     """Likelihood regret with per-image encoder optimisation (variants ``regret`` and ``nll``)."""
 
     name = "lr"
+    cli_flags = (*TRAINING_FLAGS, IMAGE_SIZE_FLAG,
+                 CliFlag("--steps", ("steps",), "Encoder optimisation steps per image.", "score", int),
+                 CliFlag("--step-lr", ("step_lr",), "Adam learning rate of those steps.", "score", float),
+                 CliFlag("--importance-samples", ("importance_samples",), "IWAE samples per NLL.", "score", int))
     config_cls = LRConfig
     mde_bound = False
     score_options = ("steps", "step_lr", "step_weight_decay", "importance_samples", "sample_chunk", "parallel_images")

@@ -26,7 +26,7 @@ import numpy as np
 import torch
 
 from dsdtool.configio import check_positive, check_size
-from dsdtool.detectors.base import Detector
+from dsdtool.detectors.base import IMAGE_SIZE_FLAG, TRAINING_FLAGS, CliFlag, Detector
 from dsdtool.detectors.training import CacheBatches, TrainTask, fingerprint, run_training
 from dsdtool.detectors.vae import resize_images
 from dsdtool.errors import CheckpointError, ConfigError
@@ -152,6 +152,11 @@ class SSDDetector(Detector):
     """SSD: variants ``contrastive`` (SimCLR on disparity maps) and ``pooled`` (MDE features)."""
 
     name = "ssd"
+    cli_flags = (*TRAINING_FLAGS, IMAGE_SIZE_FLAG,
+                 CliFlag("--clusters", ("clusters",), "k-means clusters.", type=int),
+                 CliFlag("--covariance", ("covariance",), f"Covariance: {', '.join(SSD_COVARIANCES)} (empirical = the reference's pinv)."),
+                 CliFlag("--variants", ("variants",), f"Comma list of {', '.join(SSD_VARIANTS)}."),
+                 CliFlag("--backbone", ("backbone",), f"Encoder: {', '.join(SSD_BACKBONES)}."))
     config_cls = SSDConfig
     mde_bound = True
     score_options = ()

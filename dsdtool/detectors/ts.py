@@ -25,7 +25,7 @@ import torch
 import torch.nn.functional as F
 
 from dsdtool.configio import check_positive
-from dsdtool.detectors.base import Detector
+from dsdtool.detectors.base import TRAINING_FLAGS, Detector
 from dsdtool.detectors.training import CacheBatches, TrainTask, fingerprint, run_training
 from dsdtool.errors import CacheError, CheckpointError, ConfigError
 from dsdtool.progress import bar
@@ -68,6 +68,7 @@ class TSDetector(Detector):
     """Teacher-student self-teaching: score = mean predicted sigma (variant ``sigma-mean``)."""
 
     name = "ts"
+    cli_flags = TRAINING_FLAGS
     config_cls = TSConfig
     has_maps = True
     mde_bound = False  # scores read the image only; the teacher matters only when fitting

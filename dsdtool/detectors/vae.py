@@ -20,7 +20,7 @@ import torch
 import torch.nn.functional as F
 
 from dsdtool.configio import check_positive
-from dsdtool.detectors.base import Detector
+from dsdtool.detectors.base import IMAGE_SIZE_FLAG, TRAINING_FLAGS, CliFlag, Detector
 from dsdtool.detectors.training import CacheBatches, TrainTask, fingerprint, run_training
 from dsdtool.errors import CheckpointError
 from dsdtool.models.vae import MLPVAE, kl_normal
@@ -73,6 +73,9 @@ class VAEDetector(Detector):
     """Self-Oracle: score = L2 reconstruction error of the downscaled image (variant ``l2``)."""
 
     name = "vae"
+    cli_flags = (*TRAINING_FLAGS, IMAGE_SIZE_FLAG,
+                 CliFlag("--kl-weight", ("kl_weight",), "Weight of the KL term (0 = the reference, no KL).", type=float),
+                 CliFlag("--latent-dim", ("latent_dim",), "Latent size.", type=int))
     config_cls = VAEConfig
     mde_bound = False  # reads the image only
     score_options = ()
