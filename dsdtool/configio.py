@@ -47,12 +47,19 @@ def write_config(cfg, folder: Path, name: str = "config.json") -> Path:
     return path
 
 
-def parse_split_ref(text: str, field: str) -> tuple[str, str]:
-    """Parse ``DATASET:SPLIT`` (e.g. ``kitti:eigen``) into its two parts."""
+def parse_split_ref(text: str | None, field: str) -> tuple[str, str] | None:
+    """Parse ``DATASET:SPLIT`` (e.g. ``kitti:eigen``) into its two parts; None stays None."""
+    if text is None:
+        return None
     parts = text.split(":")
     if len(parts) != 2 or not all(parts):
         raise ConfigError(f"{field}: expected DATASET:SPLIT (e.g. synth_kitti:test_clear), got {text!r}")
     return parts[0], parts[1]
+
+
+def parse_split_refs(items, field: str) -> tuple[tuple[str, str], ...]:
+    """``DATASET:SPLIT`` items (each may be a comma list, as a repeatable option gives them)."""
+    return tuple(parse_split_ref(r.strip(), field) for item in items or () for r in str(item).split(",") if r.strip())
 
 
 def parse_shard(text: str | None, field: str = "--shard") -> tuple[int, int] | None:

@@ -11,7 +11,7 @@ import pandas as pd
 from dsdtool.configio import write_config
 from dsdtool.errors import ConfigError, ScoresError
 from dsdtool.metrics.depth import MAX_DEPTH_M
-from dsdtool.metrics.ood import OOD_KEYS, ood_metrics
+from dsdtool.metrics.ood import CONVENTIONS, OOD_KEYS, ood_metrics
 from dsdtool.scores import read_scores, select
 
 
@@ -26,9 +26,26 @@ class EvalOODConfig:
     out: Path | None = None
     detector: str | None = None
 
+    def __post_init__(self):
+        if self.convention not in CONVENTIONS:
+            raise ConfigError(f"--convention: {self.convention!r} is not one of {', '.join(CONVENTIONS)}")
+
 
 DEPTH_SCALINGS = ("median", "none", "stereo")
 DEPTH_GT_SOURCES = ("cache", "native")
+
+
+def parse_scaling(text: str | None) -> dict:
+    """``--scaling`` text -> EvalDepthConfig fields: a name of DEPTH_SCALINGS, or a number (a
+    fixed factor); {} for None (the config's default)."""
+    if text is None:
+        return {}
+    if text in DEPTH_SCALINGS:
+        return {"scaling": text}
+    try:
+        return {"scaling": "factor", "factor": float(text)}
+    except ValueError:
+        raise ConfigError(f"--scaling: expected median, none, stereo or a positive number, got {text!r}") from None
 
 
 @dataclass(frozen=True)
@@ -112,6 +129,14 @@ def write_table(table: pd.DataFrame, cfg, name: str) -> Path:
     tmp = out.with_suffix(".csv.tmp")
     table.to_csv(tmp, index=False, float_format="%.6f")
     tmp.replace(out)
+    return out
+
+
+def ood_percent(table: pd.DataFrame) -> pd.DataFrame:
+    """A copy of an ``eval ood`` table with the metric columns in percent (as the tables print them)."""
+    out = table.copy()
+    for k in OOD_KEYS:
+        out[k] = 100.0 * out[k]
     return out
 
 

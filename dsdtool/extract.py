@@ -54,7 +54,7 @@ class ExtractConfig:
     """`dsdtool extract`: run the MDE over a split and cache the chosen layers to HDF5."""
 
     data: DatasetRef
-    out: Path
+    out: Path = Path("cache")
     mde: Path | None = None
     layers: tuple[str, ...] = ("X0", "X1", "X2", "X3", "X4")
     dtype: str = "float16"

@@ -47,9 +47,9 @@ class ScoreConfig:
     """
 
     cache: Path
-    detector: str
     model: Path
-    out: Path
+    detector: str = "i2i"
+    out: Path = Path("scores.csv")
     maps: Path | None = None
     maps_png: int = 8
     maps_vmax: float = 0.0
@@ -223,7 +223,7 @@ def run_score(cfg: ScoreConfig, *, quiet: bool = False) -> dict:
     """Score ``cfg.cache`` with the fitted ``cfg.detector`` at ``cfg.model``; append to ``cfg.out``.
 
     Returns a summary: n, variants, seconds, images_per_s, per-variant mean score and (with
-    thresholds) the flagged fraction.
+    thresholds) the flagged fraction, also in percent (``flagged_percent``) as printed.
     """
     from dsdtool.cache import FeatureCache
 
@@ -268,4 +268,5 @@ def run_score(cfg: ScoreConfig, *, quiet: bool = False) -> dict:
         flags.to_csv(f"{stem}.flags.csv", index=False, float_format="%.9g")
         Path(f"{stem}.thresholds.json").write_text(json.dumps(th, indent=2) + "\n")
         summary["flagged"] = {v: float(g["ood"].mean()) for v, g in flags.groupby("variant")}
+        summary["flagged_percent"] = {v: 100.0 * f for v, f in summary["flagged"].items()}
     return summary

@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from dsdtool.data.base import DatasetRef, dataset_options, open_dataset
-from dsdtool.errors import ConfigError, DsdError
+from dsdtool.errors import ConfigError, DatasetError, DsdError
 from dsdtool.progress import track
 
 
@@ -56,6 +56,12 @@ class InspectReport:
     def ok(self) -> bool:
         """True when samples exist and every sample read decoded."""
         return self.n > 0 and not self.problems
+
+    def check(self) -> None:
+        """DatasetError naming the root and the first problem unless :attr:`ok`."""
+        if not self.ok:
+            first = self.problems[0] if self.problems else "no samples"
+            raise DatasetError(f"{self.root}: {len(self.problems)} sample(s) could not be read; first: {first}")
 
     def lines(self, max_list: int = 10) -> list[str]:
         out = [f"dataset: {self.dataset}", f"root: {self.root}", f"split: {self.split}"]

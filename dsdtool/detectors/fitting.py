@@ -30,7 +30,7 @@ class TrainI2IConfig:
     """`dsdtool train-i2i`: one I2I per layer in ``layers`` from a training cache."""
 
     cache: Path
-    out: Path
+    out: Path = Path("i2i")
     layers: tuple[str, ...] = ("X3",)
     i2i: I2IConfig = dataclasses.field(default_factory=I2IConfig)
     val_cache: Path | None = None
@@ -55,7 +55,7 @@ class BaselineFitConfig:
 
     name: str
     cache: Path
-    out: Path
+    out: Path = Path("baseline")
     detector: object = None
     val_cache: Path | None = None
     tpr: float = 0.95

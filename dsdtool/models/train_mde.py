@@ -71,7 +71,7 @@ class TrainMDEConfig:
     """
 
     data: DatasetRef  # the training split (and loader options); val_split is of the same dataset
-    out: Path
+    out: Path = Path("mde")
     val_split: str | None = None
     supervision: str = "depth"
     depth_loss: str = "silog"

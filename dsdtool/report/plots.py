@@ -45,8 +45,8 @@ from dsdtool.scores import read_scores
 class ReportPlotsConfig:
     """`dsdtool report plots`: ROC, histogram, severity and example-map figures."""
 
-    out: Path
     scores: Path
+    out: Path = Path("plots")
     id_ref: tuple[str, str] | None = None
     ood_refs: tuple[tuple[str, str], ...] = ()
     layer: int = 3

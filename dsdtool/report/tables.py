@@ -54,11 +54,22 @@ def check_report_common(cfg, command: str) -> None:
         raise ConfigError(f"`dsdtool {command}`: --id DATASET:SPLIT and at least one --ood DATASET:SPLIT are needed with scores")
 
 
+def parse_variants(items) -> tuple[tuple[str, str], ...]:
+    """``DETECTOR=VARIANT`` items (e.g. ``ssd=pooled``) -> ((detector, variant), ...)."""
+    out = []
+    for item in items or ():
+        det, sep, var = item.partition("=")
+        if not sep or not det.strip() or not var.strip():
+            raise ConfigError(f"--variant: expected DETECTOR=VARIANT (e.g. ssd=pooled), got {item!r}")
+        out.append((det.strip(), var.strip()))
+    return tuple(out)
+
+
 @dataclass(frozen=True)
 class ReportTablesConfig:
     """`dsdtool report tables`: per-layer / per-method OOD tables and metric-CSV tables."""
 
-    out: Path
+    out: Path = Path("tables")
     scores: Path | None = None
     runs: tuple[Path, ...] = ()
     id_ref: tuple[str, str] | None = None

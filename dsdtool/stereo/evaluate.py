@@ -34,6 +34,7 @@ from dsdtool.stereo.pipeline import _jsonable, matcher_options
 from dsdtool.stereo.reproject import write_disparity_png
 
 STEREO_GT = ("occ", "noc")
+DEFAULT_DATASET = "kitti2015"  # the benchmark eval stereo reports on (KITTI 2015 training part)
 
 
 @dataclass(frozen=True)
@@ -47,7 +48,7 @@ class EvalStereoConfig:
     """
 
     data: DatasetRef
-    out: Path
+    out: Path = Path("eval_stereo")
     matcher: str = "sgbm"
     preset: str = "kitti"
     weights: Path | None = None

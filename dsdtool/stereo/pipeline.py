@@ -60,7 +60,7 @@ class StereoConfig:
     ``density`` False skip those steps; ``density_radius_m`` None = CloudCompare's default.
     """
 
-    out: Path
+    out: Path = Path("stereo_out")
     left: Path | None = None
     right: Path | None = None
     calib: Path | None = None
@@ -113,6 +113,8 @@ class StereoConfig:
             raise ConfigError(f"--cameras: expected color or gray, got {self.cameras!r}")
         if self.matcher == "msnet2d" and self.weights is None:
             raise ConfigError("--matcher msnet2d needs --weights PATH (a released MobileStereoNet MSNet2D checkpoint)")
+        if self.max_depth_m == 0:  # 0 = keep every point, as the command line writes it
+            object.__setattr__(self, "max_depth_m", None)
         if self.max_depth_m is not None and not self.max_depth_m > 0:
             raise ConfigError(f"--max-depth: expected a positive number of metres (or 0 for no cut), got {self.max_depth_m}")
         if self.convention not in STEREO_CONVENTIONS:
@@ -139,6 +141,15 @@ class StereoResult:
     files: dict[str, Path] = field(default_factory=dict)
     timing_s: dict[str, float] = field(default_factory=dict)
     summary: dict = field(default_factory=dict)
+
+    def percent(self) -> dict:
+        """The summary's fractions in percent, as the command prints them: ``valid_disparity`` and,
+        with ground truth, ``D1`` and ``density`` (``EPE`` stays in px)."""
+        out = {"valid_disparity": 100.0 * self.summary["valid_disparity_fraction"]}
+        m = self.summary.get("metrics_vs_ground_truth")
+        if m is not None:
+            out.update(EPE=m["EPE"], D1=100.0 * m["D1"], density=100.0 * m["density"])
+        return out
 
 
 class _Timer:

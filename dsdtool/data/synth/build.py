@@ -31,7 +31,7 @@ class SynthConfig:
     stereo: also render the right view; lidar: write LiDAR scans (kitti, ddad).
     """
 
-    out: Path
+    out: Path = Path("synth_data")
     world: str = "driving"
     fmt: str = "kitti"
     frames: int = 200
