@@ -1,0 +1,51 @@
+"""`dsdtool demo`: the whole DSD evaluation on the built-in synthetic data, one command."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from dsdtool.commands.common import (
+    DEVICE_HELP,
+    SEED_HELP,
+    Quiet,
+    build,
+    choice,
+    items_or_none,
+    opt,
+    quiet,
+)
+from dsdtool.demo import DEMO_SIZES, DEMO_WORLDS, DemoConfig, run_demo
+
+app = typer.Typer()  # demo: a top-level command
+
+World = choice("DemoWorld", DEMO_WORLDS)
+Size = choice("DemoSize", DEMO_SIZES)
+
+
+@app.command("demo")
+def demo(
+    out: Annotated[Path | None, opt(DemoConfig, "out", "--out", help="Output folder (everything lands here).")] = None,
+    world: Annotated[World | None, opt(DemoConfig, "world", "--world", help="driving (KITTI-format data) or drone (Mid-Air format).")] = None,
+    size: Annotated[Size | None, opt(DemoConfig, "size", "--size", help="small (CPU, <= 10 min), paper (640x192, seed epochs, GPU) or tiny.")] = None,
+    detectors: Annotated[str | None, opt(DemoConfig, "detectors", "--detectors", help="Comma list of detectors (the seed's set); imgdec, post, drop, log may be added (minutes each on a CPU).")] = None,
+    layer: Annotated[int | None, opt(DemoConfig, "table_layer", "--layer", help="I2I layer shown in the per-method table.")] = None,
+    device: Annotated[str | None, opt(DemoConfig, "device", "--device", help=DEVICE_HELP)] = None,
+    seed: Annotated[int | None, opt(DemoConfig, "seed", "--seed", help=SEED_HELP)] = None,
+    workers: Annotated[int | None, opt(DemoConfig, "workers", "--workers", help="Processes for rendering the synthetic data.")] = None,
+    quiet_: Quiet = False,
+):
+    """The whole DSD evaluation on the built-in synthetic data, one command (resumes on rerun)."""
+    cfg = build(DemoConfig, out=out, world=world, size=size, detectors=items_or_none(detectors), table_layer=layer,
+                device=device, seed=seed, workers=workers)
+    summary = run_demo(cfg, quiet=quiet(quiet_))
+    md = summary["tables"]
+    for name in sorted(md):
+        if name.endswith(".md") and name != "tables.md" and ("layers" in name or "methods" in name):
+            typer.echo(Path(md[name]).read_text())
+    typer.echo(f"stage seconds: {summary['stage_seconds']}")
+    if summary["stage_seconds"] != summary["stage_seconds_when_run"]:
+        typer.echo(f"stage seconds when they ran (reused stages took no time now): {summary['stage_seconds_when_run']}")
+    typer.echo(f"all outputs under {summary['out']} (tables/, plots/, scores.csv, models/, config.json)")

@@ -1,0 +1,108 @@
+"""`dsdtool train-mde` and `dsdtool extract`: the depth network and its feature cache."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from dsdtool.cache import LAYER_DTYPES
+from dsdtool.commands.common import (
+    BATCH_HELP,
+    DEVICE_HELP,
+    SEED_HELP,
+    WORKERS_HELP,
+    DatasetOption,
+    Quiet,
+    build,
+    choice,
+    opt,
+    quiet,
+)
+from dsdtool.configio import parse_shard
+from dsdtool.data.base import FORMAT_MODULES, DatasetRef
+from dsdtool.extract import ExtractConfig, extract
+from dsdtool.features import parse_extract_layers
+from dsdtool.models.train_mde import (
+    MDE_DEPTH_LOSSES,
+    MDE_SCHEDULES,
+    MDE_SUPERVISIONS,
+    TrainMDEConfig,
+    train_mde,
+)
+
+app = typer.Typer()  # joined into the root app: its commands are top-level
+
+Supervision = choice("Supervision", MDE_SUPERVISIONS)
+DepthLoss = choice("DepthLoss", MDE_DEPTH_LOSSES)
+Schedule = choice("Schedule", MDE_SCHEDULES)
+LayerDtype = choice("LayerDtype", LAYER_DTYPES)
+DATASET_HELP = f"Dataset format ({', '.join(FORMAT_MODULES)}, or one registered at run time)."
+
+
+@app.command("train-mde")
+def train_mde_command(
+    dataset: Annotated[str, typer.Option("--dataset", help=DATASET_HELP)],
+    root: Annotated[Path, typer.Option("--root", help="Dataset root folder.")],
+    split: Annotated[str | None, typer.Option("--split", help="Training split name or file (default: every sample).")] = None,
+    val_split: Annotated[str | None, opt(TrainMDEConfig, "val_split", "--val-split", help="Validation split (Abs Rel per epoch).")] = None,
+    supervision: Annotated[Supervision | None, opt(TrainMDEConfig, "supervision", "--supervision", help="depth (GT) or stereo (photometric, rectified pairs).")] = None,
+    depth_loss: Annotated[DepthLoss | None, opt(TrainMDEConfig, "depth_loss", "--depth-loss", help="Loss with --supervision depth.")] = None,
+    epochs: Annotated[int | None, opt(TrainMDEConfig, "epochs", "--epochs", help="Training epochs.")] = None,
+    lr: Annotated[float | None, opt(TrainMDEConfig, "lr", "--lr", help="Adam learning rate (the one-cycle peak).")] = None,
+    schedule: Annotated[Schedule | None, opt(TrainMDEConfig, "schedule", "--schedule", help="LR schedule (step: x0.1 at 3/4).")] = None,
+    warmup: Annotated[float | None, opt(TrainMDEConfig, "warmup", "--warmup", help="One-cycle: fraction of the steps rising to --lr.")] = None,
+    crop_width: Annotated[int | None, opt(TrainMDEConfig, "crop_width", "--crop-width", help="Train on random full-height crops this wide (cheaper steps).")] = None,
+    height: Annotated[int | None, opt(TrainMDEConfig, "height", "--height", help="Input height (multiple of 32).")] = None,
+    width: Annotated[int | None, opt(TrainMDEConfig, "width", "--width", help="Input width (multiple of 32).")] = None,
+    num_layers: Annotated[int | None, opt(TrainMDEConfig, "num_layers", "--num-layers", help="ResNet depth: 18, 34 or 50.")] = None,
+    max_samples: Annotated[int | None, opt(TrainMDEConfig, "max_samples", "--max-samples", help="Train on a random subset of this size.")] = None,
+    augment: Annotated[bool | None, opt(TrainMDEConfig, "augment", "--augment/--no-augment", help="Flip + colour jitter (Monodepth2's).")] = None,
+    option: DatasetOption = None,
+    out: Annotated[Path | None, opt(TrainMDEConfig, "out", "--out", help="Checkpoint folder.")] = None,
+    device: Annotated[str | None, opt(TrainMDEConfig, "device", "--device", help=DEVICE_HELP)] = None,
+    seed: Annotated[int | None, opt(TrainMDEConfig, "seed", "--seed", help=SEED_HELP)] = None,
+    batch_size: Annotated[int | None, opt(TrainMDEConfig, "batch_size", "--batch-size", help=BATCH_HELP)] = None,
+    workers: Annotated[int | None, opt(TrainMDEConfig, "workers", "--workers", help=WORKERS_HELP)] = None,
+    quiet_: Quiet = False,
+):
+    """Train the Monodepth2-architecture depth network (ResNet-18 encoder)."""
+    cfg = build(TrainMDEConfig, data=DatasetRef.parse(dataset, root, split, option or []), out=out,
+                val_split=val_split, supervision=supervision, depth_loss=depth_loss, epochs=epochs, lr=lr,
+                schedule=schedule, warmup=warmup, crop_width=crop_width, height=height, width=width,
+                batch_size=batch_size, num_layers=num_layers, augment=augment, max_samples=max_samples,
+                device=device, seed=seed, workers=workers)
+    summary = train_mde(cfg, quiet=quiet(quiet_))
+    last = summary["history"][-1] if summary.get("history") else {}
+    val = last.get("val") or {}
+    msg = f"{cfg.out}: {summary.get('epochs_done', 0)} epochs"
+    if val:
+        msg += f", val abs_rel {val['abs_rel']:.4f} (median-scaled {val['abs_rel_median']:.4f}) on {val['n']} images"
+    typer.echo(msg)
+
+
+@app.command("extract")
+def extract_command(
+    dataset: Annotated[str, typer.Option("--dataset", help=DATASET_HELP)],
+    root: Annotated[Path, typer.Option("--root", help="Dataset root folder.")],
+    mde: Annotated[Path | None, opt(ExtractConfig, "mde", "--mde", help="Monodepth2 weights folder (encoder.pth + depth.pth) or a train-mde output.")] = None,
+    split: Annotated[str | None, typer.Option("--split", help="Split name or split file (default: every sample).")] = None,
+    layers: Annotated[str | None, opt(ExtractConfig, "layers", "--layers", help="Layers to cache: 0..4 / X0..X4 / stem, comma-separated, or all.")] = None,
+    dtype: Annotated[LayerDtype | None, opt(ExtractConfig, "dtype", "--dtype", help="Storage type of the layers.")] = None,
+    shard: Annotated[str | None, opt(ExtractConfig, "shard", "--shard", help="K/N: process shard K of N (merged when all are done).")] = None,
+    merge: Annotated[bool | None, opt(ExtractConfig, "merge", "--merge", help="Join finished --shard files into the one cache.")] = None,
+    overwrite: Annotated[bool | None, opt(ExtractConfig, "overwrite", "--overwrite", help="Replace an existing cache made with other settings.")] = None,
+    option: DatasetOption = None,
+    out: Annotated[Path | None, opt(ExtractConfig, "out", "--out", help="Cache folder (writes OUT/DATASET/SPLIT.h5).")] = None,
+    device: Annotated[str | None, opt(ExtractConfig, "device", "--device", help=DEVICE_HELP)] = None,
+    batch_size: Annotated[int | None, opt(ExtractConfig, "batch_size", "--batch-size", help=BATCH_HELP)] = None,
+    workers: Annotated[int | None, opt(ExtractConfig, "workers", "--workers", help=WORKERS_HELP)] = None,
+    quiet_: Quiet = False,
+):
+    """Run the depth network over a split and cache X0..X4 and the disparity to HDF5."""
+    cfg = build(ExtractConfig, data=DatasetRef.parse(dataset, root, split, option or []), mde=mde, out=out,
+                layers=None if layers is None else parse_extract_layers(layers), dtype=dtype,
+                batch_size=batch_size, workers=workers, device=device, shard=parse_shard(shard), merge=merge,
+                overwrite=overwrite)
+    typer.echo(str(extract(cfg, quiet=quiet(quiet_))))
