@@ -5,8 +5,8 @@ from __future__ import annotations
 import pandas as pd
 import pytest
 
-from dsdtool.evaluate import EvalOODConfig, ood_percent, parse_scaling
 from dsdtool.errors import ConfigError
+from dsdtool.evaluate import EvalOODConfig, ood_percent, parse_scaling
 from dsdtool.metrics.ood import OOD_KEYS
 
 

@@ -78,7 +78,7 @@ def depth(
 
 @app.command("stereo")
 def stereo(
-    dataset: Annotated[str | None, typer.Option("--dataset", help=f"Stereo dataset format (kitti2015, cityscapes, ...) (default: {DEFAULT_DATASET}).")] = None,
+    dataset: Annotated[str, typer.Option("--dataset", help="Stereo dataset format (kitti2015, cityscapes, ...).")] = DEFAULT_DATASET,
     root: Annotated[Path | None, typer.Option("--root", help="Dataset root folder.")] = None,
     split: Annotated[str | None, typer.Option("--split", help="Split name or list file (default: every frame).")] = None,
     matcher: Annotated[Matcher | None, opt(EvalStereoConfig, "matcher", "--matcher", help="Stereo matcher.")] = None,
@@ -96,7 +96,7 @@ def stereo(
     quiet_: Quiet = False,
 ):
     """Stereo metrics (EPE, D1 all/bg/fg, Thres1-3) of a matcher on a stereo dataset."""
-    cfg = build(EvalStereoConfig, data=DatasetRef.parse(dataset or DEFAULT_DATASET, root, split), out=out, matcher=matcher,
+    cfg = build(EvalStereoConfig, data=DatasetRef.parse(dataset, root, split), out=out, matcher=matcher,
                 preset=preset, weights=weights, max_disp=max_disp, lr_check=lr_check, gt=gt, fill=fill,
                 max_gt_disp=max_gt_disp, limit=limit, save_disp=save_disp, device=device, quiet=quiet(quiet_))
     df = eval_stereo(cfg)
