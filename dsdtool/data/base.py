@@ -142,6 +142,12 @@ def _load_registry() -> None:
         importlib.import_module(ep.value)
 
 
+def dataset_names() -> list[str]:
+    """The names of the registered datasets (the format modules' and the entry points')."""
+    _load_registry()
+    return sorted(DATASETS)
+
+
 def dataset_class(name: str) -> type:
     """The class registered under ``name``; DatasetError listing the names otherwise."""
     _load_registry()

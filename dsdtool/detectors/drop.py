@@ -24,6 +24,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import ClassVar
 
+from dsdtool.detectors.base import TRAINING_FLAGS
 from dsdtool.detectors.imgdec import (
     DECODER_INITS,
     WIDER_AGGREGATIONS,
@@ -74,6 +75,7 @@ class DropDetector(FeatureDecoderDetector):
     """MC dropout: score = mean per-pixel variance of the disparity over N dropout passes."""
 
     name = "drop"
+    cli_flags = TRAINING_FLAGS
     config_cls = DropConfig
     score_options = ("passes", "aggregations")
     map_name = "variance"

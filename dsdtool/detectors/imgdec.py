@@ -28,7 +28,7 @@ from typing import TYPE_CHECKING, ClassVar
 import numpy as np
 
 from dsdtool.configio import check_positive
-from dsdtool.detectors.base import Detector
+from dsdtool.detectors.base import TRAINING_FLAGS, Detector
 from dsdtool.detectors.training import CacheBatches, TrainTask, fingerprint, run_training
 from dsdtool.errors import CacheError, CheckpointError, ConfigError
 from dsdtool.progress import bar
@@ -364,6 +364,7 @@ class ImgDecDetector(FeatureDecoderDetector):
     """Image decoder: score = mean (or min-max-normalised mean) of max_c |X0 - decoder(features)|."""
 
     name = "imgdec"
+    cli_flags = TRAINING_FLAGS
     config_cls = ImgDecConfig
     score_options = ("aggregations",)
     map_name = "error"

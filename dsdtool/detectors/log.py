@@ -25,6 +25,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, ClassVar
 
+from dsdtool.detectors.base import TRAINING_FLAGS
 from dsdtool.detectors.imgdec import (
     DECODER_INITS,
     WIDER_AGGREGATIONS,
@@ -99,6 +100,7 @@ class LogDetector(FeatureDecoderDetector):
     """Log-likelihood head: score = mean predicted Laplacian scale b over the image."""
 
     name = "log"
+    cli_flags = TRAINING_FLAGS
     config_cls = LogConfig
     score_options = ("aggregations",)
     map_name = "b"

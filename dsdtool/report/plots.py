@@ -46,8 +46,8 @@ if TYPE_CHECKING:
 class ReportPlotsConfig:
     """`dsdtool report plots`: ROC, histogram, severity and example-map figures."""
 
-    out: Path
     scores: Path
+    out: Path = Path("plots")
     id_ref: tuple[str, str] | None = None
     ood_refs: tuple[tuple[str, str], ...] = ()
     layer: int = 3

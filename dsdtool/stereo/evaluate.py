@@ -38,6 +38,7 @@ if TYPE_CHECKING:
     import pandas as pd
 
 STEREO_GT = ("occ", "noc")
+DEFAULT_DATASET = "kitti2015"  # the benchmark eval stereo reports on (KITTI 2015 training part)
 
 
 @dataclass(frozen=True)
@@ -51,7 +52,7 @@ class EvalStereoConfig:
     """
 
     data: DatasetRef
-    out: Path
+    out: Path = Path("eval_stereo")
     matcher: str = "sgbm"
     preset: str = "kitti"
     weights: Path | None = None

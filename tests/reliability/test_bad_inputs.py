@@ -79,19 +79,19 @@ CASES = [
     ("report-tables-nothing-to-do", ["report", "tables", "--out", "{out}/t"], r"nothing to tabulate; give --scores"),
     ("uav-eval-scales-missing", ["uav", "eval", "--scales", "{out}/none", "--out", "{out}/ue"], r"none: no frames.csv found"),
     # --- unknown names
-    ("eval-ood-unknown-convention", ["eval", "ood", "--scores", "{scores}", *OOD, "--convention", "bogus"], r"--convention: 'bogus' is not one of"),
+    ("eval-ood-unknown-convention", ["eval", "ood", "--scores", "{scores}", *OOD, "--convention", "bogus"], r"--convention.*'bogus' is not one of 'dsdtool'"),
     ("extract-unknown-dataset", ["extract", "--dataset", "bogus", "--root", "{folder}", "--mde", "{weights}", "--out", "{out}/c"], r"unknown dataset 'bogus'"),
     ("score-unknown-detector", ["score", "--cache", "{cache}", "--model", "{weights}", "--detector", "bogus", "--out", "{out}/s.csv"], r"--detector.*'bogus' is not one of"),
     ("synth-unknown-corruption", ["datasets", "synth", "--out", "{out}/s", "--conditions", "bogus", "--frames", "4"], r"--conditions: unknown condition 'bogus'"),
     ("synth-bad-severity", ["datasets", "synth", "--out", "{out}/s", "--conditions", "fog:9", "--frames", "4"], r"--conditions: severity of 'fog' must be in \(0, 1\]"),
-    ("synth-unknown-format", ["datasets", "synth", "--out", "{out}/s", "--format", "bogus", "--frames", "4"], r"--format: expected one of kitti"),
+    ("synth-unknown-format", ["datasets", "synth", "--out", "{out}/s", "--format", "bogus", "--frames", "4"], r"--format.*'bogus' is not one of 'kitti'"),
     ("extract-unknown-option", [*EXTRACT, "-o", "bogus=1"], r"unknown option.*bogus"),
     ("extract-unknown-layer-name", [*EXTRACT, "--layers", "X7"], r"--layers: expected a comma list .* got 'X7'"),
-    ("stereo-unknown-matcher", ["stereo", "--left", "{left}", "--right", "{right}", "--fx", "50", "--cx", "32", "--cy", "24", "--baseline", "0.5", "--matcher", "bogus", "--out", "{out}/st"], r"--matcher: expected sgbm or msnet2d, got 'bogus'"),
+    ("stereo-unknown-matcher", ["stereo", "--left", "{left}", "--right", "{right}", "--fx", "50", "--cx", "32", "--cy", "24", "--baseline", "0.5", "--matcher", "bogus", "--out", "{out}/st"], r"--matcher.*'bogus' is not one of 'sgbm', 'msnet2d'"),
     ("eval-depth-unknown-crop", ["eval", "depth", "--cache", "{cache}", "--crop", "bogus"], r"--crop: expected garg or eigen, got 'bogus'"),
     ("eval-depth-unknown-scaling", ["eval", "depth", "--cache", "{cache}", "--scaling", "bogus"], r"--scaling: expected median, none, stereo or a positive number"),
-    ("stereo-unknown-fill", ["stereo", "--left", "{left}", "--right", "{right}", "--fx", "50", "--cx", "32", "--cy", "24", "--baseline", "0.5", "--fill", "bogus", "--out", "{out}/st"], r"--fill: expected one of none, background"),
-    ("train-mde-unknown-supervision", ["train-mde", "--dataset", "folder", "--root", "{folder}", "-o", "fov_deg=60", "--supervision", "bogus", "--out", "{out}/m"], r"--supervision: expected one of depth, stereo"),
+    ("stereo-unknown-fill", ["stereo", "--left", "{left}", "--right", "{right}", "--fx", "50", "--cx", "32", "--cy", "24", "--baseline", "0.5", "--fill", "bogus", "--out", "{out}/st"], r"--fill.*is not one of 'none', 'background'"),
+    ("train-mde-unknown-supervision", ["train-mde", "--dataset", "folder", "--root", "{folder}", "-o", "fov_deg=60", "--supervision", "bogus", "--out", "{out}/m"], r"--supervision.*is not one of 'depth', 'stereo'"),
     ("inspect-kitti2015-part-conflict", ["datasets", "inspect", "kitti2015", "{empty_dir}", "--split", "testing", "-o", "part=training"], r"split='testing' and part='training' disagree"),
     # --- impossible numbers
     ("train-mde-height-not-multiple-of-32", ["train-mde", "--dataset", "folder", "--root", "{folder}", "-o", "fov_deg=60", "--height", "100", "--out", "{out}/m"], r"--height/--width: expected multiples of 32"),
@@ -101,7 +101,7 @@ CASES = [
     ("extract-root-option-missing", ["extract", "--dataset", "folder", "--mde", "{weights}", "--out", "{out}/c"], r"Missing option '--root'"),
     ("baselines-fit-unknown-detector", ["baselines", "fit", "bogus", "--cache", "{cache}", "--out", "{out}/b"], r"'bogus' is not one of"),
     ("extract-shard-3-of-2", [*EXTRACT, "--shard", "3/2"], r"--shard: expected 1 <= K <= N, got '3/2'"),
-    ("extract-dtype-bad", [*EXTRACT, "--dtype", "int8"], r"--dtype: expected one of float16, float32, got 'int8'"),
+    ("extract-dtype-bad", [*EXTRACT, "--dtype", "int8"], r"--dtype.*'int8' is not one of 'float16', 'float32'"),
     ("train-i2i-negative-epochs", ["train-i2i", "--cache", "{cache}", "--layer", "4", "--epochs", "-1", "--out", "{out}/i"], r"epochs: expected a positive value, got -1"),
     ("train-i2i-layer-9", ["train-i2i", "--cache", "{cache}", "--layer", "9", "--out", "{out}/i"], r"--layer: expected 0..4, .* got '9'"),
     ("uav-scale-limit-0", ["uav", "scale", "--dataset", "midair", "--root", "{empty_dir}", "--limit", "0", "--out", "{out}/u"], r"--limit: expected a number of frames >= 1, got 0"),
@@ -129,16 +129,8 @@ CASES = [
     ("extract-device-bogus", [*EXTRACT, "--device", "tpu"], r"--device: 'tpu' is not a torch device"),
 ]
 
-# Cases whose fix belongs in a file this suite's author may not edit; the lead removes these.
-_CLICK_ONE_LINE = ("needs click usage errors (bad choice or number, missing option) printed as one 'error: ...' "
-                   "line with exit 2 in dsdtool/cli.py (a TyperGroup subclass for the root app whose main() "
-                   "catches click.UsageError)")
-XFAIL: dict[str, str] = {
-    "score-unknown-detector": _CLICK_ONE_LINE,
-    "extract-batch-size-not-a-number": _CLICK_ONE_LINE,
-    "extract-root-option-missing": _CLICK_ONE_LINE,
-    "baselines-fit-unknown-detector": _CLICK_ONE_LINE,
-}
+# Cases known to fail, each with the fix it needs (none at present).
+XFAIL: dict[str, str] = {}
 
 
 def _fill(template: list[str], inputs: dict, out) -> list[str]:
