@@ -10,8 +10,10 @@ and times them; a rerun with the same options reuses what is finished):
 - ``depth``     depth metrics of every test split (the MDE degrades under the shifts);
 - ``i2i``       one pix2pix I2I per layer (the seed method), if asked for;
 - ``baseline_<name>`` one stage per other detector asked for (vae, lr, ssd, ts, ...);
-- ``score``     score every test split with every detector into ``scores.csv``;
-- ``report``    tables (Table S1 per layer, Table S2 per method, depth) and plots.
+- ``score``     score every test split with every detector into ``scores.csv`` (the detectors
+                 with per-pixel maps write them for every test split under ``maps/``);
+- ``uncertainty`` pixel level: sparsification (AUSE / AURG) of every map against the depth error;
+- ``report``    tables (Table S1 per layer, Table S2 per method, depth, pixel level) and plots.
 
 Everything lands under ``cfg.out``. The world, data and MDE numbers of each size are in
 :data:`PRESETS`; each detector's options per size are its class's ``presets``.
@@ -376,17 +378,34 @@ def _fit_baseline(d: _Demo, name: str, det_cfg, done: dict) -> dict:
 
 
 def _score(d: _Demo, done: dict) -> dict:
+    from dsdtool.detectors.base import get_detector
     from dsdtool.scoring import ScoreConfig, run_score
 
     caches, timing = _caches(done), {}
     for det in d.cfg.detectors:
+        with_maps = get_detector(det).has_maps  # every test split: the pixel-level evaluation reads them
         for name in ("val", *_test_splits(done)):
-            maps = d.out / "maps" / name if det == "i2i" and name in ("test_clear", "test_fog") else None
+            maps = d.out / "maps" / name if with_maps and name != "val" else None
             res = run_score(ScoreConfig(
                 cache=caches[name], detector=det, model=d.out / "models" / det, out=d.scores, maps=maps,
                 device=d.cfg.device, seed=d.cfg.seed), quiet=d.quiet)
             timing[f"{det}/{name}"] = res.get("images_per_s")
     return timing
+
+
+def _uncertainty(d: _Demo, done: dict) -> list[str]:
+    """Pixel level: sparsification of every detector map against the depth error, per test split."""
+    from dsdtool.uncertainty import EvalUncertaintyConfig, eval_uncertainty
+
+    caches, written = _caches(done), []
+    for name in _test_splits(done):
+        maps = d.out / "maps" / name
+        if not maps.is_dir():
+            continue
+        out = d.out / "uncertainty" / f"{name}.csv"
+        eval_uncertainty(EvalUncertaintyConfig(cache=caches[name], maps=maps, out=out))
+        written.append(str(out))
+    return written
 
 
 def _report(d: _Demo, done: dict) -> dict:
@@ -396,10 +415,12 @@ def _report(d: _Demo, done: dict) -> dict:
     id_ref, ood_refs, main_ood = _refs(d, done)
     tables = write_tables(ReportTablesConfig(
         out=d.out / "tables", scores=d.scores, id_ref=id_ref, ood_refs=main_ood,
-        layer=d.cfg.table_layer, depth=tuple(Path(x) for x in done["depth"])), quiet=d.quiet)
+        layer=d.cfg.table_layer, depth=tuple(Path(x) for x in done["depth"]),
+        uncertainty=tuple(Path(x) for x in done["uncertainty"])), quiet=d.quiet)
     plots = write_plots(ReportPlotsConfig(
         out=d.out / "plots", scores=d.scores, id_ref=id_ref, ood_refs=ood_refs, layer=d.cfg.table_layer,
-        examples=d.out / "maps" if "i2i" in d.cfg.detectors else None), quiet=d.quiet)
+        examples=d.out / "maps" if "i2i" in d.cfg.detectors else None,
+        uncertainty=tuple(Path(x) for x in done["uncertainty"])), quiet=d.quiet)
     return {"tables": {k: str(v) for k, v in tables.items()}, "plots": [str(x) for x in plots]}
 
 
@@ -440,8 +461,9 @@ def demo_stages(cfg: DemoConfig, *, quiet: bool = False) -> list[Stage]:
         *_fit_stages(d),
         Stage("score", partial(_score, d), reads=tuple(map(_fit_stage_name, cfg.detectors)),
               outputs=(d.scores, d.scores.with_name(d.scores.name + ".runs.jsonl"), out / "maps"),
-              options={"detectors": list(cfg.detectors)}),
-        Stage("report", partial(_report, d), reads=("score", "depth"), outputs=(out / "tables", out / "plots"),
+              options={"detectors": list(cfg.detectors), "maps": "every test split"}),
+        Stage("uncertainty", partial(_uncertainty, d), reads="score", outputs=(out / "uncertainty",)),
+        Stage("report", partial(_report, d), reads=("score", "depth", "uncertainty"), outputs=(out / "tables", out / "plots"),
               options={"layer": cfg.table_layer}),
     ]
 

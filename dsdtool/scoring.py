@@ -116,21 +116,24 @@ def load_detectors(model: Path, detector: str) -> list:
 
 
 _SAFE = re.compile(r"[^A-Za-z0-9._-]+")
+MAP_INDEX = "index.csv"  # row, key, file (and pred) of every map in a map folder
+MAP_META = "maps.json"  # the detector, map name and cache of a map folder
 
 
 class MapWriter:
     """Writes per-sample uncertainty maps (float16 .npy) and colour PNGs of the first few."""
 
-    def __init__(self, folder: Path, keys: list[str], *, n_png: int = 8, vmax: float = 0.0, detector: str = ""):
+    def __init__(self, folder: Path, keys: list[str], *, n_png: int = 8, vmax: float = 0.0, detector: str = "",
+                 cache: Path | None = None):
         self.folder, self.keys, self.n_png, self.vmax = Path(folder), keys, int(n_png), float(vmax)
-        self.detector = detector
+        self.detector, self.cache = detector, cache
         self._index: list[tuple] = []
         self._first: list[tuple[int, np.ndarray]] = []
 
     def child(self, name: str) -> MapWriter:
         """A writer into the sub-folder ``name`` (e.g. the I2I layer)."""
         return MapWriter(self.folder / _SAFE.sub("_", name), self.keys, n_png=self.n_png, vmax=self.vmax,
-                         detector=self.detector)
+                         detector=self.detector, cache=self.cache)
 
     def write(self, rows, maps: np.ndarray, pred: np.ndarray | None = None) -> None:
         """Store maps (b, H, W) of cache rows ``rows``; ``pred`` (b, H, W): the detector's own
@@ -156,9 +159,10 @@ class MapWriter:
         if not self._index:
             return
         columns = ["row", "key", "file", "pred"] if any(len(t) == 4 for t in self._index) else ["row", "key", "file"]
-        pd.DataFrame(self._index, columns=columns).to_csv(self.folder / "index.csv", index=False)
-        # Which detector and map this folder holds (read by `dsdtool eval uncertainty`).
-        (self.folder / "map.json").write_text(json.dumps({"detector": self.detector, "map": self.folder.name}) + "\n")
+        pd.DataFrame(self._index, columns=columns).to_csv(self.folder / MAP_INDEX, index=False)
+        # Which detector, map and cache this folder holds (`eval uncertainty`, `report plots --examples`).
+        meta = {"detector": self.detector, "map": self.folder.name, "cache": str(self.cache or "")}
+        (self.folder / MAP_META).write_text(json.dumps(meta) + "\n")
         if not self._first:
             return
         vmax = self.vmax or float(np.percentile(np.concatenate([m.ravel() for _, m in self._first]), 99.0))
@@ -254,8 +258,8 @@ def run_score(cfg: ScoreConfig, *, quiet: bool = False) -> dict:
         here = f"{cache.attrs.get('dataset')}:{cache.attrs.get('split')}"
         if th.get("id_split") == here:
             log.warning("thresholds were picked on %s, the split being scored: pick them on an ID validation split", here)
-    maps = (MapWriter(cfg.maps, cache.keys, n_png=cfg.maps_png, vmax=cfg.maps_vmax, detector=cfg.detector)
-            if cfg.maps else None)
+    maps = (MapWriter(cfg.maps, cache.keys, n_png=cfg.maps_png, vmax=cfg.maps_vmax, detector=cfg.detector,
+                      cache=Path(cfg.cache).resolve()) if cfg.maps else None)
     frames, records, summary_variants, seconds = [], [], {}, 0.0
     for det in dets:
         det.with_options(cfg.options)

@@ -30,11 +30,10 @@ from dsdtool.metrics.depth import (
     prepare_depth,
 )
 from dsdtool.metrics.sparsification import SPARSIFICATION_METRICS, sparsification
+from dsdtool.scoring import MAP_INDEX, MAP_META
 
 log = logging.getLogger(__name__)
 
-MAP_INDEX = "index.csv"  # written by dsdtool.scoring.MapWriter beside the maps
-MAP_META = "map.json"  # the detector and map name of a map folder (MapWriter)
 METRICS_CSV = "uncertainty_metrics.csv"
 CURVES_CSV = "uncertainty_curves.csv"
 UNC_SCALINGS = ("median", "none", "stereo")

@@ -49,6 +49,17 @@ def test_demo_writes_every_output(demo_run):
     assert (per == PRESETS["tiny"]["test_frames"]).loc[:, :, "test_clear"].all()
 
 
+def test_demo_evaluates_the_maps_at_pixel_level(demo_run):
+    out, _, _, _ = demo_run
+    pixel = pd.read_csv(out / "tables" / "pixel_level.csv")
+    # the i2i (one map per layer) is the only detector of this run with maps; every test split
+    assert set(pixel["detector"]) == {"i2i"} and set(pixel["variant"]) == {f"X{i}" for i in range(5)}
+    assert {"test_clear", "test_fog", "test_domain"} <= set(pixel["split"])
+    assert pixel[["AUSE_abs_rel", "AURG_abs_rel", "AUSE_rmse", "AUSE_a1"]].notna().all().all()
+    assert "Pixel level: kitti:test_fog" in (out / "tables" / "tables.md").read_text()
+    assert list((out / "plots").glob("sparsification__kitti-test_clear__i2i-X3.png"))
+
+
 def test_demo_prints_table_s1_and_s2_analogues(demo_run):
     out, first, _, _ = demo_run
     text = first.output
@@ -162,7 +173,7 @@ def test_demo_stage_list():
 
     stages = demo_stages(DemoConfig(size="tiny", detectors=("vae", "i2i", "lr")))
     assert [s.name for s in stages] == ["data", "mde", "extract", "depth", "i2i", "baseline_vae", "baseline_lr",
-                                        "score", "report"]
+                                        "score", "uncertainty", "report"]
     by_name = {s.name: s for s in stages}
     assert by_name["score"].reads == ("baseline_vae", "i2i", "baseline_lr")  # in the order asked
     assert by_name["baseline_lr"].options == {"detector": "lr", "preset": get_detector("lr").presets["tiny"]}

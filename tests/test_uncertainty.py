@@ -139,3 +139,20 @@ def test_pixel_table_marks_and_plots(cache, tmp_path):
     assert len(pngs) == 3 and all(p.stat().st_size > 1000 for p in pngs)
     with pytest.raises(ScoresError, match="given twice"):
         read_uncertainty([tmp_path / "u.csv", tmp_path / "u.csv"])
+
+
+def test_cli_eval_uncertainty(cache, tmp_path):
+    from typer.testing import CliRunner
+
+    from dsdtool.cli import app
+
+    path, keys, _, _ = cache
+    write_maps(tmp_path / "maps" / "sigma", keys, np.random.default_rng(0).random((N, H, W)), detector="ts")
+    r = CliRunner().invoke(app, ["eval", "uncertainty", "--cache", str(path), "--maps", str(tmp_path / "maps"),
+                                 "--out", str(tmp_path / "u")])
+    assert r.exit_code == 0, r.output
+    assert "ts sigma on unc/test (4 images): AUSE abs_rel" in r.output
+    assert (tmp_path / "u" / "uncertainty_metrics.csv").is_file() and (tmp_path / "u" / "config.json").is_file()
+    r = CliRunner().invoke(app, ["eval", "uncertainty", "--cache", str(path), "--maps", str(tmp_path / "none"),
+                                 "--out", str(tmp_path / "v")])
+    assert r.exit_code == 2 and "no such folder" in r.output

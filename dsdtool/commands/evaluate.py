@@ -1,4 +1,4 @@
-"""`dsdtool eval ood | depth | stereo`: OOD, depth and stereo metrics."""
+"""`dsdtool eval ood | depth | uncertainty | stereo`: OOD, depth, pixel-level and stereo metrics."""
 
 from __future__ import annotations
 
@@ -24,8 +24,15 @@ from dsdtool.metrics.ood import CONVENTIONS, OOD_KEYS
 from dsdtool.report.tables import summary_rows, to_percent
 from dsdtool.stereo.disparity import MATCHERS, SGBM_PRESETS, STEREO_FILL_MODES
 from dsdtool.stereo.evaluate import DEFAULT_DATASET, STEREO_GT, EvalStereoConfig, eval_stereo
+from dsdtool.uncertainty import (
+    UNC_SCALINGS,
+    EvalUncertaintyConfig,
+    aurg_column,
+    ause_column,
+    eval_uncertainty,
+)
 
-app = typer.Typer(help="OOD, depth and stereo metrics.", no_args_is_help=True)
+app = typer.Typer(help="OOD, depth, pixel-level (uncertainty maps) and stereo metrics.", no_args_is_help=True)
 
 Convention = choice("Convention", CONVENTIONS)
 DepthGT = choice("DepthGT", DEPTH_GT_SOURCES)
@@ -33,6 +40,7 @@ Matcher = choice("Matcher", MATCHERS)
 Preset = choice("Preset", SGBM_PRESETS)
 StereoGT = choice("StereoGT", STEREO_GT)
 Fill = choice("Fill", STEREO_FILL_MODES)
+UncScaling = choice("UncScaling", UNC_SCALINGS)
 
 
 @app.command("ood")
@@ -74,6 +82,26 @@ def depth(
     mean = table[table["key"] == "mean"].iloc[0]
     typer.echo(f"{mean['dataset']}/{mean['split']}: {len(table) - 1} images, scaling {mean['scaling']}, gt {mean['gt']}")
     typer.echo("  ".join(f"{k} {mean[k]:.4f}" for k in DEPTH_KEYS))
+
+
+@app.command("uncertainty")
+def uncertainty(
+    cache: Annotated[Path, typer.Option("--cache", help="The cache the maps were scored on (prediction and ground truth at the maps' resolution).")],
+    maps: Annotated[Path, typer.Option("--maps", help="A `dsdtool score --maps` folder (or a folder of them).")],
+    out: Annotated[Path, opt(EvalUncertaintyConfig, "out", "--out", help="CSV file or folder for per-image rows + a mean row per map.")],
+    scaling: Annotated[UncScaling | None, opt(EvalUncertaintyConfig, "scaling", "--scaling", help="Depth scaling as eval depth: median, none or stereo.")] = None,
+    crop: Annotated[str | None, opt(EvalUncertaintyConfig, "crop", "--crop", help="garg or eigen (KITTI Eigen-split crops).")] = None,
+    min_depth: Annotated[float | None, opt(EvalUncertaintyConfig, "min_depth", "--min-depth", help="Valid ground truth above this (m).")] = None,
+    max_depth: Annotated[float | None, opt(EvalUncertaintyConfig, "max_depth", "--max-depth", help="Valid ground truth below this (m); prediction clamp.")] = None,
+    intervals: Annotated[int | None, opt(EvalUncertaintyConfig, "intervals", "--intervals", help="Removal steps of the sparsification curves.")] = None,
+):
+    """Do the uncertainty maps find the depth errors? Sparsification AUSE / AURG (Poggi et al. 2020)."""
+    cfg = build(EvalUncertaintyConfig, cache=cache, maps=maps, out=out, scaling=scaling, crop=crop,
+                min_depth=min_depth, max_depth=max_depth, intervals=intervals)
+    table = eval_uncertainty(cfg)
+    for _, r in table[table["key"] == "mean"].iterrows():
+        typer.echo(f"{r['detector']} {r['variant']} on {r['dataset']}/{r['split']} ({int(r['n_images'])} images): "
+                   + "  ".join(f"AUSE {m} {r[ause_column(m)]:.4f} AURG {m} {r[aurg_column(m)]:.4f}" for m in cfg.metrics))
 
 
 @app.command("stereo")

@@ -58,13 +58,14 @@ def tables(
     depth: Annotated[list[str] | None, opt(ReportTablesConfig, "depth", "--depth", help="Depth-metric CSV(s) (eval depth); repeat or comma-separate.")] = None,
     stereo: Annotated[list[str] | None, opt(ReportTablesConfig, "stereo", "--stereo", help="Stereo-metric CSV(s) (eval stereo).")] = None,
     scale: Annotated[list[str] | None, opt(ReportTablesConfig, "scale", "--scale", help="Scale-recovery metric CSV(s) (uav eval).")] = None,
+    uncertainty: Annotated[list[str] | None, opt(ReportTablesConfig, "uncertainty", "--uncertainty", help="Pixel-level CSV(s) (eval uncertainty): AUSE / AURG per detector map and split.")] = None,
     quiet_: Quiet = False,
 ):
-    """Per-layer (Table S1) and per-method (Table S2) tables, plus depth, stereo and scale."""
+    """Per-layer (Table S1) and per-method (Table S2) tables, plus depth, stereo, scale and pixel level."""
     cfg = build(ReportTablesConfig, out=out, scores=scores, runs=paths_or_none(runs), id_ref=parse_split_ref(id_, "--id"),
                 ood_refs=_refs(ood), layer=layer, aggregate=aggregate, convention=convention, variants=_variants(variant),
                 bootstrap=bootstrap, ci=ci, seed=seed, depth=paths_or_none(depth), stereo=paths_or_none(stereo),
-                scale=paths_or_none(scale))
+                scale=paths_or_none(scale), uncertainty=paths_or_none(uncertainty))
     written = write_tables(cfg, quiet=quiet(quiet_))
     typer.echo(written["tables.md"].read_text())
     typer.echo(f"wrote {len(written)} files to {cfg.out} (CSV values in %, see docs/report.md)")
@@ -83,12 +84,13 @@ def plots(
     examples: Annotated[Path | None, opt(ReportPlotsConfig, "examples", "--examples", help="Maps folder written by `dsdtool score --maps`.")] = None,
     n_examples: Annotated[int | None, opt(ReportPlotsConfig, "n_examples", "--n-examples", help="Samples per split in the example strip.")] = None,
     dpi: Annotated[int | None, opt(ReportPlotsConfig, "dpi", "--dpi", help="PNG resolution.")] = None,
+    uncertainty: Annotated[list[str] | None, opt(ReportPlotsConfig, "uncertainty", "--uncertainty", help="Pixel-level CSV(s) (eval uncertainty): sparsification curves per detector map.")] = None,
     quiet_: Quiet = False,
 ):
-    """ROC curves, score histograms, severity curves and example-map strips."""
+    """ROC curves, score histograms, severity curves, example-map strips and sparsification curves."""
     cfg = build(ReportPlotsConfig, out=out, scores=scores, id_ref=parse_split_ref(id_, "--id"), ood_refs=_refs(ood),
                 layer=layer, aggregate=aggregate, convention=convention, variants=_variants(variant),
-                examples=examples, n_examples=n_examples, dpi=dpi)
+                examples=examples, n_examples=n_examples, dpi=dpi, uncertainty=paths_or_none(uncertainty))
     written = write_plots(cfg, quiet=quiet(quiet_))
     n_png = sum(p.suffix == ".png" for p in written)
     typer.echo(f"wrote {n_png} figures ({len(written)} files) to {cfg.out}")

@@ -26,11 +26,10 @@ import pandas as pd
 from dsdtool.errors import DsdError
 from dsdtool.report.figures import new_figure, save_png
 from dsdtool.report.tables import i2i_variant, ref_text, slug
+from dsdtool.scoring import MAP_INDEX, MAP_META
 
 log = logging.getLogger(__name__)
 
-INDEX_FILE = "index.csv"
-MAPS_META_FILE = "maps.json"
 SCALE_FILE = "colour_scale.json"
 
 
@@ -50,7 +49,7 @@ def find_map_sets(root: Path) -> list[Path]:
     root = Path(root)
     if not root.is_dir():
         return []
-    return sorted({p.parent for p in root.rglob(INDEX_FILE)})
+    return sorted({p.parent for p in root.rglob(MAP_INDEX)})
 
 
 def _run_records(scores: Path | None) -> list[dict]:
@@ -79,7 +78,7 @@ def _same(a, b: Path) -> bool:
 
 def _locate_cache(folder: Path, records: list[dict]) -> tuple[Path | None, str | None]:
     """The cache (and detector) the maps in ``folder`` were made from; (None, None) if unknown."""
-    meta = folder / MAPS_META_FILE
+    meta = folder / MAP_META
     if meta.is_file():
         try:
             m = json.loads(meta.read_text())
@@ -102,18 +101,18 @@ def load_map_sets(root: Path, scores: Path | None) -> list[MapSet]:
     out = []
     for folder in find_map_sets(root):
         try:
-            index = pd.read_csv(folder / INDEX_FILE)
+            index = pd.read_csv(folder / MAP_INDEX)
         except (pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError) as exc:
-            log.info("%s: unreadable (%s); example strip skipped", folder / INDEX_FILE, exc)
+            log.info("%s: unreadable (%s); example strip skipped", folder / MAP_INDEX, exc)
             continue
         if not {"row", "key", "file"} <= set(index.columns) or index.empty:
             log.info("%s: expected columns row, key, file and at least one row; example strip skipped",
-                     folder / INDEX_FILE)
+                     folder / MAP_INDEX)
             continue
         cache, detector = _locate_cache(folder, records)
         if cache is None:
             log.info("%s: cannot tell which feature cache these maps come from (no %s, no matching run in "
-                     "the scores run log); example strip skipped", folder, MAPS_META_FILE)
+                     "the scores run log); example strip skipped", folder, MAP_META)
             continue
         out.append(MapSet(folder, folder.name, index, cache, detector))
     return out

@@ -69,30 +69,40 @@ def pixel_markdown(table) -> str:
     return "\n".join(parts)
 
 
-def plot_sparsification(curves, folder: Path, *, dpi: int = 110) -> list[Path]:
-    """One PNG per (split, detector, map): model vs oracle (random dashed), a panel per metric."""
+def sparsification_drawings(curves):
+    """[(file name, draw(path, dpi=...))] per (split, detector, map): model vs oracle, random dashed."""
+    out = []
+    for key, g in curves.groupby(["dataset", "split", "detector", "variant"], sort=True):
+        dataset, split, det, var = key
+        out.append((f"sparsification__{dataset}-{split}__{det}-{var}.png",
+                    lambda path, *, dpi, _g=g, _k=key: _draw_sparsification(_g, _k, path, dpi)))
+    return out
+
+
+def _draw_sparsification(g, key, path: Path, dpi: int) -> Path:
     from dsdtool.report.figures import colour, new_figure, save_png
 
+    dataset, split, det, var = key
+    metrics = [m for m in SPARSIFICATION_METRICS if m in set(g["metric"])]
+    fig = new_figure(3.2 * len(metrics), 2.8, dpi)
+    axes = fig.subplots(1, len(metrics), squeeze=False)[0]
+    for ax, m in zip(axes, metrics, strict=True):
+        c = g[g["metric"] == m].sort_values("fraction_removed")
+        x = c["fraction_removed"].to_numpy()
+        ax.plot(x, c["model"], color=colour(0), label=f"{det} {var}")
+        ax.plot(x, c["oracle"], color=colour(2), label="oracle")
+        ax.plot(x, c["random"], color="grey", linestyle="--", label="random")
+        ax.set_xlabel("fraction of pixels removed")
+        ax.set_ylabel(m + (" (m)" if m == "rmse" else " (outlier fraction)" if m == "a1" else ""))
+        ax.set_xlim(0, 1)
+        ax.set_ylim(bottom=0)
+    axes[0].legend(fontsize=7)
+    fig.suptitle(f"sparsification: {det} {var} on {dataset}:{split} (n = {int(g['n_images'].max())})", fontsize=9)
+    return save_png(fig, path)
+
+
+def plot_sparsification(curves, folder: Path, *, dpi: int = 110) -> list[Path]:
+    """Write :func:`sparsification_drawings` of ``curves`` into ``folder``; the PNG paths."""
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
-    written = []
-    for (dataset, split, det, var), g in curves.groupby(["dataset", "split", "detector", "variant"], sort=True):
-        metrics = [m for m in SPARSIFICATION_METRICS if m in set(g["metric"])]
-        fig = new_figure(3.2 * len(metrics), 2.8, dpi)
-        axes = fig.subplots(1, len(metrics), squeeze=False)[0]
-        for ax, m in zip(axes, metrics, strict=True):
-            c = g[g["metric"] == m].sort_values("fraction_removed")
-            x = c["fraction_removed"].to_numpy()
-            ax.plot(x, c["model"], color=colour(0), label=f"{det} {var}")
-            ax.plot(x, c["oracle"], color=colour(2), label="oracle")
-            ax.plot(x, c["random"], color="grey", linestyle="--", label="random")
-            ax.set_xlabel("fraction of pixels removed")
-            ax.set_ylabel(m + (" (m)" if m == "rmse" else " (outlier fraction)" if m == "a1" else ""))
-            ax.set_xlim(0, 1)
-            ax.set_ylim(bottom=0)
-        axes[0].legend(fontsize=7)
-        fig.suptitle(f"sparsification: {det} {var} on {dataset}:{split} (n = {int(g['n_images'].max())})", fontsize=9)
-        path = folder / f"sparsification__{dataset}-{split}__{det}-{var}.png"
-        written.append(save_png(fig, path))
-    return written
-
+    return [draw(folder / name, dpi=dpi) for name, draw in sparsification_drawings(curves)]

@@ -57,6 +57,7 @@ class ReportPlotsConfig:
     examples: Path | None = None
     n_examples: int = 4
     dpi: int = 110
+    uncertainty: tuple[Path, ...] = ()  # `eval uncertainty` CSVs: sparsification curves per map
 
     def __post_init__(self):
         check_report_common(self, "report plots")
@@ -207,6 +208,25 @@ def plot_severity(path: Path, table: pd.DataFrame, *, title: str, xlabel: str, d
 # --- the command ------------------------------------------------------------------------------
 
 
+def _sparsification_jobs(paths) -> list[tuple]:
+    """Plot jobs of the sparsification curves beside each `eval uncertainty` CSV (pixel level)."""
+    if not paths:
+        return []
+    import pandas as pd
+
+    from dsdtool.report.pixel import sparsification_drawings
+    from dsdtool.uncertainty import curves_path_for
+
+    jobs = []
+    for p in map(Path, paths):
+        curves_file = curves_path_for(p)
+        if not curves_file.is_file():
+            raise ScoresError(f"{curves_file}: missing; `eval uncertainty` writes it beside {p.name} - rerun it")
+        for fname, draw in sparsification_drawings(pd.read_csv(curves_file)):
+            jobs.append((fname, lambda path, *, dpi, _draw=draw: _draw(path, dpi=dpi), (), {}))
+    return jobs
+
+
 def write_plots(cfg: ReportPlotsConfig, *, quiet: bool = False) -> list[Path]:
     """Run ``report plots``: ROC, histogram and severity figures (+ example strips) into ``cfg.out``.
 
@@ -283,6 +303,7 @@ def write_plots(cfg: ReportPlotsConfig, *, quiet: bool = False) -> list[Path]:
                                              ood_refs=cfg.ood_refs, aggregate=cfg.aggregate,
                                              n_examples=cfg.n_examples):
                 jobs.append((fname, lambda path, *, dpi, _draw=draw: _draw(path, dpi=dpi), (), {}))
+        jobs += _sparsification_jobs(cfg.uncertainty)
         for fname, fn, args, kw in track(jobs, description="report plots", quiet=quiet):
             fn(staged.path(fname), *args, dpi=cfg.dpi, **kw)
         write_config(cfg, staged.tmp)
