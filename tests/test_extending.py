@@ -56,3 +56,60 @@ def test_the_toy_dataset_of_the_doc_registers_opens_and_inspects(toy_dataset, tm
     with pytest.raises(Exception, match="listed in the split but missing"):
         open_dataset("toy", tmp_path, str(tmp_path / "split.txt"))
     assert toy_dataset.max_depth_m == 50.0
+
+
+def _x4_cache(path, n: int, shift: float, seed: int):
+    from dsdtool.cache import CacheSpec, CacheWriter
+
+    rng = np.random.default_rng(seed)
+    spec = CacheSpec(dataset="toy", split=path.stem, model="m", model_sha256="0" * 64, height=64, width=64,
+                     layer_shapes={"X4": (8, 2, 2)}, has_gt=False, dtype="float32", row_start=0, row_stop=n, n_total=n)
+    w = CacheWriter.open(path, spec, [f"{path.stem}/{i}" for i in range(n)])
+    w.append({"X4": (rng.normal(shift, 1.0, (n, 8, 2, 2))).astype(np.float32),
+              "disp": rng.random((n, 1, 64, 64)).astype(np.float32),
+              "native_hw": np.tile(np.array([[64, 64]], np.int32), (n, 1)), "K": np.tile(np.eye(3), (n, 1, 1))})
+    out = w.finalize()
+    w.close()
+    return out
+
+
+@pytest.fixture
+def toy_detector():
+    from dsdtool.detectors.base import DETECTORS
+
+    before = dict(DETECTORS)
+    mod = load_doc_module("toy_detector.py")
+    DETECTORS["toy"] = "toy_detector:ToyDetector"  # the one registry line, as the page says
+    yield mod.ToyDetector
+    DETECTORS.clear()
+    DETECTORS.update(before)
+    sys.modules.pop(mod.__name__, None)
+
+
+def test_the_toy_detector_of_the_doc_fits_and_scores_through_the_cli(toy_detector, tmp_path):
+    import pandas as pd
+    from typer.testing import CliRunner
+
+    from dsdtool.cli import app
+    from dsdtool.detectors.base import get_detector
+
+    assert get_detector("toy") is toy_detector and toy_detector.presets["tiny"] == {"batch_size": 8}
+    train, test_id, test_ood = (_x4_cache(tmp_path / f"{s}.h5", 32, m, i)
+                                for i, (s, m) in enumerate((("train", 0.0), ("id", 0.0), ("ood", 1.5))))
+    runner = CliRunner()
+    r = runner.invoke(app, ["baselines", "fit", "--help"], terminal_width=200)
+    assert "--eps" in r.output and "toy" in r.output
+    r = runner.invoke(app, ["--quiet", "baselines", "fit", "toy", "--cache", str(train), "--out", str(tmp_path / "m"),
+                            "--eps", "1e-4"])
+    assert r.exit_code == 0, r.output
+    for cache in (test_id, test_ood):
+        r = runner.invoke(app, ["--quiet", "baselines", "score", "toy", "--model", str(tmp_path / "m"),
+                                "--cache", str(cache), "--out", str(tmp_path / "scores.csv")])
+        assert r.exit_code == 0, r.output
+    s = pd.read_csv(tmp_path / "scores.csv")
+    assert set(s["variant"]) == {"z2"}
+    by_split = s.groupby("split")["score"].mean()
+    assert by_split["ood"] > 2 * by_split["id"]  # the shifted features score higher
+    r = runner.invoke(app, ["--quiet", "baselines", "fit", "toy", "--cache", str(train), "--out", str(tmp_path / "b"),
+                            "--eps", "0"])
+    assert r.exit_code == 2 and "eps: expected a positive variance floor" in r.output

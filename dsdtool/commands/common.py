@@ -195,7 +195,7 @@ def with_detector_flags(names: Callable[[], tuple[str, ...]], when: str, *, choo
 
 
 def baseline_names() -> tuple[str, ...]:
-    return registry.BASELINES
+    return registry.baseline_names()
 
 
 def detector_names() -> tuple[str, ...]:

@@ -55,8 +55,14 @@ DETECTORS: dict[str, str] = {
 }
 # The seed's Table S2 comparison: its method (i2i) and the four baselines it compares against.
 SEED_DETECTORS: tuple[str, ...] = ("i2i", "vae", "lr", "ssd", "ts")
-# Every registered detector but the seed method (which has its own command, train-i2i).
-BASELINES: tuple[str, ...] = tuple(n for n in DETECTORS if n != "i2i")
+
+
+def baseline_names() -> tuple[str, ...]:
+    """Every registered detector but the seed method (fitted by its own command, train-i2i), now."""
+    return tuple(n for n in DETECTORS if n != "i2i")
+
+
+BASELINES: tuple[str, ...] = baseline_names()  # as registered at import; baseline_names() sees later lines
 
 
 def get_detector(name: str) -> type[Detector]:

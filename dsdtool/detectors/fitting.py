@@ -17,7 +17,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 from dsdtool.configio import to_dict, write_config
-from dsdtool.detectors.base import DETECTOR_FILE, DETECTORS, get_detector, read_detector_meta
+from dsdtool.detectors.base import DETECTOR_FILE, baseline_names, get_detector, read_detector_meta
 from dsdtool.detectors.i2i import I2IConfig
 from dsdtool.detectors.training import fingerprint, remove_checkpoint
 from dsdtool.errors import CheckpointError, ConfigError
@@ -151,7 +151,7 @@ def train_i2i(cfg: TrainI2IConfig, *, quiet: bool = False) -> list[dict]:
 
 def fit_baseline(cfg: BaselineFitConfig, *, quiet: bool = False) -> dict:
     """Fit baseline ``cfg.name`` on ``cfg.cache`` into ``cfg.out``; returns its summary."""
-    baselines = [n for n in DETECTORS if n != "i2i"]  # the registry as it is now (BASELINES at import)
+    baselines = baseline_names()
     if cfg.name not in baselines:
         raise ConfigError(f"NAME: {cfg.name!r} is not a baseline; choose one of {', '.join(baselines)} "
                           "(the I2I is fit with `dsdtool train-i2i`)")
