@@ -179,6 +179,7 @@ class Replay:
         except (OSError, ValueError):
             raise ConfigError(f"{self.root / 'config.json'}: not found or not JSON; pass the root of a `datasets synth` output") from None
         doc.pop("command", None)
+        doc.pop("provenance", None)  # what the run ran on, not an option of it
         doc["out"] = Path(doc["out"])
         doc["conditions"] = tuple(doc["conditions"])
         doc["fog_betas"] = tuple(doc["fog_betas"])
