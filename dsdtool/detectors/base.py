@@ -6,8 +6,10 @@ training cache, ``score`` on any cache of the same MDE and resolution. Scores ar
 ``{"X3-mean": (n,), "X3-median": (n,), "X3-p95": (n,)}``.
 
 A fitted detector is a folder: ``detector.json`` (its name, the config that made it, the
-attributes of the cache it was fit on, the training history) and ``weights.pt`` (tensors
-only, loaded with ``weights_only=True``). Loading refuses a folder of another detector, and
+attributes of the cache it was fit on, the training history, the training criterion and
+whether it was met), ``train_log.csv`` (one row per optimisation step: epoch, step, every
+loss, lr, seconds; one row for a fit without steps) and ``weights.pt`` (tensors only, loaded
+with ``weights_only=True``). Loading refuses a folder of another detector, and
 scoring refuses a cache of another resolution, another MDE (sha256) or without the layer the
 detector reads, with a one-line CacheError naming both files and the fix.
 
@@ -22,6 +24,8 @@ import json
 import logging
 import os
 import time
+from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, ClassVar, Protocol, runtime_checkable
 
@@ -34,6 +38,7 @@ from dsdtool.errors import CacheError, CheckpointError, ConfigError, ScoresError
 log = logging.getLogger(__name__)
 
 DETECTOR_FILE = "detector.json"
+TRAIN_LOG_FILE = "train_log.csv"
 WEIGHTS_FILE = "weights.pt"
 CHECKPOINT_FILE = "checkpoint.pt"
 FORMAT_VERSION = 1
@@ -61,6 +66,62 @@ def get_detector(name: str) -> type[Detector]:
         raise ConfigError(f"--detector: unknown detector {name!r}; choose one of {', '.join(DETECTORS)}")
     module, cls = DETECTORS[name].split(":")
     return getattr(importlib.import_module(module), cls)
+
+
+CRITERION_KINDS = ("epochs", "steps", "plateau", "closed_form")
+# Fraction of the logged steps averaged at each end of training when a criterion compares them.
+CURVE_WINDOW = 0.1
+
+
+@dataclass(frozen=True)
+class Criterion:
+    """What "trained" means for a detector, checked once at the end of its fit.
+
+    ``kind``: how long it trains (``epochs``: the config's epochs; ``closed_form``: statistics,
+    nothing iterative). ``text``: the condition in words (shown under the tables when it is
+    not met). ``check(detector, train_cache) -> (met, measured)``: ``measured`` a number
+    (its meaning is ``measured_as``); None = nothing to check (always met).
+    """
+
+    kind: str
+    text: str
+    measured_as: str = ""
+    check: Callable[[Any, Any], tuple[bool, float | None]] | None = None
+
+    def __post_init__(self):
+        if self.kind not in CRITERION_KINDS:
+            raise ValueError(f"criterion kind {self.kind!r}: expected one of {', '.join(CRITERION_KINDS)}")
+
+    def evaluate(self, det, train) -> dict:
+        """The record detector.json stores: kind, text, measured_as, measured, met, steps, epochs."""
+        met, value = (True, None) if self.check is None else self.check(det, train)
+        value = None if value is None or not np.isfinite(value) else float(value)
+        return {"kind": self.kind, "text": self.text, "measured_as": self.measured_as,
+                "measured": value, "met": bool(met and (value is not None or self.check is None)),
+                "epochs": len(det.history), "steps": len(det.train_log)}
+
+
+def curve_ends(steps: list[dict], key: str, window: float = CURVE_WINDOW) -> tuple[float, float]:
+    """Mean of ``key`` over the first and the last ``window`` fraction (>= 1 step) of the step log."""
+    vals = np.array([float(r[key]) for r in steps if key in r], dtype=np.float64)
+    if vals.size == 0:
+        return float("nan"), float("nan")
+    k = max(1, int(round(window * vals.size)))
+    return float(vals[:k].mean()), float(vals[-k:].mean())
+
+
+def loss_fell(key: str, ratio: float) -> Criterion:
+    """Criterion: the last 10 % of steps' mean ``key`` is at most ``ratio`` x the first 10 %'s."""
+    def check(det, train) -> tuple[bool, float]:
+        first, last = curve_ends(det.train_log, key)
+        r = last / first if first > 0 else float("nan")
+        return bool(r <= ratio), r
+
+    return Criterion("epochs", f"training {key} (mean of the last 10 % of steps) at most {100 * ratio:.0f} % of "
+                     "the first 10 %'s", f"{key} last / first", check)
+
+
+NO_TRAINING = Criterion("closed_form", "statistics of the training cache (nothing iterative to converge)")
 
 
 @runtime_checkable
@@ -104,7 +165,8 @@ class Detector:
     Class attributes: ``name`` (registry key), ``config_cls`` (its config dataclass in
     dsdtool.config), ``has_maps`` (writes per-pixel maps), ``mde_bound`` (its scores depend on
     the MDE's outputs, so the cache's model sha256 must match the training cache's),
-    ``score_options`` (config fields that may be changed at score time).
+    ``score_options`` (config fields that may be changed at score time), ``criterion`` (what
+    "trained" means; evaluated at the end of :meth:`fit`, stored in detector.json).
     """
 
     name: ClassVar[str] = ""
@@ -112,6 +174,7 @@ class Detector:
     has_maps: ClassVar[bool] = False
     mde_bound: ClassVar[bool] = True
     score_options: ClassVar[tuple[str, ...]] = ()
+    criterion: ClassVar[Criterion] = NO_TRAINING
 
     def __init__(self, cfg=None):
         self.cfg = cfg if cfg is not None else self.config_cls()
@@ -119,6 +182,7 @@ class Detector:
             raise ConfigError(f"{self.name}: expected a {self.config_cls.__name__}, got {type(self.cfg).__name__}")
         self.fit_info: dict = {}
         self.history: list[dict] = []
+        self.train_log: list[dict] = []  # one row per optimisation step (train_log.csv)
 
     # --- what subclasses provide ----------------------------------------------------------
 
@@ -161,9 +225,21 @@ class Detector:
             train.shape(name)  # CacheError naming the file and the missing layer
         self.fit_info = {**cache_info(train, self.inputs()), "seed": int(seed), "device": str(device)}
         t0 = time.perf_counter()
+        self.history, self.train_log = [], []
         self._fit(train, device=device, seed=seed, quiet=quiet, work_dir=work_dir, restart=restart)
         self.fit_info["fit_seconds"] = round(time.perf_counter() - t0, 3)
+        self.train_log = list(getattr(self.history, "steps", [])) or [
+            {"epoch": 0, "step": 0, "seconds": self.fit_info["fit_seconds"]}]  # a fit without steps
+        crit = self.criterion_for().evaluate(self, train)
+        self.fit_info["criterion"] = crit
+        if not crit["met"]:
+            log.warning("%s: training criterion not met: %s (measured %s = %s); raise the epochs or see "
+                        "docs/detectors.md", self.name, crit["text"], crit["measured_as"], crit["measured"])
         return self
+
+    def criterion_for(self) -> Criterion:
+        """The criterion this fitted configuration is held to (the class's, by default)."""
+        return self.criterion
 
     def score(self, cache, *, device: str = "cpu", batch_size: int = 16, quiet: bool = True,
               maps=None, seed: int = 0) -> dict[str, np.ndarray]:
@@ -240,6 +316,8 @@ class Detector:
         tmp = path / (WEIGHTS_FILE + f".tmp{os.getpid()}")
         torch.save(self._state(), tmp)
         tmp.replace(path / WEIGHTS_FILE)
+        if self.train_log:
+            write_train_log(path / TRAIN_LOG_FILE, self.train_log)
         _atomic_json(path / DETECTOR_FILE, meta)
 
     @classmethod
@@ -271,6 +349,32 @@ class Detector:
         except (KeyError, RuntimeError, ValueError) as exc:
             raise CheckpointError(f"{wfile}: does not match the {cls.name} architecture in {path / DETECTOR_FILE} ({exc})") from None
         return det
+
+
+def write_train_log(path: Path, rows: list[dict]) -> None:
+    """``train_log.csv``: epoch, step, the losses (first-seen order), lr, seconds; blank where absent."""
+    import csv
+
+    cols = list(dict.fromkeys(k for r in rows for k in r))
+    cols = ["epoch", "step"] + [c for c in cols if c not in ("epoch", "step", "lr", "seconds")] + \
+        [c for c in ("lr", "seconds") if c in cols]
+    tmp = path.with_name(path.name + f".tmp{os.getpid()}")
+    with open(tmp, "w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=cols, restval="")
+        w.writeheader()
+        for r in rows:
+            w.writerow({k: (f"{v:.9g}" if isinstance(v, float) else v) for k, v in r.items()})
+    tmp.replace(path)
+
+
+def criterion_status(model_dir: Path) -> dict | None:
+    """The criterion record of a fitted detector folder (None if it has none or no detector.json)."""
+    f = Path(model_dir) / DETECTOR_FILE
+    try:
+        meta = json.loads(f.read_text())
+    except (OSError, ValueError):
+        return None
+    return (meta.get("fit") or {}).get("criterion")
 
 
 def _atomic_json(path: Path, payload: dict) -> None:

@@ -6,6 +6,11 @@ function returning its losses. :func:`run_training` owns epochs, shuffling, seed
 progress bar, the history and the per-epoch checkpoint (modules + optimizer + scheduler
 state): rerunning an interrupted fit with the same config continues from the last finished
 epoch and gives the same result as an uninterrupted run on the same device.
+
+Every optimisation step is logged (:class:`TrainHistory`'s ``steps``: epoch, step, each loss,
+lr, seconds since the fit began); the fitted detector writes them to ``train_log.csv``. Training
+runs with ``torch.use_deterministic_algorithms(True)`` (restored afterwards), so a seeded fit
+repeats bit for bit on one machine and thread count.
 """
 
 from __future__ import annotations
@@ -16,6 +21,7 @@ import logging
 import os
 import time
 from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -96,6 +102,31 @@ class CacheBatches:
         yield from (self._to_device(d) for d in prefetch(map(self._read, chunks)))
 
 
+class TrainHistory(list):
+    """The per-epoch history rows (a list, as before) plus ``steps``: one row per optimisation step."""
+
+    def __init__(self, epochs=(), steps=()):
+        super().__init__(epochs)
+        self.steps: list[dict] = list(steps)
+
+
+@contextmanager
+def deterministic_torch():
+    """``torch.use_deterministic_algorithms(True)`` inside the block, the caller's setting after.
+
+    ``warn_only``: an op without a deterministic kernel warns rather than fails (none of the
+    CPU ops the detectors use lacks one; CUDA scatter/index ops may).
+    """
+    import torch
+
+    was, was_warn = torch.are_deterministic_algorithms_enabled(), torch.is_deterministic_algorithms_warn_only_enabled()
+    torch.use_deterministic_algorithms(True, warn_only=True)
+    try:
+        yield
+    finally:
+        torch.use_deterministic_algorithms(was, warn_only=was_warn)
+
+
 @dataclass
 class TrainTask:
     """What one kind of model brings to :func:`run_training`.
@@ -111,11 +142,11 @@ class TrainTask:
     lr_of: str | None = None
 
 
-def _save_checkpoint(path: Path, task: TrainTask, epoch: int, history: list, fp: str) -> None:
+def _save_checkpoint(path: Path, task: TrainTask, epoch: int, history: TrainHistory, fp: str) -> None:
     import torch
 
     state = {
-        "epoch": epoch, "fingerprint": fp, "history": history,
+        "epoch": epoch, "fingerprint": fp, "history": list(history), "steps": history.steps,
         "modules": {k: m.state_dict() for k, m in task.modules.items()},
         "optimizers": {k: o.state_dict() for k, o in task.optimizers.items()},
         "schedulers": {k: s.state_dict() for k, s in task.schedulers.items()},
@@ -125,7 +156,7 @@ def _save_checkpoint(path: Path, task: TrainTask, epoch: int, history: list, fp:
     tmp.replace(path)
 
 
-def _load_checkpoint(path: Path, task: TrainTask, fp: str, device: str) -> tuple[int, list]:
+def _load_checkpoint(path: Path, task: TrainTask, fp: str, device: str) -> tuple[int, TrainHistory]:
     import torch
 
     try:
@@ -143,21 +174,29 @@ def _load_checkpoint(path: Path, task: TrainTask, fp: str, device: str) -> tuple
         o.load_state_dict(state["optimizers"][k])
     for k, s in task.schedulers.items():
         s.load_state_dict(state["schedulers"][k])
-    return int(state["epoch"]), list(state.get("history", []))
+    return int(state["epoch"]), TrainHistory(state.get("history", []), state.get("steps", []))
 
 
 def run_training(task: TrainTask, batches: CacheBatches, *, epochs: int, seed: int,
                  work_dir: Path | None = None, fp: str = "", restart: bool = False,
-                 quiet: bool = True, description: str = "train", device: str = "cpu") -> list[dict]:
+                 quiet: bool = True, description: str = "train", device: str = "cpu") -> TrainHistory:
     """Train ``task`` for ``epochs`` epochs over ``batches``; returns the per-epoch history.
 
     With ``work_dir`` a checkpoint is written after every epoch and resumed from on rerun
-    (same ``fp`` required). History rows: epoch, mean of each loss, lr, seconds, samples/s.
+    (same ``fp`` required). History rows: epoch, mean of each loss, lr, seconds, samples/s;
+    ``.steps`` of the result: epoch, step, each loss, lr, seconds (cumulative) per step.
     """
+    with deterministic_torch():
+        return _run_training(task, batches, epochs=epochs, seed=seed, work_dir=work_dir, fp=fp, restart=restart,
+                             quiet=quiet, description=description, device=device)
+
+
+def _run_training(task: TrainTask, batches: CacheBatches, *, epochs: int, seed: int, work_dir: Path | None,
+                  fp: str, restart: bool, quiet: bool, description: str, device: str) -> TrainHistory:
     import torch
 
     ckpt = Path(work_dir) / CHECKPOINT_FILE if work_dir is not None else None
-    start, history = 0, []
+    start, history = 0, TrainHistory()
     if ckpt is not None:
         ckpt.parent.mkdir(parents=True, exist_ok=True)
         if ckpt.exists() and not restart:
@@ -172,9 +211,15 @@ def run_training(task: TrainTask, batches: CacheBatches, *, epochs: int, seed: i
                 m.train()
             sums: dict[str, float] = {}
             steps, samples, t0 = 0, 0, time.perf_counter()
+            base = history.steps[-1]["seconds"] if history.steps else 0.0
             for batch in batches.epoch(epoch_seed(seed, epoch)):
                 losses = task.step(batch)
                 steps += 1
+                row = {"epoch": epoch + 1, "step": len(history.steps) + 1, **{k: float(v) for k, v in losses.items()}}
+                if task.lr_of is not None:
+                    row["lr"] = task.optimizers[task.lr_of].param_groups[0]["lr"]
+                row["seconds"] = round(base + time.perf_counter() - t0, 4)
+                history.steps.append(row)
                 samples += int(next(iter(batch.values())).shape[0])
                 for k, v in losses.items():
                     sums[k] = sums.get(k, 0.0) + float(v)
