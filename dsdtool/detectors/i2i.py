@@ -33,7 +33,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from dsdtool.configio import check_positive
-from dsdtool.detectors.base import Detector
+from dsdtool.detectors.base import Detector, loss_fell
 from dsdtool.detectors.training import CacheBatches, TrainTask, fingerprint, run_training
 from dsdtool.errors import CheckpointError, ConfigError
 from dsdtool.features import LAYER_NAMES
@@ -141,6 +141,7 @@ class I2IDetector(Detector):
 
     name = "i2i"
     config_cls = I2IConfig
+    criterion = loss_fell("L1_disp", 0.5)
     has_maps = True
     mde_bound = True
     score_options = ("test_mode", "aggregations")

@@ -28,7 +28,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from dsdtool.configio import check_positive
-from dsdtool.detectors.base import Detector
+from dsdtool.detectors.base import Detector, loss_fell
 from dsdtool.detectors.training import CacheBatches, TrainTask, fingerprint, run_training
 from dsdtool.errors import CacheError, CheckpointError, ConfigError
 from dsdtool.progress import bar
@@ -170,6 +170,7 @@ class FeatureDecoderDetector(Detector):
     has_maps = True
     mde_bound = True
     map_name = "map"
+    criterion = loss_fell("loss", 0.5)
 
     def __init__(self, cfg=None):
         super().__init__(cfg)

@@ -25,6 +25,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
+from dsdtool.detectors.base import loss_fell
 from dsdtool.detectors.imgdec import (
     DECODER_INITS,
     WIDER_AGGREGATIONS,
@@ -100,6 +101,7 @@ class LogDetector(FeatureDecoderDetector):
 
     name = "log"
     config_cls = LogConfig
+    criterion = loss_fell("L1_mu", 0.5)  # its loss is a log-likelihood (may be < 0): the L1 must fall
     score_options = ("aggregations",)
     map_name = "b"
 

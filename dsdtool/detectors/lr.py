@@ -34,7 +34,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from dsdtool.configio import check_positive
-from dsdtool.detectors.base import Detector
+from dsdtool.detectors.base import Criterion, Detector, curve_ends
 from dsdtool.detectors.training import CacheBatches, TrainTask, fingerprint, run_training
 from dsdtool.detectors.vae import resize_images
 from dsdtool.errors import CheckpointError, ConfigError
@@ -90,6 +90,29 @@ class LRConfig:
 log = logging.getLogger(__name__)
 
 LOG_2PI = math.log(2.0 * math.pi)
+# Trained = the training negative ELBO (an upper bound on the NLL) at least this fraction below
+# the uniform model's 8-bit NLL, 3 H W ln 256 nats: a VAE near the uniform model gives
+# likelihoods (and regrets) that say little about the image.
+LR_MARGIN = 0.10
+
+
+def uniform_nll(cfg: LRConfig) -> float:
+    """NLL (nats per image) of the uniform model over 256 levels of each of the 3 H W values."""
+    return 3 * cfg.image_height * cfg.image_width * math.log(256.0)
+
+
+def _lr_check(det, train) -> tuple[bool, float]:
+    _, recon = curve_ends(det.train_log, "recon_nats")
+    _, kl = curve_ends(det.train_log, "kl")
+    u = uniform_nll(det.cfg)
+    det.fit_info["nelbo_nats"], det.fit_info["uniform_nll_nats"] = recon + kl, u
+    below = (u - (recon + kl)) / u
+    return bool(below >= LR_MARGIN), below
+
+
+LR_CRITERION = Criterion(
+    "epochs", f"training negative ELBO (recon + KL, last 10 % of steps) at least {100 * LR_MARGIN:.0f} % below "
+    "the uniform model's 8-bit NLL (3 H W ln 256 nats)", "(uniform NLL - nELBO) / uniform NLL", _lr_check)
 
 
 def iwae_nll(decoder, mu: torch.Tensor, logvar: torch.Tensor, levels: torch.Tensor, eps: torch.Tensor,
@@ -118,6 +141,7 @@ class LRDetector(Detector):
 
     name = "lr"
     config_cls = LRConfig
+    criterion = LR_CRITERION
     mde_bound = False
     score_options = ("steps", "step_lr", "step_weight_decay", "importance_samples", "sample_chunk", "parallel_images")
 

@@ -19,6 +19,7 @@ concatenated.
 from __future__ import annotations
 
 import logging
+import math
 import warnings
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
@@ -26,7 +27,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from dsdtool.configio import check_positive, check_size
-from dsdtool.detectors.base import Detector
+from dsdtool.detectors.base import NO_TRAINING, Criterion, Detector, curve_ends
 from dsdtool.detectors.training import CacheBatches, TrainTask, fingerprint, run_training
 from dsdtool.detectors.vae import resize_images
 from dsdtool.errors import CheckpointError, ConfigError
@@ -90,6 +91,21 @@ log = logging.getLogger(__name__)
 
 STD_EPS = 1e-10
 ILL_CONDITIONED = 1e10
+# Trained = NT-Xent (last 10 % of steps) at most this fraction of its chance level ln(2B - 1),
+# the loss of an encoder whose views carry no information about each other.
+SSD_CHANCE_FRACTION = 0.8
+
+
+def _ssd_check(det, train) -> tuple[bool, float]:
+    b = min(int(det.cfg.batch_size), int(train.n))
+    _, last = curve_ends(det.train_log, "nt_xent")
+    r = last / math.log(2 * b - 1)
+    return bool(r <= SSD_CHANCE_FRACTION), r
+
+
+SSD_CRITERION = Criterion(
+    "epochs", f"SimCLR NT-Xent (last 10 % of steps) at most {100 * SSD_CHANCE_FRACTION:.0f} % of the chance "
+    "level ln(2B - 1)", "NT-Xent / ln(2B - 1)", _ssd_check)
 
 
 def l2_normalise(f: np.ndarray) -> np.ndarray:
@@ -155,6 +171,7 @@ class SSDDetector(Detector):
 
     name = "ssd"
     config_cls = SSDConfig
+    criterion = SSD_CRITERION
     mde_bound = True
     score_options = ()
 
@@ -162,6 +179,10 @@ class SSDDetector(Detector):
         super().__init__(cfg)
         self.encoder = None
         self.stats: dict[str, dict[str, np.ndarray]] = {}
+
+    def criterion_for(self) -> Criterion:
+        """The contrastive encoder's criterion; statistics only (closed form) without it."""
+        return SSD_CRITERION if "contrastive" in self.cfg.variants else NO_TRAINING
 
     def inputs(self) -> tuple[str, ...]:
         names = []

@@ -18,19 +18,42 @@ needs, so the raw sigma is used.
 
 from __future__ import annotations
 
+import math
+
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 import numpy as np
 
 from dsdtool.configio import check_positive
-from dsdtool.detectors.base import Detector
-from dsdtool.detectors.training import CacheBatches, TrainTask, fingerprint, run_training
+from dsdtool.detectors.base import Criterion, Detector
+from dsdtool.detectors.training import CacheBatches, TrainTask, epoch_seed, fingerprint, run_training
 from dsdtool.errors import CacheError, CheckpointError, ConfigError
 from dsdtool.progress import bar
 
 if TYPE_CHECKING:
     import torch
+
+
+TS_SIGMA_INITS = ("first_batch", "default")
+# Trained = sigma follows the student's error on the training cache: per-image mean sigma and
+# mean |mu - d_T| rank-correlated (Spearman) at least this much, and mean sigma within a factor
+# TS_SIGMA_RATIO of the mean error.
+TS_MIN_SPEARMAN = 0.3
+TS_SIGMA_RATIO = 2.0
+
+
+def _ts_check(det, train) -> tuple[bool, float]:
+    rho, ratio = det.fit_info.get("sigma_error_spearman"), det.fit_info.get("sigma_over_error")
+    if rho is None or ratio is None:
+        return False, float("nan")
+    return bool(rho >= TS_MIN_SPEARMAN and 1 / TS_SIGMA_RATIO <= ratio <= TS_SIGMA_RATIO), float(rho)
+
+
+TS_CRITERION = Criterion(
+    "epochs", f"per-image mean sigma and the student's mean |mu - d_T| on the training cache: Spearman >= "
+    f"{TS_MIN_SPEARMAN:g} and mean sigma within x{TS_SIGMA_RATIO:g} of the mean error",
+    "Spearman(sigma, error)", _ts_check)
 
 
 @dataclass(frozen=True)
@@ -40,7 +63,11 @@ class TSConfig:
     Trained on the teacher's disparity (the cached X_N) from X0 with
     L = |mu - d_T| / sigma + log sigma at each decoder scale in ``scales`` (upsampled to the
     full resolution); score = mean sigma over the image. Optimiser as Monodepth2: Adam 1e-4,
-    batch 12, 20 epochs, step decay x0.1 after 15.
+    batch 12, 20 epochs, step decay x0.1 after 15. ``sigma_init``: ``first_batch`` sets the
+    log-sigma heads' bias to log of the student's mean error on the first training batch
+    (``default``: PyTorch's init, sigma ~ 1); ``calibrate_sigma`` shifts the log-sigma biases
+    after training by the loss's closed-form optimum over a constant shift on the training
+    cache (sigma times a constant: every ranking metric is unchanged).
     """
 
     epochs: int = 20
@@ -50,9 +77,13 @@ class TSConfig:
     gamma: float = 0.1
     scales: tuple[int, ...] = (0, 1, 2, 3)
     num_layers: int = 18
+    sigma_init: str = "first_batch"
+    calibrate_sigma: bool = True
 
     def __post_init__(self):
         check_positive(self, "epochs", "batch_size", "lr", "step_epochs", "gamma")
+        if self.sigma_init not in TS_SIGMA_INITS:
+            raise ConfigError(f"sigma_init: expected one of {', '.join(TS_SIGMA_INITS)}, got {self.sigma_init!r}")
         if not self.scales or any(s not in (0, 1, 2, 3) for s in self.scales):
             raise ConfigError(f"scales: expected some of 0, 1, 2, 3, got {list(self.scales)}")
         if self.num_layers != 18:
@@ -73,6 +104,7 @@ class TSDetector(Detector):
 
     name = "ts"
     config_cls = TSConfig
+    criterion = TS_CRITERION
     has_maps = True
     mde_bound = False  # scores read the image only; the teacher matters only when fitting
     score_options = ()
@@ -128,10 +160,70 @@ class TSDetector(Detector):
         task = TrainTask(modules={"student": net}, optimizers={"opt": opt}, step=step,
                          schedulers={"step": sched}, lr_of="opt")
         batches = CacheBatches(train, ("X0", "disp"), c.batch_size, device=device)
+        if c.sigma_init == "first_batch":
+            self.fit_info["sigma_init"] = self._init_sigma(net, next(iter(batches.epoch(epoch_seed(seed, 0)))))
         fp = fingerprint({"config": c, "train": train.attrs.get("fingerprint", str(train.path)), "seed": seed})
         self.history = run_training(task, batches, epochs=c.epochs, seed=seed, work_dir=work_dir, fp=fp,
                                     restart=restart, quiet=quiet, description="ts student", device=device)
         self.student = net.cpu().eval()
+        self._sigma_vs_error(train, device=device)
+
+    def _heads(self, net):
+        return [net.depth.conv("uncertconv", s).conv for s in self.cfg.scales]
+
+    def _init_sigma(self, net, batch) -> float:
+        """Set the log-sigma biases to log(mean |mu - d_T|) of ``batch`` (the untrained student's)."""
+        import copy
+
+        import torch
+
+        state = copy.deepcopy(net.state_dict())  # the probe pass must not move BatchNorm statistics
+        with torch.no_grad():
+            out = net(batch["X0"])
+            s0 = min(self.cfg.scales)
+            mu = out[("disp", s0)]
+            target = torch.nn.functional.interpolate(batch["disp"], size=mu.shape[-2:], mode="bilinear",
+                                                     align_corners=False)
+            err = float((mu - target).abs().mean())
+        net.load_state_dict(state)
+        with torch.no_grad():
+            for conv in self._heads(net):
+                conv.bias.fill_(math.log(max(err, 1e-6)))
+        return err
+
+    def _sigma_vs_error(self, train, *, device: str, batch_size: int = 16) -> None:
+        """Per-image mean sigma vs mean |mu - d_T| on ``train`` (scale 0); calibrate the sigma level."""
+        import torch
+        from scipy.stats import spearmanr
+
+        net = self.student.to(device).eval()
+        s0 = min(self.cfg.scales)
+        sig, err, w = [], [], []
+        with torch.no_grad():
+            for _, data in train.iter_batches(["X0", "disp"], batch_size):
+                out = net(torch.from_numpy(data["X0"]).to(device))
+                ls = torch.nn.functional.interpolate(out[("uncert", s0)], size=data["disp"].shape[-2:],
+                                                     mode="bilinear", align_corners=False) if s0 else out[("uncert", s0)]
+                mu = torch.nn.functional.interpolate(out[("disp", s0)], size=data["disp"].shape[-2:],
+                                                     mode="bilinear", align_corners=False) if s0 else out[("disp", s0)]
+                e = (mu - torch.from_numpy(data["disp"]).to(device)).abs().double()
+                sig.append(torch.exp(ls).double().flatten(1).mean(1).cpu().numpy())
+                err.append(e.flatten(1).mean(1).cpu().numpy())
+                w.append((e * torch.exp(-ls.double())).flatten(1).mean(1).cpu().numpy())
+        sig, err, w = np.concatenate(sig), np.concatenate(err), np.concatenate(w)
+        shift = 0.0
+        if self.cfg.calibrate_sigma:
+            # d/db mean(e exp(-(ls + b)) + ls + b) = 0  ->  b = log mean(e exp(-ls))
+            shift = float(np.log(max(w.mean(), 1e-12)))
+            with torch.no_grad():
+                for conv in self._heads(net):
+                    conv.bias.add_(shift)
+            sig = sig * np.exp(shift)
+        net.cpu()
+        rho = float(spearmanr(sig, err).statistic) if np.ptp(sig) > 0 and np.ptp(err) > 0 else float("nan")
+        self.fit_info.update({"sigma_calibration_shift": shift, "train_mean_sigma": float(sig.mean()),
+                              "train_mean_error": float(err.mean()), "sigma_over_error": float(sig.mean() / err.mean()),
+                              "sigma_error_spearman": rho})
 
     def _score(self, cache, *, device, batch_size, quiet, maps, seed) -> dict[str, np.ndarray]:
         import torch

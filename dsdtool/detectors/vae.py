@@ -19,7 +19,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from dsdtool.configio import check_positive
-from dsdtool.detectors.base import Detector
+from dsdtool.detectors.base import Criterion, Detector
 from dsdtool.detectors.training import CacheBatches, TrainTask, fingerprint, run_training
 from dsdtool.errors import CheckpointError
 from dsdtool.progress import bar
@@ -55,6 +55,38 @@ class VAEConfig:
 
 
 GAMMA_QUANTILES = (0.68, 0.90, 0.95, 0.99, 0.999, 0.9999, 0.99999)  # selforacle utils_thresholds.py
+# Trained = the reconstruction MSE (z = mu, as scored) on the training cache at most this
+# fraction of the MSE of the training-mean image: a VAE that reconstructs "the mean image"
+# scores how far an image is from the mean, not what it has learnt.
+VAE_MEAN_IMAGE_FRACTION = 0.9
+
+
+def mean_image_mse(cache, height: int, width: int, batch_size: int = 64) -> float:
+    """MSE per value of the cache's X0 (resized) against its own per-pixel mean image (= mean variance)."""
+    import torch
+
+    s = s2 = None
+    for _, x in cache.iter_batches("X0", batch_size):
+        x = resize_images(torch.from_numpy(x), height, width).double()
+        s = x.sum(0) if s is None else s + x.sum(0)
+        s2 = (x * x).sum(0) if s2 is None else s2 + (x * x).sum(0)
+    m = s / cache.n
+    return float((s2 / cache.n - m * m).clamp_min(0).mean())
+
+
+def _vae_check(det, train) -> tuple[bool, float]:
+    c = det.cfg
+    l2 = det._l2(train, device="cpu", batch_size=64, quiet=True)
+    mse = float(np.mean(l2 ** 2)) / (3 * c.image_height * c.image_width)
+    ref = mean_image_mse(train, c.image_height, c.image_width)
+    det.fit_info["train_recon_mse"], det.fit_info["mean_image_mse"] = mse, ref
+    r = mse / ref if ref > 0 else float("nan")
+    return bool(r <= VAE_MEAN_IMAGE_FRACTION), r
+
+
+VAE_CRITERION = Criterion(
+    "epochs", f"reconstruction MSE on the training cache at most {100 * VAE_MEAN_IMAGE_FRACTION:.0f} % of the "
+    "training-mean image's", "recon MSE / mean-image MSE", _vae_check)
 
 
 def resize_images(x: torch.Tensor, height: int, width: int) -> torch.Tensor:
@@ -79,6 +111,7 @@ class VAEDetector(Detector):
 
     name = "vae"
     config_cls = VAEConfig
+    criterion = VAE_CRITERION
     mde_bound = False  # reads the image only
     score_options = ()
 
