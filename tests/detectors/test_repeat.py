@@ -1,0 +1,101 @@
+"""Runs that repeat: two from-scratch seeded fits on one cache give the same tensors and scores;
+the stochastic scorers (lr, drop) give the same scores twice; every fit writes train_log.csv and
+records its training criterion in detector.json."""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+
+import pytest
+import torch
+
+from dsdtool.detectors.base import BASELINES, DETECTOR_FILE, TRAIN_LOG_FILE, WEIGHTS_FILE
+from dsdtool.detectors.fitting import BaselineFitConfig, TrainI2IConfig, fit_baseline, train_i2i
+from dsdtool.scoring import ScoreConfig, run_score
+
+from .conftest import tiny_configs
+
+
+def _short(name: str):
+    """The tiny config of ``name`` cut to one epoch (two for lr), for the small cache."""
+    cfg, _ = tiny_configs()[name]
+    if not hasattr(cfg, "epochs"):
+        return cfg
+    kw = {"epochs": 2 if name == "lr" else 1}
+    if hasattr(cfg, "decay_epochs"):
+        kw["decay_epochs"] = 0
+    return dataclasses.replace(cfg, **kw)
+
+
+def _flat(state, prefix=""):
+    out = {}
+    for k, v in state.items():
+        if isinstance(v, dict):
+            out.update(_flat(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
+
+
+def assert_same_weights(a, b):
+    sa = _flat(torch.load(a / WEIGHTS_FILE, weights_only=True))
+    sb = _flat(torch.load(b / WEIGHTS_FILE, weights_only=True))
+    assert sa.keys() == sb.keys()
+    for k in sa:
+        assert torch.equal(sa[k], sb[k]), f"{a.name}: tensor {k} differs between two seeded fits"
+
+
+def _score_bytes(cache, detector, model, out, seed=0):
+    run_score(ScoreConfig(cache=cache, detector=detector, model=model, out=out, seed=seed), quiet=True)
+    return out.read_bytes()
+
+
+@pytest.mark.parametrize("name", BASELINES)
+def test_baseline_fit_repeats(name, caches, tmp_path):
+    folders = []
+    for run in ("a", "b"):
+        fit_baseline(BaselineFitConfig(name=name, cache=caches["small"], out=tmp_path / run,
+                                       detector=_short(name), seed=3), quiet=True)
+        folders.append(tmp_path / run)
+    assert_same_weights(*folders)
+    scores = [_score_bytes(caches["test_clear"], name, f, tmp_path / f"{f.name}.csv", seed=3) for f in folders]
+    assert scores[0] == scores[1]
+
+
+def test_train_i2i_repeats(caches, tmp_path):
+    cfg, _ = tiny_configs()["i2i"]
+    cfg = dataclasses.replace(cfg, epochs=1, decay_epochs=0)
+    for run in ("a", "b"):
+        train_i2i(TrainI2IConfig(cache=caches["small"], out=tmp_path / run, layers=("X2", "X3"), i2i=cfg, seed=5),
+                  quiet=True)
+    for layer in ("X2", "X3"):
+        assert_same_weights(tmp_path / "a" / layer, tmp_path / "b" / layer)
+    s = [_score_bytes(caches["test_fog"], "i2i", tmp_path / run, tmp_path / f"{run}.csv") for run in ("a", "b")]
+    assert s[0] == s[1]
+
+
+@pytest.mark.parametrize("name", ["lr", "drop"])
+def test_stochastic_score_repeats(name, fitted, caches, tmp_path):
+    a = _score_bytes(caches["test_fog"], name, fitted(name), tmp_path / "a.csv", seed=7)
+    b = _score_bytes(caches["test_fog"], name, fitted(name), tmp_path / "b.csv", seed=7)
+    assert a == b
+    c = _score_bytes(caches["test_fog"], name, fitted(name), tmp_path / "c.csv", seed=8)
+    assert c != a  # the seed is what fixes the draws
+
+
+@pytest.mark.parametrize("name", sorted(tiny_configs()))
+def test_fit_writes_train_log_and_criterion(name, fitted):
+    folder = fitted(name)
+    crit = json.loads((folder / DETECTOR_FILE).read_text())["fit"]["criterion"]
+    assert isinstance(crit["met"], bool) and crit["text"] and crit["kind"] in ("epochs", "closed_form")
+    with open(folder / TRAIN_LOG_FILE) as fh:
+        rows = list(csv.DictReader(fh))
+    assert rows and list(rows[0])[:2] == ["epoch", "step"] and "seconds" in rows[0]
+    assert crit["steps"] == len(rows)
+    if crit["kind"] == "closed_form":
+        assert crit["met"] and len(rows) == 1
+    else:
+        assert [int(r["step"]) for r in rows] == list(range(1, len(rows) + 1))
+        assert crit["measured"] is not None
