@@ -19,7 +19,6 @@ needs, so the raw sigma is used.
 from __future__ import annotations
 
 import math
-
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
@@ -27,7 +26,13 @@ import numpy as np
 
 from dsdtool.configio import check_positive
 from dsdtool.detectors.base import Criterion, Detector
-from dsdtool.detectors.training import CacheBatches, TrainTask, epoch_seed, fingerprint, run_training
+from dsdtool.detectors.training import (
+    CacheBatches,
+    TrainTask,
+    epoch_seed,
+    fingerprint,
+    run_training,
+)
 from dsdtool.errors import CacheError, CheckpointError, ConfigError
 from dsdtool.progress import bar
 
