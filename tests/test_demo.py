@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 
 import pandas as pd
 import pytest
@@ -53,7 +54,8 @@ def test_demo_prints_table_s1_and_s2_analogues(demo_run):
     for ood in ("test_fog", "test_night", "test_rain", "test_domain"):
         assert f"OOD kitti:{ood}" in text
     assert "| X0 |" in text and "| X4 |" in text  # per-layer rows (Table S1)
-    assert "| i2i | X3-mean |" in text and "| vae | l2 |" in text  # per-method rows (Table S2)
+    # per-method rows (Table S2); a model that missed its training criterion is marked †
+    assert re.search(r"\| i2i( †)? \| X3-mean \|", text) and re.search(r"\| vae( †)? \| l2 \|", text)
     layers = pd.read_csv(out / "tables" / "ood_layers__kitti-test_clear__kitti-test_fog.csv")
     assert list(layers["variant"]) == [f"X{i}-mean" for i in range(5)]
     assert layers["AUROC"].between(0, 1).all() and layers["AUROC"].notna().all()

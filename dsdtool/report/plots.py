@@ -22,12 +22,14 @@ from dsdtool.progress import track
 from dsdtool.report.figures import colour, new_figure, save_png
 from dsdtool.report.staging import StagedFolder
 from dsdtool.report.tables import (
+    DEFAULT_BOOTSTRAP,
     LOWER_IS_BETTER,
     METHOD_ORDER,
     OOD_COLUMNS,
     RowSpec,
     check_both_classes,
     check_report_common,
+    ci_columns,
     layer_rows,
     layer_table,
     method_rows,
@@ -59,9 +61,16 @@ class ReportPlotsConfig:
     examples: Path | None = None
     n_examples: int = 4
     dpi: int = 110
+    bootstrap: int = DEFAULT_BOOTSTRAP  # resamples of the severity plots' interval bands (0 = none)
+    ci: float = 0.95
+    seed: int = 0
 
     def __post_init__(self):
         check_report_common(self, "report plots")
+        if self.bootstrap < 0:
+            raise ConfigError(f"--bootstrap: expected a number of resamples >= 0, got {self.bootstrap}")
+        if not 0.0 < self.ci < 1.0:
+            raise ConfigError(f"--ci: expected a coverage in (0, 1) such as 0.95, got {self.ci}")
         if self.n_examples < 1:
             raise ConfigError(f"--n-examples: expected >= 1, got {self.n_examples}")
         if not 30 <= self.dpi <= 600:
@@ -190,7 +199,10 @@ def plot_histogram(path: Path, spec: RowSpec, id_ref, id_scores: np.ndarray,
 
 
 def plot_severity(path: Path, table: pd.DataFrame, *, title: str, xlabel: str, dpi: int) -> Path:
-    """Each OOD metric (%) against the severity level, one line per table row."""
+    """Each OOD metric (%) against the severity level, one line per table row (detector).
+
+    Where the table has bootstrap columns (``*_lo``/``*_hi``) each line gets its interval as a band.
+    """
     fig = new_figure(3.0 * len(OOD_COLUMNS), 3.2, dpi)
     axes = fig.subplots(1, len(OOD_COLUMNS))
     labels = list(dict.fromkeys(table["row"]))
@@ -198,6 +210,9 @@ def plot_severity(path: Path, table: pd.DataFrame, *, title: str, xlabel: str, d
         for i, lab in enumerate(labels):
             t = table[table["row"] == lab].sort_values("level")
             ax.plot(t["level"], 100 * t[c], marker="o", ms=3.5, lw=1.4, color=colour(i), label=lab)
+            lo, hi = ci_columns(c)
+            if lo in t.columns:
+                ax.fill_between(t["level"], 100 * t[lo], 100 * t[hi], color=colour(i), alpha=0.15, lw=0)
         ax.set(xlabel=xlabel, title=f"{c} {'↓' if c in LOWER_IS_BETTER else '↑'} (%)")
         ax.title.set_fontsize(9)
         ax.grid(alpha=0.25)
@@ -262,6 +277,10 @@ def write_plots(cfg: ReportPlotsConfig, *, quiet: bool = False) -> list[Path]:
         parts = []
         for level, ref in members:
             t = method_tables[ref].copy()
+            if cfg.bootstrap:
+                t = method_table(df, cfg.id_ref, ref, layer=cfg.layer, aggregate=cfg.aggregate, variants=variants,
+                                 convention=cfg.convention, bootstrap=cfg.bootstrap, ci=cfg.ci, seed=cfg.seed,
+                                 source=src)
             t.insert(2, "level", level)
             parts.append(t)
         table = pd.concat(parts, ignore_index=True)
@@ -269,8 +288,9 @@ def write_plots(cfg: ReportPlotsConfig, *, quiet: bool = False) -> list[Path]:
         stem = f"severity__{id_slug}__{slug(dataset)}-{slug(family.rstrip('_'))}"
         sev_tables.append((f"{stem}.csv", table))
         xlabel = f"severity ({sev.param})" if sev.param else "severity"
+        band = f"; bands: {100 * cfg.ci:.0f} % bootstrap intervals" if cfg.bootstrap else ""
         jobs.append((f"{stem}.png", plot_severity, (table,),
-                     {"title": f"ID {ref_text(cfg.id_ref)} vs OOD {dataset}:{family}*", "xlabel": xlabel}))
+                     {"title": f"ID {ref_text(cfg.id_ref)} vs OOD {dataset}:{family}*{band}", "xlabel": xlabel}))
     if not severity_families(cfg.ood_refs):
         log.info("no OOD severity family (splits named like test_fog_b0.02 / test_fog_s1, two or more "
                  "levels) among --ood: severity plots skipped")

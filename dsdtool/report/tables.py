@@ -57,6 +57,11 @@ def check_report_common(cfg, command: str) -> None:
         raise ConfigError(f"`dsdtool {command}`: --id DATASET:SPLIT and at least one --ood DATASET:SPLIT are needed with scores")
 
 
+# Bootstrap resamples of the interval every OOD table cell carries by default (seeded by --seed):
+# ~1 s per scores file of the demo's size (docs/report.md, measured). 0 turns intervals off.
+DEFAULT_BOOTSTRAP = 1000
+
+
 @dataclass(frozen=True)
 class ReportTablesConfig:
     """`dsdtool report tables`: per-layer / per-method OOD tables and metric-CSV tables."""
@@ -70,7 +75,7 @@ class ReportTablesConfig:
     aggregate: str = "mean"
     convention: str = "dsdtool"
     variants: tuple[tuple[str, str], ...] = ()
-    bootstrap: int = 0
+    bootstrap: int | None = None  # None: DEFAULT_BOOTSTRAP for one scores file, 0 with runs
     ci: float = 0.95
     seed: int = 0
     depth: tuple[Path, ...] = ()
@@ -79,6 +84,8 @@ class ReportTablesConfig:
 
     def __post_init__(self):
         check_report_common(self, "report tables")
+        if self.bootstrap is None:  # resolved here, so config.json records what was used
+            object.__setattr__(self, "bootstrap", 0 if self.runs else DEFAULT_BOOTSTRAP)
         if self.scores is not None and self.runs:
             raise ConfigError("--scores and --runs: give one scores file, or several with --runs, not both")
         if len(self.runs) == 1:
@@ -540,8 +547,16 @@ def _pct(v: float) -> float:
     return round(100.0 * v, 2)
 
 
-def ood_markdown(table: pd.DataFrame, *, title: str, label_header: str, show_variant: bool) -> str:
-    """Markdown of one pair's OOD table: %, 2 decimals, best **bold**, second <ins>underlined</ins>."""
+def ood_markdown(table: pd.DataFrame, *, title: str, label_header: str, show_variant: bool,
+                 criteria: dict | None = None) -> str:
+    """Markdown of one pair's OOD table: %, 2 decimals, best **bold**, second <ins>underlined</ins>.
+
+    ``criteria`` (:func:`dsdtool.report.criteria.criteria_of`): rows whose model missed its
+    training criterion get ``†`` and a line under the table.
+    """
+    from dsdtool.report.criteria import UNMET_MARK, unmet_notes, unmet_rows
+
+    unmet = unmet_rows(table, criteria or {})
     arrows = {c: ("↓" if c in LOWER_IS_BETTER else "↑") for c in OOD_COLUMNS}
     headers = [label_header] + (["variant"] if show_variant else []) + [c + arrows[c] for c in OOD_COLUMNS]
     shown = {c: np.array([_pct(v) for v in table[c]]) for c in OOD_COLUMNS}
@@ -550,7 +565,7 @@ def ood_markdown(table: pd.DataFrame, *, title: str, label_header: str, show_var
     runs = std_column("FPR") in table.columns
     body = []
     for i, r in enumerate(table.itertuples(index=False)):
-        cells = [r.row] + ([r.variant] if show_variant else [])
+        cells = [r.row + (f" {UNMET_MARK}" if i in unmet else "")] + ([r.variant] if show_variant else [])
         for c in OOD_COLUMNS:
             text = _wrap(f"{shown[c][i]:.2f}", marks[c][i])
             if boot:
@@ -573,7 +588,8 @@ def ood_markdown(table: pd.DataFrame, *, title: str, label_header: str, show_var
                      f"{int(table['n_boot'].iloc[0])} resamples of ID and OOD scores apart.")
     if runs:
         notes.append(f"Mean ± sample std over {int(table['n_runs'].iloc[0])} runs.")
-    return f"### {title}\n\n{grid}\n\n" + " ".join(notes) + "\n"
+    tail = "".join(f"\n{line}\n" for line in unmet_notes(table, unmet))
+    return f"### {title}\n\n{grid}\n\n" + " ".join(notes) + "\n" + tail
 
 
 def _fmt_plain(v) -> str:
@@ -699,17 +715,20 @@ def write_tables(cfg: ReportTablesConfig, *, quiet: bool = False) -> dict[str, P
             # Check every input with the fast point estimates first, so a bad input fails with
             # its one-line error before a progress bar has started; only resampling shows a bar.
             _ood_tables(dataclasses.replace(cfg, bootstrap=0), True)
+        from dsdtool.report.criteria import criteria_of, with_criterion_column
+
+        crits = criteria_of([cfg.scores] if cfg.scores is not None else cfg.runs)
         for name, lt, mt in _ood_tables(cfg, quiet or not cfg.bootstrap):
             id_txt, ood_txt = mt["id"].iloc[0], mt["ood"].iloc[0]
             if lt is not None:
-                md = ood_markdown(lt, label_header="layer", show_variant=False,
+                md = ood_markdown(lt, label_header="layer", show_variant=False, criteria=crits,
                                   title=f"Per layer (i2i, {cfg.aggregate}): ID {id_txt} · OOD {ood_txt}")
-                sections.append((f"ood_layers__{name}", md, lt, "ood"))
+                sections.append((f"ood_layers__{name}", md, with_criterion_column(lt, crits), "ood"))
             else:
                 log.info("no i2i scores for %s vs %s: per-layer table skipped", id_txt, ood_txt)
-            md = ood_markdown(mt, label_header="method", show_variant=True,
+            md = ood_markdown(mt, label_header="method", show_variant=True, criteria=crits,
                               title=f"Per method (i2i at X{cfg.layer}): ID {id_txt} · OOD {ood_txt}")
-            sections.append((f"ood_methods__{name}", md, mt, "ood"))
+            sections.append((f"ood_methods__{name}", md, with_criterion_column(mt, crits), "ood"))
     for kind, paths in (("depth", cfg.depth), ("stereo", cfg.stereo), ("scale", cfg.scale)):
         for stem, t in metric_tables(paths, kind) if paths else ():
             title = f"{kind.capitalize()} metrics" + (f" ({stem.split('__', 1)[1]})" if "__" in stem else "")
