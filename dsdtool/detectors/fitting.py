@@ -109,7 +109,7 @@ def fit_detector(det, train, folder: Path, *, val=None, tpr: float = 0.95, devic
         det.save(folder)
         remove_checkpoint(folder)
     summary = {"folder": str(folder), "detector": det.name, "fit_seconds": det.fit_info.get("fit_seconds"),
-               "last_epoch": det.history[-1] if det.history else {}}
+               "last_epoch": det.history[-1] if det.history else {}, "criterion": det.fit_info.get("criterion")}
     if val is not None:
         scores = det.score(val, device=device, quiet=quiet, seed=seed)
         df = _score_frame(val, det, scores)
