@@ -53,7 +53,7 @@ def test_demo_prints_table_s1_and_s2_analogues(demo_run):
     text = first.output
     for ood in ("test_fog", "test_night", "test_rain", "test_domain"):
         assert f"OOD kitti:{ood}" in text
-    assert "| X0 |" in text and "| X4 |" in text  # per-layer rows (Table S1)
+    assert re.search(r"\| X0( †)? \|", text) and re.search(r"\| X4( †)? \|", text)  # per-layer rows (Table S1)
     # per-method rows (Table S2); a model that missed its training criterion is marked †
     assert re.search(r"\| i2i( †)? \| X3-mean \|", text) and re.search(r"\| vae( †)? \| l2 \|", text)
     layers = pd.read_csv(out / "tables" / "ood_layers__kitti-test_clear__kitti-test_fog.csv")
