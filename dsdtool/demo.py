@@ -415,11 +415,11 @@ def _report(d: _Demo, done: dict) -> dict:
     id_ref, ood_refs, main_ood = _refs(d, done)
     tables = write_tables(ReportTablesConfig(
         out=d.out / "tables", scores=d.scores, id_ref=id_ref, ood_refs=main_ood,
-        layer=d.cfg.table_layer, depth=tuple(Path(x) for x in done["depth"]),
+        layer=d.cfg.table_layer, depth=tuple(Path(x) for x in done["depth"]), seed=d.cfg.seed,
         uncertainty=tuple(Path(x) for x in done["uncertainty"])), quiet=d.quiet)
     plots = write_plots(ReportPlotsConfig(
         out=d.out / "plots", scores=d.scores, id_ref=id_ref, ood_refs=ood_refs, layer=d.cfg.table_layer,
-        examples=d.out / "maps" if "i2i" in d.cfg.detectors else None,
+        examples=d.out / "maps" if "i2i" in d.cfg.detectors else None, seed=d.cfg.seed,
         uncertainty=tuple(Path(x) for x in done["uncertainty"])), quiet=d.quiet)
     return {"tables": {k: str(v) for k, v in tables.items()}, "plots": [str(x) for x in plots]}
 

@@ -85,12 +85,16 @@ def plots(
     n_examples: Annotated[int | None, opt(ReportPlotsConfig, "n_examples", "--n-examples", help="Samples per split in the example strip.")] = None,
     dpi: Annotated[int | None, opt(ReportPlotsConfig, "dpi", "--dpi", help="PNG resolution.")] = None,
     uncertainty: Annotated[list[str] | None, opt(ReportPlotsConfig, "uncertainty", "--uncertainty", help="Pixel-level CSV(s) (eval uncertainty): sparsification curves per detector map.")] = None,
+    bootstrap: Annotated[int | None, opt(ReportPlotsConfig, "bootstrap", "--bootstrap", help="Bootstrap resamples of the severity plots' interval bands (0 = none).")] = None,
+    ci: Annotated[float | None, opt(ReportPlotsConfig, "ci", "--ci", help="Coverage of the interval bands.")] = None,
+    seed: Annotated[int | None, opt(ReportPlotsConfig, "seed", "--seed", help=SEED_HELP)] = None,
     quiet_: Quiet = False,
 ):
     """ROC curves, score histograms, severity curves, example-map strips and sparsification curves."""
     cfg = build(ReportPlotsConfig, out=out, scores=scores, id_ref=parse_split_ref(id_, "--id"), ood_refs=_refs(ood),
                 layer=layer, aggregate=aggregate, convention=convention, variants=_variants(variant),
-                examples=examples, n_examples=n_examples, dpi=dpi, uncertainty=paths_or_none(uncertainty))
+                examples=examples, n_examples=n_examples, dpi=dpi, uncertainty=paths_or_none(uncertainty),
+                bootstrap=bootstrap, ci=ci, seed=seed)
     written = write_plots(cfg, quiet=quiet(quiet_))
     n_png = sum(p.suffix == ".png" for p in written)
     typer.echo(f"wrote {n_png} figures ({len(written)} files) to {cfg.out}")

@@ -33,7 +33,7 @@ from typing import TYPE_CHECKING, ClassVar
 import numpy as np
 
 from dsdtool.configio import apply_options, check_positive
-from dsdtool.detectors.base import CliFlag, Detector
+from dsdtool.detectors.base import CliFlag, Detector, loss_fell
 from dsdtool.detectors.training import CacheBatches, TrainTask, fingerprint, run_training
 from dsdtool.errors import CheckpointError, ConfigError
 from dsdtool.features import LAYER_NAMES
@@ -160,6 +160,7 @@ class I2IDetector(Detector):
                 "no dropout; pix2pix: batch stats, seeded dropout, batch 1).", "score"),
     )
     config_cls = I2IConfig
+    criterion = loss_fell("L1_disp", 0.5)
     has_maps = True
     mde_bound = True
     score_options = ("test_mode", "aggregations")

@@ -68,8 +68,16 @@ def _pct(v: float) -> float:
     return round(100.0 * v, 2)
 
 
-def ood_markdown(table: pd.DataFrame, *, title: str, label_header: str, show_variant: bool) -> str:
-    """Markdown of one pair's OOD table: %, 2 decimals, best **bold**, second <ins>underlined</ins>."""
+def ood_markdown(table: pd.DataFrame, *, title: str, label_header: str, show_variant: bool,
+                 criteria: dict | None = None) -> str:
+    """Markdown of one pair's OOD table: %, 2 decimals, best **bold**, second <ins>underlined</ins>.
+
+    ``criteria`` (:func:`dsdtool.report.criteria.criteria_of`): rows whose model missed its
+    training criterion get ``†`` and a line under the table.
+    """
+    from dsdtool.report.criteria import UNMET_MARK, unmet_notes, unmet_rows
+
+    unmet = unmet_rows(table, criteria or {})
     arrows = {c: ("↓" if c in LOWER_IS_BETTER else "↑") for c in OOD_COLUMNS}
     headers = [label_header] + (["variant"] if show_variant else []) + [c + arrows[c] for c in OOD_COLUMNS]
     shown = {c: np.array([_pct(v) for v in table[c]]) for c in OOD_COLUMNS}
@@ -78,7 +86,7 @@ def ood_markdown(table: pd.DataFrame, *, title: str, label_header: str, show_var
     runs = std_column("FPR") in table.columns
     body = []
     for i, r in enumerate(table.itertuples(index=False)):
-        cells = [r.row] + ([r.variant] if show_variant else [])
+        cells = [r.row + (f" {UNMET_MARK}" if i in unmet else "")] + ([r.variant] if show_variant else [])
         for c in OOD_COLUMNS:
             text = wrap_mark(f"{shown[c][i]:.2f}", marks[c][i])
             if boot:
@@ -101,7 +109,8 @@ def ood_markdown(table: pd.DataFrame, *, title: str, label_header: str, show_var
                      f"{int(table['n_boot'].iloc[0])} resamples of ID and OOD scores apart.")
     if runs:
         notes.append(f"Mean ± sample std over {int(table['n_runs'].iloc[0])} runs.")
-    return f"### {title}\n\n{grid}\n\n" + " ".join(notes) + "\n"
+    tail = "".join(f"\n{line}\n" for line in unmet_notes(table, unmet))
+    return f"### {title}\n\n{grid}\n\n" + " ".join(notes) + "\n" + tail
 
 
 def fmt_plain(v) -> str:

@@ -74,6 +74,9 @@ def parse_variants(items) -> tuple[tuple[str, str], ...]:
             raise ConfigError(f"--variant: expected DETECTOR=VARIANT (e.g. ssd=pooled), got {item!r}")
         out.append((det.strip(), var.strip()))
     return tuple(out)
+# Bootstrap resamples of the interval every OOD table cell carries by default (seeded by --seed):
+# ~1 s per scores file of the demo's size (docs/report.md, measured). 0 turns intervals off.
+DEFAULT_BOOTSTRAP = 1000
 
 
 @dataclass(frozen=True)
@@ -89,7 +92,7 @@ class ReportTablesConfig:
     aggregate: str = "mean"
     convention: str = "dsdtool"
     variants: tuple[tuple[str, str], ...] = ()
-    bootstrap: int = 0
+    bootstrap: int | None = None  # None: DEFAULT_BOOTSTRAP for one scores file, 0 with runs
     ci: float = 0.95
     seed: int = 0
     depth: tuple[Path, ...] = ()
@@ -99,6 +102,8 @@ class ReportTablesConfig:
 
     def __post_init__(self):
         check_report_common(self, "report tables")
+        if self.bootstrap is None:  # resolved here, so config.json records what was used
+            object.__setattr__(self, "bootstrap", 0 if self.runs else DEFAULT_BOOTSTRAP)
         if self.scores is not None and self.runs:
             raise ConfigError("--scores and --runs: give one scores file, or several with --runs, not both")
         if len(self.runs) == 1:
@@ -537,17 +542,20 @@ def write_tables(cfg: ReportTablesConfig, *, quiet: bool = False) -> dict[str, P
             # Check every input with the fast point estimates first, so a bad input fails with
             # its one-line error before a progress bar has started; only resampling shows a bar.
             _ood_tables(dataclasses.replace(cfg, bootstrap=0), True)
+        from dsdtool.report.criteria import criteria_of, with_criterion_column
+
+        crits = criteria_of([cfg.scores] if cfg.scores is not None else cfg.runs)
         for name, lt, mt in _ood_tables(cfg, quiet or not cfg.bootstrap):
             id_txt, ood_txt = mt["id"].iloc[0], mt["ood"].iloc[0]
             if lt is not None:
-                md = ood_markdown(lt, label_header="layer", show_variant=False,
+                md = ood_markdown(lt, label_header="layer", show_variant=False, criteria=crits,
                                   title=f"Per layer (i2i, {cfg.aggregate}): ID {id_txt} · OOD {ood_txt}")
-                sections.append((f"ood_layers__{name}", md, lt, "ood"))
+                sections.append((f"ood_layers__{name}", md, with_criterion_column(lt, crits), "ood"))
             else:
                 log.info("no i2i scores for %s vs %s: per-layer table skipped", id_txt, ood_txt)
-            md = ood_markdown(mt, label_header="method", show_variant=True,
+            md = ood_markdown(mt, label_header="method", show_variant=True, criteria=crits,
                               title=f"Per method (i2i at X{cfg.layer}): ID {id_txt} · OOD {ood_txt}")
-            sections.append((f"ood_methods__{name}", md, mt, "ood"))
+            sections.append((f"ood_methods__{name}", md, with_criterion_column(mt, crits), "ood"))
     for kind, paths in (("depth", cfg.depth), ("stereo", cfg.stereo), ("scale", cfg.scale)):
         for stem, t in metric_tables(paths, kind) if paths else ():
             title = f"{kind.capitalize()} metrics" + (f" ({stem.split('__', 1)[1]})" if "__" in stem else "")
