@@ -223,6 +223,36 @@ def plot_severity(path: Path, table: pd.DataFrame, *, title: str, xlabel: str, d
 # --- the command ------------------------------------------------------------------------------
 
 
+def _severity_jobs(cfg: ReportPlotsConfig, df, method_tables: dict, id_slug: str) -> tuple[list, list]:
+    """(severity CSV tables, plot jobs) of every severity family among the OOD splits."""
+    import pandas as pd
+
+    sev_tables, jobs = [], []
+    src, variants = cfg.scores, dict(cfg.variants)
+    for (dataset, family), members in sorted(severity_families(cfg.ood_refs).items()):
+        parts = []
+        for level, ref in members:
+            t = method_tables[ref].copy()
+            if cfg.bootstrap:
+                t = method_table(df, cfg.id_ref, ref, layer=cfg.layer, aggregate=cfg.aggregate, variants=variants,
+                                 convention=cfg.convention, bootstrap=cfg.bootstrap, ci=cfg.ci, seed=cfg.seed,
+                                 source=src)
+            t.insert(2, "level", level)
+            parts.append(t)
+        table = pd.concat(parts, ignore_index=True)
+        sev = split_severity(members[0][1][1])
+        stem = f"severity__{id_slug}__{slug(dataset)}-{slug(family.rstrip('_'))}"
+        sev_tables.append((f"{stem}.csv", table))
+        xlabel = f"severity ({sev.param})" if sev.param else "severity"
+        band = f"; bands: {100 * cfg.ci:.0f} % bootstrap intervals" if cfg.bootstrap else ""
+        jobs.append((f"{stem}.png", plot_severity, (table,),
+                     {"title": f"ID {ref_text(cfg.id_ref)} vs OOD {dataset}:{family}*{band}", "xlabel": xlabel}))
+    if not severity_families(cfg.ood_refs):
+        log.info("no OOD severity family (splits named like test_fog_b0.02 / test_fog_s1, two or more "
+                 "levels) among --ood: severity plots skipped")
+    return sev_tables, jobs
+
+
 def _sparsification_jobs(paths) -> list[tuple]:
     """Plot jobs of the sparsification curves beside each `eval uncertainty` CSV (pixel level)."""
     if not paths:
@@ -248,7 +278,6 @@ def write_plots(cfg: ReportPlotsConfig, *, quiet: bool = False) -> list[Path]:
     Returns:
         The written files (PNG, the severity CSVs, config.json), in write order.
     """
-    import pandas as pd
 
     df = read_scores(cfg.scores)
     src = cfg.scores
@@ -290,28 +319,8 @@ def write_plots(cfg: ReportPlotsConfig, *, quiet: bool = False) -> list[Path]:
         jobs.append((f"hist__{id_slug}__{slug(spec.detector)}-{slug(spec.variant)}.png",
                      plot_histogram, (spec, cfg.id_ref, id_s, ood), {}))
 
-    sev_tables = []
-    for (dataset, family), members in sorted(severity_families(cfg.ood_refs).items()):
-        parts = []
-        for level, ref in members:
-            t = method_tables[ref].copy()
-            if cfg.bootstrap:
-                t = method_table(df, cfg.id_ref, ref, layer=cfg.layer, aggregate=cfg.aggregate, variants=variants,
-                                 convention=cfg.convention, bootstrap=cfg.bootstrap, ci=cfg.ci, seed=cfg.seed,
-                                 source=src)
-            t.insert(2, "level", level)
-            parts.append(t)
-        table = pd.concat(parts, ignore_index=True)
-        sev = split_severity(members[0][1][1])
-        stem = f"severity__{id_slug}__{slug(dataset)}-{slug(family.rstrip('_'))}"
-        sev_tables.append((f"{stem}.csv", table))
-        xlabel = f"severity ({sev.param})" if sev.param else "severity"
-        band = f"; bands: {100 * cfg.ci:.0f} % bootstrap intervals" if cfg.bootstrap else ""
-        jobs.append((f"{stem}.png", plot_severity, (table,),
-                     {"title": f"ID {ref_text(cfg.id_ref)} vs OOD {dataset}:{family}*{band}", "xlabel": xlabel}))
-    if not severity_families(cfg.ood_refs):
-        log.info("no OOD severity family (splits named like test_fog_b0.02 / test_fog_s1, two or more "
-                 "levels) among --ood: severity plots skipped")
+    sev_tables, sev_jobs = _severity_jobs(cfg, df, method_tables, id_slug)
+    jobs += sev_jobs
 
     with StagedFolder(cfg.out) as staged:
         for fname, table in sev_tables:
