@@ -12,6 +12,7 @@ import pytest
 
 from dsdtool.data.base import DATASETS, open_dataset
 from dsdtool.data.inspect import inspect_dataset
+from tests.helpers import write_test_cache
 
 DOC = Path(__file__).resolve().parents[1] / "docs" / "extending.md"
 
@@ -59,18 +60,9 @@ def test_the_toy_dataset_of_the_doc_registers_opens_and_inspects(toy_dataset, tm
 
 
 def _x4_cache(path, n: int, shift: float, seed: int):
-    from dsdtool.cache import CacheSpec, CacheWriter
-
     rng = np.random.default_rng(seed)
-    spec = CacheSpec(dataset="toy", split=path.stem, model="m", model_sha256="0" * 64, height=64, width=64,
-                     layer_shapes={"X4": (8, 2, 2)}, has_gt=False, dtype="float32", row_start=0, row_stop=n, n_total=n)
-    w = CacheWriter.open(path, spec, [f"{path.stem}/{i}" for i in range(n)])
-    w.append({"X4": (rng.normal(shift, 1.0, (n, 8, 2, 2))).astype(np.float32),
-              "disp": rng.random((n, 1, 64, 64)).astype(np.float32),
-              "native_hw": np.tile(np.array([[64, 64]], np.int32), (n, 1)), "K": np.tile(np.eye(3), (n, 1, 1))})
-    out = w.finalize()
-    w.close()
-    return out
+    return write_test_cache(path, {"X4": rng.normal(shift, 1.0, (n, 8, 2, 2)).astype(np.float32)},
+                            rng.random((n, 1, 64, 64)).astype(np.float32), dtype="float32")
 
 
 @pytest.fixture

@@ -6,12 +6,12 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from dsdtool.cache import CacheSpec, CacheWriter
 from dsdtool.errors import ScoresError
 from dsdtool.metrics import sparsification
 from dsdtool.models.monodepth2 import depth_to_disp, disp_to_depth
 from dsdtool.scoring import MapWriter
 from dsdtool.uncertainty import EvalUncertaintyConfig, eval_uncertainty, find_map_sets
+from tests.helpers import write_test_cache
 
 H, W, N = 16, 24, 4
 
@@ -23,14 +23,9 @@ def make_cache(path, seed=0):
     gt[:, :, :2] = 0.0  # rows without ground truth
     pred = (gt.clip(5) * rng.uniform(0.5, 2.0, gt.shape)).astype(np.float32)
     disp = depth_to_disp(pred).astype(np.float32)
-    spec = CacheSpec(dataset="unc", split="test", model="m", model_sha256="0" * 64, height=H, width=W,
-                     layer_shapes={"X0": (3, H, W)}, has_gt=True, dtype="float16", row_start=0, row_stop=N, n_total=N)
     keys = [f"test/{i:04d}" for i in range(N)]
-    wr = CacheWriter.open(path, spec, keys)
-    wr.append({"disp": disp, "gt_depth": gt, "X0": rng.random((N, 3, H, W)).astype(np.float32),
-               "native_hw": np.tile(np.array([[H, W]], np.int32), (N, 1)), "K": np.tile(np.eye(3), (N, 1, 1))})
-    out = wr.finalize()
-    wr.close()
+    out = write_test_cache(path, {"X0": rng.random((N, 3, H, W)).astype(np.float32)}, disp, gt=gt,
+                           dataset="unc", split="test", keys=keys)
     return out, keys, gt[:, 0], disp[:, 0]
 
 

@@ -30,7 +30,13 @@ from dsdtool.metrics._checks import as_finite_1d
 
 CONVENTIONS = ("dsdtool", "pytorch-ood", "openood")
 OOD_KEYS = ("FPR95", "DERR", "AUROC", "AUIN", "AUOUT")
-TPR_LEVEL = 0.95
+TPR_PERCENT = 95  # the ID true-positive rate of FPR95 and of the operating point, in percent
+TPR_LEVEL = TPR_PERCENT / 100
+
+
+def tpr_count(n_id):
+    """ceil(TPR_LEVEL * n_id) in exact integer arithmetic: the ID samples a threshold must keep."""
+    return -((-TPR_PERCENT * n_id) // 100)
 
 
 # Below one tied sample in this many, ties are fixed sample by sample; above, runs of equal
@@ -190,7 +196,7 @@ def ood_metrics(id_scores, ood_scores, *, convention: str = "dsdtool") -> dict[s
     if convention == "dsdtool":
         # ID positive, accepted when score <= threshold. The largest threshold with TPR >= 0.95
         # is the group of the k-th smallest ID score, k = ceil(0.95 n_id) in integers.
-        k = int(-((-95 * n_id) // 100))
+        k = int(tpr_count(n_id))
         g = int(np.searchsorted(cid.le_id, k, side="left"))
         fpr95 = int(cid.le_ood[g]) / n_ood
         # Average precision (step-wise, scikit-learn): mean over the positives of the precision

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from dsdtool.metrics.ood import CONVENTIONS, OOD_KEYS, TPR_LEVEL
+from dsdtool.metrics.ood import CONVENTIONS, OOD_KEYS, tpr_count
 
 # Elements of one (replicates, groups) array per batch: small enough to stay in cache (the
 # metric formulas make a dozen temporaries), which measured ~3x faster than large batches.
@@ -68,7 +68,7 @@ def metrics_from_counts(id_in: np.ndarray, ood_in: np.ndarray, convention: str) 
     auroc = np.sum(ood_in * (id_below + 0.5 * id_in), axis=1) / (n_id * n_ood)
     rows = np.arange(id_in.shape[0])
     if convention == "dsdtool":
-        k = -((-95 * n_id) // 100)  # ceil(0.95 n_id), as ood_metrics
+        k = tpr_count(n_id)  # ceil(0.95 n_id), as ood_metrics
         g = np.sum(id_le < k, axis=1)
         fpr95 = ood_le[rows, g] / n_ood
         derr = np.minimum(0.5, np.min(0.5 * (1.0 - id_le / n_id) + 0.5 * ood_le / n_ood, axis=1))
@@ -104,8 +104,6 @@ def bootstrap_ood_metrics(id_scores, ood_scores, *, n_boot: int, seed: int,
         raise ValueError(f"unknown convention {convention!r}; choose one of {', '.join(CONVENTIONS)}")
     if int(n_boot) < 1:
         raise ValueError(f"n_boot must be >= 1, got {n_boot}")
-    if TPR_LEVEL != 0.95:  # the integer ceil below mirrors ood_metrics' 95 % rule
-        raise ValueError("bootstrap_ood_metrics assumes the 95 % TPR level of ood_metrics")
     s_id = _finite_1d(id_scores, "id_scores")
     s_ood = _finite_1d(ood_scores, "ood_scores")
     _, inverse = np.unique(np.concatenate([s_id, s_ood]), return_inverse=True)
