@@ -145,8 +145,9 @@ def test_bad_input_exits_2_with_one_line(case, argv, pattern, inputs, out_dir, r
     if case.endswith("-device-cuda"):
         import torch
 
-        if torch.cuda.is_available():
-            pytest.skip("CUDA is available here")
+        if torch.cuda.is_available():  # then the bad input is a device index this machine lacks
+            argv = ["cuda:999" if a == "cuda" else a for a in argv]
+            pattern = r"--device cuda:999: this machine has \d+ CUDA device"
     before = tree_digest(inputs["root"])
     res = CliRunner().invoke(app, ["--quiet", *_fill(argv, inputs, out_dir)])
     err = res.stderr if res.stderr_bytes is not None else res.output
