@@ -120,6 +120,14 @@ MAP_INDEX = "index.csv"  # row, key, file (and pred) of every map in a map folde
 MAP_META = "maps.json"  # the detector, map name and cache of a map folder
 
 
+def map_folders(root: Path) -> list[Path]:
+    """The map folders (holding ``index.csv``) at or below ``root``, sorted; [] if none."""
+    root = Path(root)
+    if not root.is_dir():
+        return []
+    return sorted({p.parent for p in root.rglob(MAP_INDEX)})
+
+
 class MapWriter:
     """Writes per-sample uncertainty maps (float16 .npy) and colour PNGs of the first few."""
 

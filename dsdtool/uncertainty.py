@@ -30,7 +30,7 @@ from dsdtool.metrics.depth import (
     prepare_depth,
 )
 from dsdtool.metrics.sparsification import SPARSIFICATION_METRICS, sparsification
-from dsdtool.scoring import MAP_INDEX, MAP_META
+from dsdtool.scoring import MAP_INDEX, MAP_META, map_folders
 
 log = logging.getLogger(__name__)
 
@@ -97,7 +97,7 @@ def find_map_sets(root: Path) -> list[MapSet]:
     root = Path(root)
     if not root.is_dir():
         raise ScoresError(f"--maps {root}: no such folder; pass the --maps folder of `dsdtool score`")
-    folders = [root] if (root / MAP_INDEX).is_file() else sorted(p.parent for p in root.rglob(MAP_INDEX))
+    folders = map_folders(root)
     if not folders:
         raise ScoresError(f"--maps {root}: no {MAP_INDEX} in it or below; write maps with `dsdtool score --maps DIR`")
     sets = []

@@ -26,7 +26,7 @@ import pandas as pd
 from dsdtool.errors import DsdError
 from dsdtool.report.figures import new_figure, save_png
 from dsdtool.report.tables import i2i_variant, ref_text, slug
-from dsdtool.scoring import MAP_INDEX, MAP_META
+from dsdtool.scoring import MAP_INDEX, MAP_META, map_folders
 
 log = logging.getLogger(__name__)
 
@@ -42,14 +42,6 @@ class MapSet:
     index: pd.DataFrame
     cache: Path
     detector: str | None
-
-
-def find_map_sets(root: Path) -> list[Path]:
-    """Folders at or below ``root`` holding an ``index.csv`` of maps, sorted."""
-    root = Path(root)
-    if not root.is_dir():
-        return []
-    return sorted({p.parent for p in root.rglob(MAP_INDEX)})
 
 
 def _run_records(scores: Path | None) -> list[dict]:
@@ -99,7 +91,7 @@ def load_map_sets(root: Path, scores: Path | None) -> list[MapSet]:
     """Every readable map set under ``root`` whose cache is known; skips the rest with a log line."""
     records = _run_records(scores)
     out = []
-    for folder in find_map_sets(root):
+    for folder in map_folders(root):
         try:
             index = pd.read_csv(folder / MAP_INDEX)
         except (pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError) as exc:
