@@ -20,3 +20,43 @@ def require_device(device: str, flag: str = "--device"):
             raise ConfigError(f"{flag} {device}: this machine has {torch.cuda.device_count()} CUDA device(s); "
                               f"use cuda:0..cuda:{torch.cuda.device_count() - 1}")
     return dev
+
+
+AMP_CHOICES = ("off", "bf16", "fp16")
+
+
+def check_amp(amp: str, device: str, flag: str = "--amp") -> str:
+    """``amp`` if it is one of :data:`AMP_CHOICES` and works on ``device``; ConfigError otherwise.
+
+    fp16 autocast is for CUDA (on CPU it is slow or unsupported); bf16 works on both.
+    """
+    if amp not in AMP_CHOICES:
+        raise ConfigError(f"{flag}: expected one of {', '.join(AMP_CHOICES)}, got {amp!r}")
+    if amp == "fp16" and not str(device).startswith("cuda"):
+        raise ConfigError(f"{flag} fp16 needs a CUDA device (got --device {device}); use {flag} bf16 or off on CPU")
+    return amp
+
+
+def autocast(device, amp: str = "off"):
+    """The autocast context for ``amp`` on ``device`` (a null context when ``amp`` is off).
+
+    Only the compute dtype changes: what the commands store (the float16 cache, float32
+    checkpoints and scores) does not.
+    """
+    import contextlib
+
+    import torch
+
+    if amp == "off":
+        return contextlib.nullcontext()
+    dev = torch.device(device)
+    dtype = torch.bfloat16 if amp == "bf16" else torch.float16
+    return torch.autocast(device_type=dev.type, dtype=dtype)
+
+
+def grad_scaler(device, amp: str = "off"):
+    """A GradScaler for fp16 training on CUDA; a disabled one (a pass-through) otherwise."""
+    import torch
+
+    dev = torch.device(device)
+    return torch.amp.GradScaler(dev.type, enabled=(amp == "fp16" and dev.type == "cuda"))
