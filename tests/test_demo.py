@@ -156,7 +156,7 @@ def test_stage_runner_numbers_the_list_and_reruns_what_reads_a_changed_stage(tmp
         return [Stage("a", fn("a"), options={"k": k}), Stage("b", fn("b")), Stage("c", fn("c"), reads="a"),
                 Stage("d", fn("d"), reads=("b", "c"))]
 
-    with caplog.at_level(logging.INFO, logger="dsdtool.demo"):
+    with caplog.at_level(logging.INFO, logger="dsdtool.stages"):
         first = run_stages(stages(1), tmp_path)
     assert [m for m in caplog.messages if m.endswith(" ...")] == [
         "demo stage 1/4 a ...", "demo stage 2/4 b ...", "demo stage 3/4 c ...", "demo stage 4/4 d ..."]

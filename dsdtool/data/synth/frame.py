@@ -12,7 +12,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from dsdtool.data.synth.materials import Palette, default_palette, domain_palette, linear_to_srgb_u8
+from dsdtool.data.synth.materials import (
+    Palette,
+    blend_palettes,
+    default_palette,
+    domain_palette,
+    linear_to_srgb_u8,
+)
 from dsdtool.data.synth.render import (
     GROUND,
     SKY,
@@ -30,8 +36,15 @@ from dsdtool.data.synth.shifts import Condition, apply_post, parse_condition
 
 
 def palette_for(cond: Condition) -> Palette:
-    """The palette a condition renders with (the other-camera domain repaints the world)."""
-    return domain_palette() if cond.kind == "domain" else default_palette()
+    """The palette a condition renders with (the other-camera domain repaints the world).
+
+    A graded domain (severity < 1) blends the palettes by its severity.
+    """
+    if cond.kind != "domain":
+        return default_palette()
+    if cond.severity >= 1.0:
+        return domain_palette()
+    return blend_palettes(default_palette(), domain_palette(), cond.severity, cond.name)
 
 
 def lighting_for(world, cond: Condition, pal: Palette) -> Lighting:

@@ -7,6 +7,7 @@ the very same geometry.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 from dataclasses import dataclass, field, replace
 
@@ -86,6 +87,23 @@ class Palette:
 def default_palette() -> Palette:
     """The in-distribution palette."""
     return Palette(name="default")
+
+
+def blend_palettes(a: Palette, b: Palette, t: float, name: str) -> Palette:
+    """The palette ``t`` of the way from ``a`` to ``b`` (linear RGB; t = 0 is a, 1 is b).
+
+    A field whose colour lists differ in length takes b's colours cycled to a's length, so
+    every material keeps as many variants as in ``a``.
+    """
+    fields = {}
+    for f in dataclasses.fields(a):
+        if f.name == "name":
+            continue
+        x, y = np.asarray(getattr(a, f.name)), np.asarray(getattr(b, f.name))
+        if y.shape != x.shape:
+            y = y[np.arange(len(x)) % len(y)]
+        fields[f.name] = ((1.0 - t) * x + t * y).astype(x.dtype)
+    return Palette(name=name, **fields)
 
 
 def domain_palette() -> Palette:

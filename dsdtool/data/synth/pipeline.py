@@ -21,7 +21,7 @@ import numpy as np
 from dsdtool.data.synth.frame import render_conditions, right_pose
 from dsdtool.data.synth.geometry import R_VEHICLE_CAM, euler_zyx, make_pose
 from dsdtool.data.synth.shifts import Condition, parse_conditions
-from dsdtool.data.synth.world_driving import DOMAIN_RIG, RIGS, CameraRig, DrivingWorld
+from dsdtool.data.synth.world_driving import RIGS, CameraRig, DrivingWorld, graded_rig
 from dsdtool.data.synth.world_drone import (
     CAMERA_OFFSET_M,
     CLEARANCE_M,
@@ -162,8 +162,8 @@ class FormatWriter:
     # what every writer shares ----------------------------------------------------------------
 
     def rig_for(self, cond: Condition) -> CameraRig:
-        """The camera rig of a condition: the domain rig for ``domain``, else the dataset's."""
-        return DOMAIN_RIG if cond.kind == "domain" else self.s.rig
+        """The camera rig of a condition: the (graded) domain rig for ``domain``, else the dataset's."""
+        return graded_rig(self.s.rig, cond.severity) if cond.kind == "domain" else self.s.rig
 
     def K_for(self, rig: CameraRig) -> np.ndarray:
         """(3, 3) intrinsics of a rig at the dataset's size."""
@@ -195,7 +195,7 @@ class FormatWriter:
         groups: dict[str, tuple[CameraRig, list[Condition]]] = {}
         for c in seq.conditions:
             rig = self.rig_for(c)
-            key = "domain" if c.kind == "domain" else "base"
+            key = rig.name if c.kind == "domain" else "base"
             groups.setdefault(key, (rig, []))[1].append(c)
         return list(groups.values())
 
@@ -301,6 +301,11 @@ def resolve(cfg, writer_cls) -> Settings:
             raise ConfigError(f"--fog-betas: every beta must be > 0 (1/m), got {b}")
         extra.append(Condition("fog", 0.5, float(b)))
     conds = tuple(dict.fromkeys(conds + tuple(extra)))
+    graded = [c.name for c in conds if c.kind == "domain" and c.severity < 1.0]
+    if graded and cfg.world != "driving":
+        raise ConfigError(f"--conditions {','.join(graded)}: a graded other camera (domain below severity 1) "
+                          f"is defined for the driving world; the {cfg.world} world has the other domain at full "
+                          "severity only (use domain)")
     rig_name = cfg.rig or writer_cls.default_rig
     if rig_name not in RIGS:
         raise ConfigError(f"--rig: unknown camera rig {rig_name!r}; choose one of {', '.join(sorted(RIGS))}")

@@ -15,7 +15,9 @@
 - ``noise``: Gaussian read noise plus signal-dependent shot noise, sigma = 0.01 + 0.07 * s.
 - ``blur``: Gaussian defocus, sigma = (0.4 + 2.1 * s) px at 320 px width (scaled with width).
 - ``domain``: another camera (intrinsics, mounting, baseline) and another palette; the
-  geometry of the world is the same, so paired frames show the same scene.
+  geometry of the world is the same, so paired frames show the same scene. Severity 1 (the
+  default) is the other camera itself; a lower severity moves the rig and the palette that
+  fraction of the way from the dataset's own (``domain_s0.5``: half way; driving world).
 - ``clear``: no shift.
 """
 
@@ -47,7 +49,7 @@ class Condition:
         """The split-name suffix: ``clear``, ``fog``, ``fog_b0.02``, ``rain_s0.3``, ..."""
         if self.kind == "fog" and self.beta is not None:
             return f"fog_b{self.beta:g}"
-        if self.severity != DEFAULT_SEVERITY[self.kind] and self.kind not in ("clear", "domain"):
+        if self.severity != DEFAULT_SEVERITY[self.kind] and self.kind != "clear":
             return f"{self.kind}_s{self.severity:g}"
         return self.kind
 

@@ -65,6 +65,22 @@ CITYSCAPES_RIG = CameraRig(name="cityscapes", height_m=1.22, pitch_deg=-2.18, fx
 DDAD_RIG = CameraRig(name="ddad", height_m=1.36, pitch_deg=0.0, fx_ratio=1.12, baseline_m=0.5, forward_m=1.65)
 # The other-camera domain: a van-mounted wide-angle camera looking slightly down.
 DOMAIN_RIG = CameraRig(name="domain", height_m=2.25, pitch_deg=-4.0, fx_ratio=0.42, cy_ratio=0.46, baseline_m=0.40)
+
+
+def graded_rig(base: CameraRig, severity: float) -> CameraRig:
+    """The rig ``severity`` of the way from ``base`` to :data:`DOMAIN_RIG` (1 gives DOMAIN_RIG itself)."""
+    if severity >= 1.0:
+        return DOMAIN_RIG
+    t = float(severity)
+
+    def mix(name: str) -> float:
+        return (1.0 - t) * getattr(base, name) + t * getattr(DOMAIN_RIG, name)
+
+    return CameraRig(name=f"domain_s{t:g}", height_m=mix("height_m"), pitch_deg=mix("pitch_deg"),
+                     fx_ratio=mix("fx_ratio"), cy_ratio=mix("cy_ratio"), baseline_m=mix("baseline_m"),
+                     forward_m=mix("forward_m"))
+
+
 RIGS = {r.name: r for r in (KITTI_RIG, CITYSCAPES_RIG, DDAD_RIG, DOMAIN_RIG)}
 
 

@@ -38,7 +38,7 @@ from dsdtool.data.synth.geometry import (
 )
 from dsdtool.data.synth.lidar import HDL64_ELEVATIONS_DEG, scan_pattern, scan_points
 from dsdtool.data.synth.pipeline import FormatWriter, Sequence, body_to_camera
-from dsdtool.data.synth.world_driving import DOMAIN_RIG, CameraRig
+from dsdtool.data.synth.world_driving import CameraRig
 
 EARTH_RADIUS_M = 6378137.0
 LAT0_DEG, LON0_DEG, ALT0_M = 49.011, 8.4163, 112.0  # Karlsruhe, where KITTI drove
@@ -181,11 +181,21 @@ class KittiWriter(FormatWriter):
     default_rig = "kitti"
     min_seq_frames = 3  # Monodepth2 training lines need a previous and a next frame
 
-    def date_of(self, domain: bool) -> str:
-        return DATES["domain" if domain else "base"]
+    def date_of(self, cond) -> str:
+        """The recording date (folder) of a condition: one per camera, so each has its own calibration.
+
+        The ID camera records on 2000_01_01, the other camera on 2000_01_02; a graded other
+        camera (severity s < 1) on a date of its own, 2000_02_01 onwards by hundredths of s.
+        """
+        if cond.kind != "domain":
+            return DATES["base"]
+        if cond.severity >= 1.0:
+            return DATES["domain"]
+        h = max(1, int(round(100 * cond.severity)))
+        return f"2000_{2 + (h - 1) // 28:02d}_{1 + (h - 1) % 28:02d}"
 
     def drive_of(self, seq: Sequence, cond) -> str:
-        date = self.date_of(cond.kind == "domain")
+        date = self.date_of(cond)
         return f"{date}/{date}_drive_{self.ordinal(seq, cond) + 1:04d}_sync"
 
     def calib(self, world, rig: CameraRig) -> KittiCalib:
@@ -237,8 +247,7 @@ class KittiWriter(FormatWriter):
             world = self.world_of(seq)
             for cond in seq.conditions:
                 rig = self.rig_for(cond)
-                domain = rig is DOMAIN_RIG
-                date = self.date_of(domain)
+                date = self.date_of(cond)
                 cal = self.calib(world, rig)
                 if date not in written_dates:
                     ddir = self.root / date
