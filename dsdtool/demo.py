@@ -36,20 +36,25 @@ from dsdtool.features import LAYER_NAMES
 from dsdtool.stages import Stage, StageRun, run_stages  # noqa: F401  (StageRun: re-exported)
 
 DEMO_WORLDS = ("driving", "drone")
-DEMO_SIZES = ("tiny", "small", "paper")
+DEMO_SIZES = ("tiny", "small", "bench", "paper")
 
 
 @dataclass(frozen=True)
 class DemoConfig:
     """`dsdtool demo`: the whole DSD evaluation on the built-in synthetic data.
 
-    size: ``small`` (default; 320x96 driving / 128x128 drone, CPU budget <= 10 min on 2 cores),
-    ``paper`` (640x192 and the seed's epochs, for a machine with a GPU), ``tiny`` (seconds; the
-    test suite's smoke run). The per-size numbers live in ``dsdtool.demo.PRESETS`` and in
+    size: ``small`` (default: the quick look, a smoke run of every stage in ~5 min of 2 CPU
+    cores; its numbers do not rank detectors), ``bench`` (the size that ranks them: >= 300 ID
+    and 300 images per OOD split, six shift families at three calibrated severities, ~30-40
+    min per seed on 2 cores; driving world), ``paper`` (640x192 and the seed's epochs, for a
+    machine with a GPU), ``tiny`` (seconds; the test suite's smoke run). The per-size numbers live in ``dsdtool.demo.PRESETS`` and in
     each detector class's ``presets``.
     detectors: which detectors to run; the default is the seed's comparison (i2i and the four
     baselines of Table S2), ``imgdec``, ``post``, ``drop`` and ``log`` can be added (each costs
-    minutes of CPU at size small). layers: the I2I inputs.
+    minutes of CPU at size small). layers: the I2I inputs. world_dir: where the world's
+    stages (data, MDE, calibration, caches, depth) keep their outputs and markers (None: in
+    ``out``); runs that share it (other detector seeds) reuse the world. world_seed: the seed of
+    the world and MDE (None: ``seed``); ``seed`` alone then seeds the detectors.
     """
 
     out: Path = Path("demo_out")
@@ -61,6 +66,8 @@ class DemoConfig:
     device: str = "cpu"
     seed: int = 0
     workers: int = 2
+    world_dir: Path | None = None
+    world_seed: int | None = None
 
     def __post_init__(self):
         if self.world not in DEMO_WORLDS:
@@ -81,6 +88,14 @@ class DemoConfig:
             raise ConfigError(f"--layer: expected 0..4, got {self.table_layer}")
         if self.workers < 1:
             raise ConfigError(f"--workers: expected >= 1, got {self.workers}")
+        if PRESETS[self.size].get("graded") and self.world != "driving":
+            raise ConfigError(f"--size {self.size}: its graded shifts (the other camera at three severities) are "
+                              "defined for the driving world; use --world driving, or --size small for the drone world")
+
+    @property
+    def world_seed_used(self) -> int:
+        """The seed of the world and the MDE: ``world_seed``, else ``seed``."""
+        return self.seed if self.world_seed is None else self.world_seed
 
 
 
@@ -103,6 +118,15 @@ PRESETS: dict[str, dict] = {
         "driving_hw": (96, 320), "drone_hw": (128, 128),
         "mde_epochs": 2, "mde_batch": 8, "mde_lr": 1e-3, "mde_crop_width": 160,
         "fog_betas": (0.01, 0.04, 0.16),
+    },
+    "bench": {
+        # ranks detectors: 300 ID + 300 per OOD split; six families at three severities that raise
+        # the MDE's Abs Rel by about +25 / +50 / +100 % (dsdtool.graded, calibrated once per world)
+        "frames": 640, "val_frames": 64, "test_frames": 300, "seq_frames": 30,
+        "driving_hw": (96, 320), "drone_hw": (128, 128),
+        "mde_epochs": 3, "mde_batch": 8, "mde_lr": 1e-3, "mde_crop_width": 160,
+        "fog_betas": (),
+        "graded": {"calib_frames": 40, "calib_seq_frames": 20, "calib_seed_offset": 1000},
     },
     "paper": {
         "frames": 4000, "val_frames": 400, "test_frames": 500, "seq_frames": 100,
@@ -160,16 +184,46 @@ class _Demo:
         return Path(self.cfg.out)
 
     @property
+    def world(self) -> Path:
+        """Where the world's stages write: ``world_dir``, else the run's own folder."""
+        return Path(self.cfg.world_dir) if self.cfg.world_dir is not None else self.out
+
+    @property
+    def world_home(self) -> Path | None:
+        """The marker folder of the world's stages (None: the run's own)."""
+        return Path(self.cfg.world_dir) if self.cfg.world_dir is not None else None
+
+    @property
+    def graded(self) -> dict | None:
+        return self.preset.get("graded")
+
+    @property
     def data_root(self) -> Path:
-        return self.out / "data" / f"{self.cfg.world}_{self.fmt}"
+        return self.world / "data" / f"{self.cfg.world}_{self.fmt}"
+
+    @property
+    def test_root(self) -> Path:
+        """The root of the graded test splits (bench size: rendered after the calibration)."""
+        return self.world / "data" / f"{self.cfg.world}_{self.fmt}_test"
 
     @property
     def scores(self) -> Path:
         return self.out / "scores.csv"
 
 
+def _split_refs(d: _Demo, done: dict) -> dict[str, DatasetRef]:
+    """Every split the demo caches, in order (train, val, the test splits), as dataset references."""
+    refs = {name: DatasetRef(d.fmt, d.data_root, path) for name, path in done["data"]["splits"].items()}
+    for name, path in (done.get("tests") or {}).get("splits", {}).items():
+        refs[name] = DatasetRef(d.fmt, d.test_root, path)
+    for name, rec in (done.get("corrupt") or {}).items():
+        refs[name] = DatasetRef(d.fmt, Path(rec["root"]), rec["split"])
+    head = [n for n in ("train", "val") if n in refs]
+    return {n: refs[n] for n in head + [n for n in refs if n.startswith("test_")]}
+
+
 def _test_splits(done: dict) -> list[str]:
-    return [s for s in done["data"]["splits"] if s.startswith("test_")]
+    return [s for s in done["extract"] if s.startswith("test_")]
 
 
 def _caches(done: dict) -> dict[str, Path]:
@@ -182,7 +236,24 @@ def _refs(d: _Demo, done: dict) -> tuple[tuple, tuple, tuple]:
 
     ds_name = str(FeatureCache.open(_caches(done)["train"]).attrs.get("dataset", d.fmt))
     ood_refs = tuple((ds_name, s) for s in _test_splits(done) if s != "test_clear")
+    if done.get("calibrate"):  # bench: the tables take each family's middle severity
+        middle = set(_main_splits(done["calibrate"]))
+        return (ds_name, "test_clear"), ood_refs, tuple(r for r in ood_refs if r[1] in middle)
     return (ds_name, "test_clear"), ood_refs, tuple(r for r in ood_refs if not r[1].startswith("test_fog_b"))
+
+
+def _main_splits(sev: dict) -> list[str]:
+    """The split of each family's middle target (+50 %): the columns of the bench's Tables S1/S2."""
+    from dsdtool.data.synth.shifts import parse_condition
+
+    out = []
+    for fam, rec in sev["families"].items():
+        mid = rec["chosen"][len(rec["chosen"]) // 2]
+        if rec["kind"] == "synth":
+            out.append(f"test_{parse_condition(f'{fam}:{mid:g}').name}")
+        elif fam in sev["corrupt_picked"]:
+            out.append(f"test_clear_{fam}_s{mid}")
+    return out
 
 
 def _data(d: _Demo, done: dict) -> dict:
@@ -190,11 +261,12 @@ def _data(d: _Demo, done: dict) -> dict:
 
     p, cfg = d.preset, d.cfg
     height, width = p[f"{cfg.world}_hw"]
+    graded = d.graded is not None  # bench: the test splits come after the calibration (_tests)
     m = synthesize(SynthConfig(
         out=d.data_root, world=cfg.world, fmt=d.fmt, frames=p["frames"], val_frames=p["val_frames"],
-        test_frames=p["test_frames"], seq_frames=p["seq_frames"], height=height, width=width,
-        conditions=CONDITIONS[cfg.world], fog_betas=tuple(p["fog_betas"]), stereo=False, seed=cfg.seed,
-        workers=cfg.workers, quiet=d.quiet))
+        test_frames=0 if graded else p["test_frames"], seq_frames=p["seq_frames"], height=height, width=width,
+        conditions=("clear",) if graded else CONDITIONS[cfg.world], fog_betas=tuple(p["fog_betas"]), stereo=False,
+        seed=cfg.world_seed_used, workers=cfg.workers, quiet=d.quiet))
     return {"root": str(m["root"]), "splits": {k: str(v) for k, v in m["splits"].items()},
             "frames": m.get("frames", {})}
 
@@ -206,22 +278,62 @@ def _mde(d: _Demo, done: dict) -> dict:
     height, width = p[f"{cfg.world}_hw"]
     crop = p.get("mde_crop_width")  # driving only: the drone frames are narrower than the crop
     res = train_mde(TrainMDEConfig(
-        data=DatasetRef(d.fmt, d.data_root, splits["train"]), out=d.out / "mde", val_split=splits["val"],
+        data=DatasetRef(d.fmt, d.data_root, splits["train"]), out=d.world / "mde", val_split=splits["val"],
         epochs=p["mde_epochs"], lr=p["mde_lr"], height=height, width=width, batch_size=p["mde_batch"],
         crop_width=crop if crop and crop < width else None,
-        device=cfg.device, seed=cfg.seed, workers=0), quiet=d.quiet)
+        device=cfg.device, seed=cfg.world_seed_used, workers=0), quiet=d.quiet)
     return res
+
+
+def _calibrate(d: _Demo, done: dict) -> dict:
+    """Bench: the three severities per family, measured with this world's MDE (dsdtool.graded)."""
+    from dsdtool.graded import CalibrateConfig, calibrate
+
+    g, (height, width) = d.graded, d.preset[f"{d.cfg.world}_hw"]
+    return calibrate(CalibrateConfig(
+        out=d.world / "calibration", mde=d.world / "mde", world=d.cfg.world, fmt=d.fmt, height=height,
+        width=width, frames=g["calib_frames"], seq_frames=g["calib_seq_frames"],
+        seed=d.cfg.world_seed_used + g["calib_seed_offset"], device=d.cfg.device, workers=d.cfg.workers))
+
+
+def _tests(d: _Demo, done: dict) -> dict:
+    """Bench: the clear test split and every synth family at its calibrated severities."""
+    from dsdtool.data.synth.build import SynthConfig, synthesize
+    from dsdtool.graded import split_conditions
+
+    p, cfg = d.preset, d.cfg
+    height, width = p[f"{cfg.world}_hw"]
+    m = synthesize(SynthConfig(
+        out=d.test_root, world=cfg.world, fmt=d.fmt, frames=0, val_frames=0, test_frames=p["test_frames"],
+        seq_frames=p["seq_frames"], height=height, width=width,
+        conditions=("clear", *split_conditions(done["calibrate"])), stereo=False, seed=cfg.world_seed_used,
+        workers=cfg.workers, quiet=d.quiet))
+    return {"root": str(m["root"]), "splits": {k: str(v) for k, v in m["splits"].items()}}
+
+
+def _corrupt(d: _Demo, done: dict) -> dict:
+    """Bench: the picked ``datasets corrupt`` families of test_clear at their calibrated levels."""
+    from dsdtool.data.corrupt import DatasetsCorruptConfig, corrupt_dataset
+    from dsdtool.graded import corrupt_levels
+
+    out = {}
+    for fam, levels in corrupt_levels(done["calibrate"]).items():
+        res = corrupt_dataset(DatasetsCorruptConfig(
+            data=DatasetRef(d.fmt, d.test_root, done["tests"]["splits"]["test_clear"]),
+            out=d.world / "data" / "corrupt" / fam, corruptions=(fam,), severities=levels,
+            seed=d.cfg.world_seed_used, workers=0), quiet=d.quiet)
+        for t in res.targets:
+            out[t.split_name] = {"root": str(t.root), "split": str(t.split_file)}
+    return out
 
 
 def _extract(d: _Demo, done: dict) -> dict[str, str]:
     from dsdtool.extract import ExtractConfig, extract
 
-    splits = done["data"]["splits"]
     written = {}
-    for name in ("train", "val", *_test_splits(done)):
-        path = extract(ExtractConfig(
-            data=DatasetRef(d.fmt, d.data_root, splits[name]), out=d.out / "cache", mde=d.out / "mde",
-            layers=tuple(d.cfg.layers), batch_size=16, device=d.cfg.device), quiet=d.quiet)
+    for name, ref in _split_refs(d, done).items():
+        path = extract(ExtractConfig(data=ref, out=d.world / "cache", mde=d.world / "mde",
+                                     layers=tuple(d.cfg.layers), batch_size=16, device=d.cfg.device), quiet=d.quiet)
         written[name] = str(path)
     return written
 
@@ -231,7 +343,7 @@ def _depth(d: _Demo, done: dict) -> list[str]:
 
     caches, written = _caches(done), []
     for name in _test_splits(done):
-        path = d.out / "depth" / f"{name}.csv"
+        path = d.world / "depth" / f"{name}.csv"
         eval_depth(EvalDepthConfig(cache=caches[name], out=path, scaling="none"))
         written.append(str(path))
     return written
@@ -262,10 +374,14 @@ def _score(d: _Demo, done: dict) -> dict:
     from dsdtool.scoring import ScoreConfig, run_score
 
     caches, timing = _caches(done), {}
+    id_ref, _, main_ood = _refs(d, done)
+    # the pixel-level evaluation reads maps: of every test split, or at the bench size of the
+    # tables' splits (clear and each family's middle severity)
+    map_splits = set(_test_splits(done)) if d.graded is None else {id_ref[1], *(r[1] for r in main_ood)}
     for det in d.cfg.detectors:
-        with_maps = get_detector(det).has_maps  # every test split: the pixel-level evaluation reads them
+        with_maps = get_detector(det).has_maps
         for name in ("val", *_test_splits(done)):
-            maps = d.out / "maps" / name if with_maps and name != "val" else None
+            maps = d.out / "maps" / name if with_maps and name in map_splits else None
             res = run_score(ScoreConfig(
                 cache=caches[name], detector=det, model=d.out / "models" / det, out=d.scores, maps=maps,
                 device=d.cfg.device, seed=d.cfg.seed), quiet=d.quiet)
@@ -317,31 +433,55 @@ def _fit_stages(d: _Demo) -> list[Stage]:
         det_cfg = _detector_config(name, preset)  # a bad preset fails here, before any stage runs
         if name == "i2i":
             stages.append(Stage("i2i", partial(_fit_i2i, d, det_cfg), reads="extract", outputs=(models / "i2i",),
-                                options={"i2i": preset, "layers": list(cfg.layers)}))
+                                options={"i2i": preset, "layers": list(cfg.layers), "seed": cfg.seed}))
         else:
             stages.append(Stage(f"baseline_{name}", partial(_fit_baseline, d, name, det_cfg), reads="extract",
-                                outputs=(models / name,), options={"detector": name, "preset": preset}))
+                                outputs=(models / name,), options={"detector": name, "preset": preset, "seed": cfg.seed}))
     return stages
+
+
+def _world_stages(d: _Demo) -> list[Stage]:
+    """The world's stages: data, MDE, (bench: calibration, graded test splits, corruptions), caches, depth.
+
+    They keep their markers in ``world_dir`` when one is given, so the runs of several detector
+    seeds share one world.
+    """
+    cfg, p, w, home = d.cfg, d.preset, d.world, d.world_home
+    data_keys = ("frames", "val_frames", "test_frames", "seq_frames", f"{cfg.world}_hw", "fog_betas")
+    mde_keys = ("mde_epochs", "mde_batch", "mde_lr", "mde_crop_width")
+    stages = [
+        Stage("data", partial(_data, d), outputs=(d.data_root,), home=home,
+              options={"world": cfg.world, "seed": cfg.world_seed_used, **{k: p[k] for k in data_keys},
+                       **({"graded": p["graded"]} if d.graded else {})}),
+        Stage("mde", partial(_mde, d), reads="data", outputs=(w / "mde",), home=home,
+              options={k: p.get(k) for k in mde_keys}),
+    ]
+    last = "mde"
+    if d.graded is not None:
+        stages += [
+            Stage("calibrate", partial(_calibrate, d), reads="mde", outputs=(w / "calibration",), home=home),
+            Stage("tests", partial(_tests, d), reads="calibrate", outputs=(d.test_root,), home=home),
+            Stage("corrupt", partial(_corrupt, d), reads="tests", outputs=(w / "data" / "corrupt",), home=home),
+        ]
+        last = "corrupt"
+    return stages + [
+        Stage("extract", partial(_extract, d), reads=last, outputs=(w / "cache",), home=home,
+              options={"layers": list(cfg.layers)}),
+        Stage("depth", partial(_depth, d), reads="extract", outputs=(w / "depth",), home=home),
+    ]
 
 
 def demo_stages(cfg: DemoConfig, *, quiet: bool = False) -> list[Stage]:
     """The demo's stages for ``cfg``, in running order (:func:`run_stages` numbers them)."""
     d = _Demo(cfg, quiet)
-    p, out = d.preset, d.out
-    data_keys = ("frames", "val_frames", "test_frames", "seq_frames", f"{cfg.world}_hw", "fog_betas")
-    mde_keys = ("mde_epochs", "mde_batch", "mde_lr", "mde_crop_width")
+    out = d.out
     return [
-        Stage("data", partial(_data, d), outputs=(d.data_root,),
-              options={"world": cfg.world, "seed": cfg.seed, **{k: p[k] for k in data_keys}}),
-        Stage("mde", partial(_mde, d), reads="data", outputs=(out / "mde",),
-              options={k: p.get(k) for k in mde_keys}),
-        Stage("extract", partial(_extract, d), reads="mde", outputs=(out / "cache",),
-              options={"layers": list(cfg.layers)}),
-        Stage("depth", partial(_depth, d), reads="extract", outputs=(out / "depth",)),
+        *_world_stages(d),
         *_fit_stages(d),
         Stage("score", partial(_score, d), reads=tuple(map(_fit_stage_name, cfg.detectors)),
               outputs=(d.scores, d.scores.with_name(d.scores.name + ".runs.jsonl"), out / "maps"),
-              options={"detectors": list(cfg.detectors), "maps": "every test split"}),
+              options={"detectors": list(cfg.detectors), "seed": cfg.seed,
+                       "maps": "every test split" if d.graded is None else "clear and the middle severities"}),
         Stage("uncertainty", partial(_uncertainty, d), reads="score", outputs=(out / "uncertainty",)),
         Stage("report", partial(_report, d), reads=("score", "depth", "uncertainty"), outputs=(out / "tables", out / "plots"),
               options={"layer": cfg.table_layer}),
@@ -381,5 +521,20 @@ def run_demo(cfg: DemoConfig, *, quiet: bool = False) -> dict:
         "stage_seconds": _with_baselines(run.seconds, cfg),
         "stage_seconds_when_run": _with_baselines(run.seconds_when_run, cfg),
     }
+    summary["notice"] = size_notice(cfg, run.results)
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     return summary
+
+
+def size_notice(cfg: DemoConfig, done: dict) -> str:
+    """What the numbers of this size are good for, with its sizes and steps (printed after the tables)."""
+    p = PRESETS[cfg.size]
+    n_ood = len([s for s in done["extract"] if s.startswith("test_") and s != "test_clear"])
+    sizes = (f"{p['frames']} training frames, {p['test_frames']} ID and {p['test_frames']} images per OOD split "
+             f"({n_ood} OOD splits), MDE {p['mde_epochs']} epochs")
+    if cfg.size in ("bench", "paper"):
+        return f"size {cfg.size}: {sizes}; intervals are bootstrap 95 % over the test images."
+    return (f"note: size {cfg.size} is a smoke run ({sizes}; detectors train a few dozen steps): its numbers "
+            "check that every stage works and do not rank detectors. For rankings run "
+            "`dsdtool demo --size bench` (300 + 300 images per split, graded shifts; ~30-40 min per seed on 2 cores) "
+            "or `make reproduction` (three seeds).")

@@ -29,17 +29,19 @@ Size = choice("DemoSize", DEMO_SIZES)
 def demo(
     out: Annotated[Path | None, opt(DemoConfig, "out", "--out", help="Output folder (everything lands here).")] = None,
     world: Annotated[World | None, opt(DemoConfig, "world", "--world", help="driving (KITTI-format data) or drone (Mid-Air format).")] = None,
-    size: Annotated[Size | None, opt(DemoConfig, "size", "--size", help="small (CPU, <= 10 min), paper (640x192, seed epochs, GPU) or tiny.")] = None,
+    size: Annotated[Size | None, opt(DemoConfig, "size", "--size", help="small (the quick look: a smoke run, ~5 min on 2 cores), bench (ranks detectors: 300 + 300 images per split, graded shifts, ~30-40 min per seed on 2 cores), paper (640x192, seed epochs, GPU) or tiny.")] = None,
     detectors: Annotated[str | None, opt(DemoConfig, "detectors", "--detectors", help="Comma list of detectors (the seed's set); imgdec, post, drop, log may be added (minutes each on a CPU).")] = None,
     layer: Annotated[int | None, opt(DemoConfig, "table_layer", "--layer", help="I2I layer shown in the per-method table.")] = None,
     device: Annotated[str | None, opt(DemoConfig, "device", "--device", help=DEVICE_HELP)] = None,
     seed: Annotated[int | None, opt(DemoConfig, "seed", "--seed", help=SEED_HELP)] = None,
     workers: Annotated[int | None, opt(DemoConfig, "workers", "--workers", help="Processes for rendering the synthetic data.")] = None,
+    world_dir: Annotated[Path | None, opt(DemoConfig, "world_dir", "--world-dir", help="Keep the world's stages (data, MDE, calibration, caches) here, shared by runs of other --seed (default: in --out).")] = None,
+    world_seed: Annotated[int | None, opt(DemoConfig, "world_seed", "--world-seed", help="Seed of the world and the MDE (default: --seed; then --seed seeds the detectors only).")] = None,
     quiet_: Quiet = False,
 ):
     """The whole DSD evaluation on the built-in synthetic data, one command (resumes on rerun)."""
     cfg = build(DemoConfig, out=out, world=world, size=size, detectors=items_or_none(detectors), table_layer=layer,
-                device=device, seed=seed, workers=workers)
+                device=device, seed=seed, workers=workers, world_dir=world_dir, world_seed=world_seed)
     summary = run_demo(cfg, quiet=quiet(quiet_))
     md = summary["tables"]
     for name in sorted(md):
@@ -49,3 +51,5 @@ def demo(
     if summary["stage_seconds"] != summary["stage_seconds_when_run"]:
         typer.echo(f"stage seconds when they ran (reused stages took no time now): {summary['stage_seconds_when_run']}")
     typer.echo(f"all outputs under {summary['out']} (tables/, plots/, scores.csv, models/, config.json)")
+    if summary.get("notice"):
+        typer.echo(summary["notice"])

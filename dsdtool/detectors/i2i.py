@@ -172,6 +172,9 @@ class I2IDetector(Detector):
         # I2I leaves the start of training (docs/demo.md, measured)
         "small": {"epochs": 2, "decay_epochs": 1, "lr": 1e-3, "ngf": 8, "ndf": 8, "adapter_channels": 8,
                   "batch_size": 8, "disp_scale": "auto"},
+        # bench: 640 training frames, 240 steps per layer
+        "bench": {"epochs": 3, "decay_epochs": 1, "lr": 1e-3, "ngf": 8, "ndf": 8, "adapter_channels": 8,
+                  "batch_size": 8, "disp_scale": "auto"},
         "paper": {"epochs": 200, "decay_epochs": 100, "disp_scale": "auto"},
     }
 

@@ -374,6 +374,7 @@ class ImgDecDetector(FeatureDecoderDetector):
     presets: ClassVar[dict[str, dict]] = {  # paper: the config's defaults
         "tiny": {"epochs": 1, "batch_size": 8},
         "small": {"epochs": 2},
+        "bench": {"epochs": 2},
     }
 
     def _extra_inputs(self) -> tuple[str, ...]:

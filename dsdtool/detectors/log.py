@@ -110,6 +110,7 @@ class LogDetector(FeatureDecoderDetector):
     presets: ClassVar[dict[str, dict]] = {  # paper: the config's defaults
         "tiny": {"epochs": 1, "batch_size": 8},
         "small": {"epochs": 2},
+        "bench": {"epochs": 2},
     }
 
     def _targets(self) -> tuple[str, ...]:

@@ -162,6 +162,9 @@ class LRDetector(Detector):
                  "importance_samples": 8, "sample_chunk": 8, "batch_size": 16},
         "small": {"epochs": 8, "image_height": 16, "image_width": 16, "steps": 5, "importance_samples": 16,
                   "sample_chunk": 16},
+        # bench: batch 16 (320 steps), so that the likelihood leaves the uniform model's (its criterion)
+        "bench": {"epochs": 8, "image_height": 16, "image_width": 16, "steps": 5, "importance_samples": 16,
+                  "sample_chunk": 16, "batch_size": 16},
         "paper": {"epochs": 100},
     }
 

@@ -121,6 +121,7 @@ class TSDetector(Detector):
         # a few dozen steps at size small: the learning rate (reference: 1e-4) is raised so that
         # the student leaves the start of training (docs/demo.md, measured)
         "small": {"epochs": 1, "step_epochs": 1, "batch_size": 8, "lr": 1e-3},
+        "bench": {"epochs": 1, "step_epochs": 1, "batch_size": 8, "lr": 1e-3},
         "paper": {},
     }
 

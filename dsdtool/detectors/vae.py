@@ -122,6 +122,7 @@ class VAEDetector(Detector):
     presets: ClassVar[dict[str, dict]] = {
         "tiny": {"epochs": 1, "image_height": 16, "image_width": 32, "hidden": 32},
         "small": {"epochs": 8},
+        "bench": {"epochs": 8},
         "paper": {},
     }
 
