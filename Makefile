@@ -19,8 +19,12 @@ $(STAMP): pyproject.toml constraints.txt
 
 install: $(STAMP)
 
-demo: $(STAMP)
-	$(VENV)/bin/dsdtool demo --out $(OUT)
+# Timed from the start, so a fresh clone's wall time includes the installation.
+demo:
+	@start=$$(date +%s); \
+	$(MAKE) --no-print-directory install && \
+	$(VENV)/bin/dsdtool demo --out $(OUT) && \
+	echo "make demo: $$(( $$(date +%s) - start )) s wall, installation included"
 
 test: $(STAMP)
 	$(PY) -m pytest tests
@@ -36,9 +40,10 @@ golden: $(STAMP)
 bench: $(STAMP)
 	$(PY) bench/run_all.py
 
-# docs/reproduction.md: the demo over seeds 0, 1, 2 (~25 min on 2 cores), then the tables
+# docs/reproduction.md: the bench size over seeds 0, 1, 2 sharing one world (~1.5-2 h on 2 cores;
+# it resumes where it stopped), then the tables
 reproduction: $(STAMP)
-	$(PY) -m dsdtool.reproduction --out repro_out --seeds 0,1,2 --size small
+	$(PY) -m dsdtool.reproduction --out repro_out --seeds 0,1,2 --size bench
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check dsdtool tests bench

@@ -14,30 +14,13 @@ from pathlib import Path
 HERE = Path(__file__).resolve().parent
 
 
-def reference_speed(batch: int = 8, iters: int = 10) -> str:
-    """The machine's reference speed: a bare ResNet-18 encoder forward at 320x96 (images/s)."""
-    import torch
-
-    from dsdtool.models.monodepth2 import ResnetEncoder
-
-    net = ResnetEncoder(18).eval()
-    x = torch.rand(batch, 3, 96, 320)
-    with torch.no_grad():
-        for _ in range(3):
-            net(x)
-        t0 = time.perf_counter()
-        for _ in range(iters):
-            net(x)
-    rate = batch * iters / (time.perf_counter() - t0)
-    return (f"machine reference: bare ResNet-18 forward at 320x96, batch {batch}: {rate:.1f} images/s "
-            f"({torch.get_num_threads()} torch threads)")
-
-
 def main() -> int:
     scripts = sorted(HERE.glob("bench_*.py"))
     only = sys.argv[1:]
     failed = []
-    print(reference_speed(), flush=True)
+    from dsdtool.provenance import reference_speed, reference_text
+
+    print(reference_text(reference_speed()), flush=True)
     for script in scripts:
         if only and not any(o in script.stem for o in only):
             continue

@@ -113,11 +113,11 @@ PRESETS: dict[str, dict] = {
         "fog_betas": (0.02, 0.08),
     },
     "small": {
-        # measured on a quiet 2-core CPU (docs/demo.md): ~8 minutes in all
+        # the quick look: ~5 minutes of stages on a quiet 2-core CPU (docs/demo.md)
         "frames": 320, "val_frames": 32, "test_frames": 40, "seq_frames": 40,
         "driving_hw": (96, 320), "drone_hw": (128, 128),
         "mde_epochs": 2, "mde_batch": 8, "mde_lr": 1e-3, "mde_crop_width": 160,
-        "fog_betas": (0.01, 0.04, 0.16),
+        "fog_betas": (),  # the graded shifts are the bench size's: the quick look keeps 4 OOD splits
     },
     "bench": {
         # ranks detectors: 300 ID + 300 per OOD split; six families at three severities that raise
@@ -512,7 +512,11 @@ def run_demo(cfg: DemoConfig, *, quiet: bool = False) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     write_config(cfg, out)
     (out / "preset.json").write_text(json.dumps(_preset_record(cfg.size), indent=2, default=list) + "\n")
+    from dsdtool.provenance import reference_speed
+
+    ref_before = reference_speed()
     run = run_stages(stages, out)
+    ref_after = reference_speed()
     id_ref, _, main_ood = _refs(_Demo(cfg, quiet), run.results)
     report = run.results["report"]
     summary = {
@@ -520,6 +524,8 @@ def run_demo(cfg: DemoConfig, *, quiet: bool = False) -> dict:
         "ood": [f"{d}:{s}" for d, s in main_ood], "tables": report["tables"], "plots": report["plots"],
         "stage_seconds": _with_baselines(run.seconds, cfg),
         "stage_seconds_when_run": _with_baselines(run.seconds_when_run, cfg),
+        # the machine's speed before and after the stages (bare ResNet-18 at 320x96, images/s)
+        "reference_images_per_s": [round(ref_before, 1), round(ref_after, 1)],
     }
     summary["notice"] = size_notice(cfg, run.results)
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")

@@ -73,10 +73,12 @@ def run_seeds(out: Path, seeds: list[int], size: str, world: str = "driving", qu
     from dsdtool.demo import DemoConfig, run_demo
 
     runs = []
+    # bench: one world and MDE (world seed 0) shared by the seeds, which vary the detectors only
+    shared = {"world_dir": out / "world", "world_seed": 0} if size == "bench" else {}
     for s in seeds:
         run = out / f"seed{s}"
         log.info("reproduction: demo seed %d -> %s", s, run)
-        run_demo(DemoConfig(out=run, size=size, world=world, seed=s), quiet=quiet)
+        run_demo(DemoConfig(out=run, size=size, world=world, seed=s, **shared), quiet=quiet)
         runs.append(run)
     return runs
 
@@ -162,6 +164,43 @@ def measured_tables(tables: Path, id_ref: str, ood_refs: list[str]) -> tuple[str
     return "\n\n".join(parts), facts
 
 
+def _seed_table(run: Path, kind: str, id_ref: str, ood_ref: str) -> pd.DataFrame | None:
+    path = run / "tables" / f"ood_{kind}__{pair_name(tuple(id_ref.split(':')), tuple(ood_ref.split(':')))}.csv"
+    return pd.read_csv(path) if path.is_file() else None
+
+
+def interval_check(runs: list[Path], id_ref: str, ood_refs: list[str]) -> tuple[str, dict]:
+    """Does the seed-to-seed spread of each Table S2 AUROC stay within its reported interval?
+
+    Per (OOD split, method): each seed's AUROC and its own 95 % bootstrap interval (over the
+    test images); the spread is consistent when every seed's AUROC lies inside every other
+    seed's interval. Returns the Markdown table and the counts.
+    """
+    lines = ["| OOD | method | AUROC per seed [95 % interval] | spread (max - min) | within every interval |",
+             "| --- | --- | --- | ---: | :---: |"]
+    n_ok = n_all = 0
+    for ood in ood_refs:
+        tables = [_seed_table(r, "methods", id_ref, ood) for r in runs]
+        if any(t is None or "AUROC_lo" not in t for t in tables):
+            continue
+        for det in METHOD_ORDER:
+            rows = []
+            for t in tables:
+                sel = t[(t["detector"] == det) & (t["variant"] != "nll")]
+                if len(sel):
+                    rows.append(sel.iloc[0])
+            if len(rows) != len(runs):
+                continue
+            vals = [float(r["AUROC"]) for r in rows]
+            ok = all(float(r["AUROC_lo"]) <= v <= float(r["AUROC_hi"]) for r in rows for v in vals)
+            n_ok, n_all = n_ok + ok, n_all + 1
+            cells = ", ".join(f"{float(r['AUROC']):.1f} [{float(r['AUROC_lo']):.1f}, {float(r['AUROC_hi']):.1f}]"
+                              for r in rows)
+            lines.append(f"| {ood.split(':')[1]} | {METHOD_LABEL.get(det, det)} | {cells} | "
+                         f"{max(vals) - min(vals):.1f} | {'yes' if ok else 'no'} |")
+    return "\n".join(lines), {"cells": n_all, "spread_within_intervals": n_ok}
+
+
 def depth_table(runs: list[Path]) -> str:
     frames = []
     for run in runs:
@@ -188,7 +227,7 @@ def stage_table(runs: list[Path]) -> str:
         for marker in sorted((run / "stages").glob("*.json")):
             rec = json.loads(marker.read_text())
             rows.setdefault(marker.stem, []).append(float(rec.get("seconds", np.nan)))
-    head = [s for s in ("data", "mde", "extract", "depth", "i2i") if s in rows]
+    head = [s for s in ("data", "mde", "calibrate", "tests", "corrupt", "extract", "depth", "i2i") if s in rows]
     tail = [s for s in ("score", "report") if s in rows]
     order = head + sorted(s for s in rows if s not in head and s not in tail) + tail
     lines = ["| stage | " + " | ".join(r.name for r in runs) + " |", "| --- |" + " ---: |" * len(runs)]
@@ -206,6 +245,7 @@ def generate(out: Path, seeds: list[int], size: str, doc: Path, *, run: bool = T
     from dsdtool.report.tables import ReportTablesConfig, write_tables
 
     runs = run_seeds(out, seeds, size, quiet=quiet) if run else [out / f"seed{s}" for s in seeds]
+    world = [out / "world"] if (out / "world" / "stages").is_dir() else []  # bench: the shared world
     summary = json.loads((runs[0] / "summary.json").read_text())
     id_ref, ood_refs = summary["id"], summary["ood"]
     ds = id_ref.split(":")[0]
@@ -213,6 +253,7 @@ def generate(out: Path, seeds: list[int], size: str, doc: Path, *, run: bool = T
         out=out / "tables", runs=tuple(r / "scores.csv" for r in runs), id_ref=(ds, id_ref.split(":")[1]),
         ood_refs=tuple((ds, o.split(":")[1]) for o in ood_refs), layer=3), quiet=quiet)
     measured, facts = measured_tables(out / "tables", id_ref, ood_refs)
+    spread, facts["intervals"] = interval_check(runs, id_ref, ood_refs)
     cfg = json.loads((runs[0] / "config.json").read_text())
     seeds_txt = ",".join(str(s) for s in seeds)
     block = "\n\n".join([
@@ -226,8 +267,10 @@ def generate(out: Path, seeds: list[int], size: str, doc: Path, *, run: bool = T
         measured,
         "### The demo MDE's depth per split (no scaling; mean ± std over seeds)",
         depth_table(runs),
-        "### Stage seconds per seed",
-        stage_table(runs),
+        "### Seed-to-seed spread against the intervals (Table S2 AUROC)",
+        spread,
+        "### Stage seconds per seed" + (" (the world's stages ran once, in `world`, for every seed)" if world else ""),
+        stage_table(world + runs),
         "### Facts the reading refers to (computed from the tables above)",
         "```json\n" + json.dumps(facts, indent=1) + "\n```",
         END,
@@ -247,7 +290,7 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m dsdtool.reproduction", description=__doc__.split("\n\n")[0])
     p.add_argument("--out", type=Path, default=Path("repro_out"), help="folder of the per-seed demo runs")
     p.add_argument("--seeds", default="0,1,2", help="comma list of seeds")
-    p.add_argument("--size", default="small", help="demo size (tiny, small, paper)")
+    p.add_argument("--size", default="bench", help="demo size (bench: one world shared by the seeds; tiny, small, paper)")
     p.add_argument("--doc", type=Path, default=Path("docs/reproduction.md"), help="Markdown file to update")
     p.add_argument("--no-run", action="store_true", help="only rebuild the tables and the doc from finished runs")
     a = p.parse_args(argv)

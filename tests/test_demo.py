@@ -58,7 +58,7 @@ def test_demo_evaluates_the_maps_at_pixel_level(demo_run):
     assert {"test_clear", "test_fog", "test_domain"} <= set(pixel["split"])
     assert pixel[["AUSE_abs_rel", "AURG_abs_rel", "AUSE_rmse", "AUSE_a1"]].notna().all().all()
     assert "Pixel level: kitti:test_fog" in (out / "tables" / "tables.md").read_text()
-    assert list((out / "plots").glob("sparsification__kitti-test_clear__i2i-X3.png"))
+    assert list((out / "plots").glob("sparsification__kitti-test_clear.png"))
 
 
 def test_demo_prints_table_s1_and_s2_analogues(demo_run):

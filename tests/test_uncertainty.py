@@ -131,7 +131,7 @@ def test_pixel_table_marks_and_plots(cache, tmp_path):
     oracle_line = next(line for line in md.splitlines() if line.startswith("| oracle"))
     assert oracle_line.count("**") >= 4  # best AUSE and AURG of abs_rel at least
     pngs = plot_sparsification(pd.read_csv(curves_path_for(tmp_path / "u.csv")), tmp_path / "plots")
-    assert len(pngs) == 3 and all(p.stat().st_size > 1000 for p in pngs)
+    assert len(pngs) == 1 and pngs[0].stat().st_size > 1000  # one figure per split, a line per map
     with pytest.raises(ScoresError, match="given twice"):
         read_uncertainty([tmp_path / "u.csv", tmp_path / "u.csv"])
 

@@ -47,7 +47,8 @@ def demo(
     for name in sorted(md):
         if name.endswith(".md") and name != "tables.md" and ("layers" in name or "methods" in name):
             typer.echo(Path(md[name]).read_text())
-    typer.echo(f"stage seconds: {summary['stage_seconds']}")
+    typer.echo(f"stage seconds: {summary['stage_seconds']} (total {sum(summary['stage_seconds'].values()) - summary['stage_seconds'].get('baselines', 0):.0f} s; "
+               f"machine reference: bare ResNet-18 at 320x96 ran {' / '.join(map(str, summary['reference_images_per_s']))} images/s before / after)")
     if summary["stage_seconds"] != summary["stage_seconds_when_run"]:
         typer.echo(f"stage seconds when they ran (reused stages took no time now): {summary['stage_seconds_when_run']}")
     typer.echo(f"all outputs under {summary['out']} (tables/, plots/, scores.csv, models/, config.json)")

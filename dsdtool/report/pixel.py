@@ -70,11 +70,15 @@ def pixel_markdown(table) -> str:
 
 
 def sparsification_drawings(curves):
-    """[(file name, draw(path, dpi=...))] per (split, detector, map): model vs oracle, random dashed."""
+    """[(file name, draw(path, dpi=...))] per split: every map's curve beside the oracle, random dashed.
+
+    The oracle and random curves depend on the depth error only, so the maps of one split share
+    them and one figure per split compares its maps directly.
+    """
     out = []
-    for key, g in curves.groupby(["dataset", "split", "detector", "variant"], sort=True):
-        dataset, split, det, var = key
-        out.append((f"sparsification__{dataset}-{split}__{det}-{var}.png",
+    for key, g in curves.groupby(["dataset", "split"], sort=True):
+        dataset, split = key
+        out.append((f"sparsification__{dataset}-{split}.png",
                     lambda path, *, dpi, _g=g, _k=key: _draw_sparsification(_g, _k, path, dpi)))
     return out
 
@@ -82,22 +86,25 @@ def sparsification_drawings(curves):
 def _draw_sparsification(g, key, path: Path, dpi: int) -> Path:
     from dsdtool.report.figures import colour, new_figure, save_png
 
-    dataset, split, det, var = key
+    dataset, split = key
     metrics = [m for m in SPARSIFICATION_METRICS if m in set(g["metric"])]
-    fig = new_figure(3.2 * len(metrics), 2.8, dpi)
+    maps = list(g.groupby(["detector", "variant"], sort=True).groups)
+    fig = new_figure(3.2 * len(metrics), 3.0, dpi)
     axes = fig.subplots(1, len(metrics), squeeze=False)[0]
     for ax, m in zip(axes, metrics, strict=True):
-        c = g[g["metric"] == m].sort_values("fraction_removed")
-        x = c["fraction_removed"].to_numpy()
-        ax.plot(x, c["model"], color=colour(0), label=f"{det} {var}")
-        ax.plot(x, c["oracle"], color=colour(2), label="oracle")
-        ax.plot(x, c["random"], color="grey", linestyle="--", label="random")
+        gm = g[g["metric"] == m]
+        for i, (det, var) in enumerate(maps):
+            c = gm[(gm["detector"] == det) & (gm["variant"] == var)].sort_values("fraction_removed")
+            ax.plot(c["fraction_removed"], c["model"], color=colour(i + 3), label=f"{det} {var}", linewidth=1)
+        c = gm[(gm["detector"] == maps[0][0]) & (gm["variant"] == maps[0][1])].sort_values("fraction_removed")
+        ax.plot(c["fraction_removed"], c["oracle"], color="black", label="oracle", linewidth=1.5)
+        ax.plot(c["fraction_removed"], c["random"], color="grey", linestyle="--", label="random")
         ax.set_xlabel("fraction of pixels removed")
         ax.set_ylabel(m + (" (m)" if m == "rmse" else " (outlier fraction)" if m == "a1" else ""))
         ax.set_xlim(0, 1)
         ax.set_ylim(bottom=0)
-    axes[0].legend(fontsize=7)
-    fig.suptitle(f"sparsification: {det} {var} on {dataset}:{split} (n = {int(g['n_images'].max())})", fontsize=9)
+    axes[0].legend(fontsize=6)
+    fig.suptitle(f"sparsification on {dataset}:{split} (n = {int(g['n_images'].max())} images)", fontsize=9)
     return save_png(fig, path)
 
 
