@@ -293,7 +293,8 @@ def _calibrate(d: _Demo, done: dict) -> dict:
     return calibrate(CalibrateConfig(
         out=d.world / "calibration", mde=d.world / "mde", world=d.cfg.world, fmt=d.fmt, height=height,
         width=width, frames=g["calib_frames"], seq_frames=g["calib_seq_frames"],
-        seed=d.cfg.world_seed_used + g["calib_seed_offset"], device=d.cfg.device, workers=d.cfg.workers))
+        seed=d.cfg.world_seed_used + g["calib_seed_offset"], device=d.cfg.device, workers=d.cfg.workers,
+        **{k: tuple(g[k]) for k in ("grid", "corrupt_families") if k in g}))
 
 
 def _tests(d: _Demo, done: dict) -> dict:

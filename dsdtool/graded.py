@@ -130,13 +130,18 @@ def mismatch(rises_chosen, targets=TARGET_RISES) -> float:
 
 
 def pick_corrupt(families: dict[str, dict], n: int) -> list[str]:
-    """The ``n`` corrupt families nearest their targets (:func:`mismatch`), at most one per RoboDepth group."""
+    """The ``n`` corrupt families that best grade the targets, at most one per RoboDepth group.
+
+    Best: the most distinct chosen levels first (three severities, not one level twice), then
+    the smallest :func:`mismatch`.
+    """
     from dsdtool.data.corruptions import GROUPS
 
     group_of = {c: g for g, members in GROUPS.items() for c in members}
-    ranked = sorted((rec["mismatch"], fam) for fam, rec in families.items() if rec["kind"] == "corrupt")
+    ranked = sorted((-len(set(rec["chosen"])), rec["mismatch"], fam) for fam, rec in families.items()
+                    if rec["kind"] == "corrupt")
     picked: list[str] = []
-    for _, fam in ranked:
+    for _, _, fam in ranked:
         if len(picked) < n and group_of.get(fam) not in {group_of.get(p) for p in picked}:
             picked.append(fam)
     return picked

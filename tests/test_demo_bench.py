@@ -49,9 +49,10 @@ def test_choose_levels_takes_the_nearest_level_and_says_when_a_target_is_out_of_
 
 def test_pick_corrupt_takes_the_nearest_families_from_different_groups():
     fams = {
-        "motion_blur": {"kind": "corrupt", "mismatch": 0.1},
-        "defocus_blur": {"kind": "corrupt", "mismatch": 0.05},  # same group as motion_blur
-        "gaussian_noise": {"kind": "corrupt", "mismatch": 0.3},
+        "motion_blur": {"kind": "corrupt", "mismatch": 0.1, "chosen": [1, 2, 3]},
+        "defocus_blur": {"kind": "corrupt", "mismatch": 0.05, "chosen": [1, 3, 5]},  # same group as motion_blur
+        "gaussian_noise": {"kind": "corrupt", "mismatch": 0.3, "chosen": [1, 2, 4]},
+        "shot_noise": {"kind": "corrupt", "mismatch": 0.01, "chosen": [1, 1, 2]},  # nearer, but two levels only
         "fog": {"kind": "synth"},
     }
     assert pick_corrupt(fams, 2) == ["defocus_blur", "gaussian_noise"]
@@ -63,7 +64,9 @@ def bench_runs(tmp_path_factory):
     mp = pytest.MonkeyPatch()
     tiny = dict(demo_mod.PRESETS["tiny"])
     mp.setitem(demo_mod.PRESETS, "bench", {
-        **tiny, "fog_betas": (), "graded": {"calib_frames": 8, "calib_seq_frames": 8, "calib_seed_offset": 1000}})
+        **tiny, "fog_betas": (), "graded": {"calib_frames": 8, "calib_seq_frames": 8, "calib_seed_offset": 1000,
+                                            "grid": (0.3, 1.0),
+                                            "corrupt_families": ("contrast", "defocus_blur", "gaussian_noise")}})
     for name in DETECTORS:
         cls = get_detector(name)
         mp.setattr(cls, "presets", {**cls.presets, "bench": cls.presets["tiny"]})
