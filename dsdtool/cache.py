@@ -13,8 +13,10 @@ Root attributes:
     layers: ``float16`` or ``float32``), ``n``, ``complete`` (bool), ``has_gt`` (bool),
     ``row_start``/``row_stop``/``n_total`` (the rows of the whole split this file holds; a
     shard holds a slice, a full cache ``0, n, n``), ``shard`` (``"K/N"`` or ``""``),
-    ``fingerprint`` (sha256 of everything that makes two caches interchangeable) and free-text
-    provenance (``image_resize``, ``gt_resize``, ``gt_source``).
+    ``fingerprint`` (sha256 of everything that makes two caches interchangeable),
+    ``compression`` (``none``, ``lzf`` or ``gzip:LEVEL``: the HDF5 filter of the per-sample
+    datasets; not part of the identity, the values are the same) and free-text provenance
+    (``image_resize``, ``gt_resize``, ``gt_source``).
 Datasets (row i = sample ``keys[i]``; every per-sample dataset is chunked one sample a chunk):
     ``keys``      [n] variable-length UTF-8, the sample keys as the split file names them
     ``X0``..``X4``, ``stem``   [n, C, H, W] in ``dtype`` (only the layers asked for):
@@ -31,7 +33,7 @@ Reading: ``FeatureCache.open(path)`` checks the schema and completeness; its met
 (a reader is safe to pickle into DataLoader workers: it reopens the file there).
 
 Writing: :class:`CacheWriter` writes ``<file>.partial`` with every dataset allocated up front (no
-fill, no compression), commits the row count after each batch to ``<file>.partial.done``
+fill; with ``compression`` each chunk is allocated when its row is written), commits the row count after each batch to ``<file>.partial.done``
 (atomically), and renames the partial to the final name when complete: a process killed at any
 moment (not a power loss) leaves rows that a rerun resumes from, and a file under the final name
 is always complete. A file made with other settings is refused, never mixed. One writer per
@@ -44,106 +46,37 @@ reasons: docs/mde_and_cache.md.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import hashlib
 import json
 import logging
 import os
 from collections.abc import Iterator, Sequence
-from dataclasses import dataclass, field
 from pathlib import Path
 
 import h5py
 import numpy as np
 
 from dsdtool import __version__
+from dsdtool.cachespec import (  # noqa: F401 - re-exported: the cache's public names
+    COMPRESSIONS,
+    DONE_SUFFIX,
+    IDENTITY_ATTRS,
+    LAYER_DTYPES,
+    PARTIAL_SUFFIX,
+    SCHEMA,
+    TARGET_DATASETS,
+    CacheSpec,
+    describe_mismatch,
+    fingerprint,
+    parse_compression,
+)
 from dsdtool.errors import BusyError, CacheError
 from dsdtool.features import FEATURE_NAMES
 from dsdtool.lock import OutputLock
 from dsdtool.outputs import atomic_write_text, remove_files
 
 log = logging.getLogger(__name__)
-
-SCHEMA = 1
-TARGET_DATASETS = ("disp", "gt_depth")
-LAYER_DTYPES = ("float16", "float32")
-# The attributes whose equality makes two caches interchangeable (and a resume legitimate).
-IDENTITY_ATTRS = (
-    "schema", "dataset", "split", "dataset_options", "model_sha256", "height", "width", "layers",
-    "dtype", "has_gt", "row_start", "row_stop", "n_total",
-)
-PARTIAL_SUFFIX = ".partial"
-DONE_SUFFIX = ".partial.done"
-# --- spec ------------------------------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class CacheSpec:
-    """What a cache file holds; everything the writer needs besides the keys.
-
-    layer_shapes: per stored layer (``X0``.., ``stem``) its (C, H, W); ``disp`` is
-    (1, height, width) by definition. rows [row_start, row_stop) of a split of n_total samples.
-    """
-
-    dataset: str
-    split: str
-    model: str
-    model_sha256: str
-    height: int
-    width: int
-    layer_shapes: dict
-    has_gt: bool
-    dtype: str = "float16"
-    row_start: int = 0
-    row_stop: int = 0
-    n_total: int = 0
-    shard: str = ""
-    dataset_options: str = "{}"
-    provenance: dict = field(default_factory=dict)
-
-    @property
-    def layers(self) -> tuple[str, ...]:
-        return tuple(name for name in FEATURE_NAMES if name in self.layer_shapes)
-
-    @property
-    def n(self) -> int:
-        return self.row_stop - self.row_start
-
-    def validate(self) -> None:
-        unknown = [k for k in self.layer_shapes if k not in FEATURE_NAMES]
-        if unknown:
-            raise CacheError(f"layers: unknown {unknown}; choose from {', '.join(FEATURE_NAMES)}")
-        if not self.layer_shapes:
-            raise CacheError("layers: at least one layer must be stored (e.g. --layers 0,1,2,3,4)")
-        if self.dtype not in LAYER_DTYPES:
-            raise CacheError(f"dtype: expected one of {', '.join(LAYER_DTYPES)}, got {self.dtype!r}")
-        if not (0 <= self.row_start <= self.row_stop <= self.n_total):
-            raise CacheError(f"rows [{self.row_start}, {self.row_stop}) do not fit a split of {self.n_total}")
-
-    def datasets(self) -> dict[str, tuple[tuple[int, ...], str]]:
-        """Name -> (per-row shape, numpy dtype) of every per-sample dataset."""
-        out = {name: (tuple(int(s) for s in self.layer_shapes[name]), self.dtype) for name in self.layers}
-        out["disp"] = ((1, self.height, self.width), "float32")
-        if self.has_gt:
-            out["gt_depth"] = ((1, self.height, self.width), "float32")
-        out["native_hw"] = ((2,), "int32")
-        out["K"] = ((3, 3), "float64")
-        return out
-
-    def identity(self, keys: Sequence[str]) -> dict:
-        """The identity attributes plus a digest of the keys and the per-layer shapes."""
-        ident = {
-            "schema": SCHEMA, "dataset": self.dataset, "split": self.split,
-            "dataset_options": self.dataset_options, "model_sha256": self.model_sha256, "height": int(self.height), "width": int(self.width),
-            "layers": ",".join(self.layers), "dtype": self.dtype, "has_gt": bool(self.has_gt),
-            "row_start": int(self.row_start), "row_stop": int(self.row_stop), "n_total": int(self.n_total),
-        }
-        ident["shapes"] = {k: list(v[0]) for k, v in self.datasets().items()}
-        ident["keys_sha256"] = hashlib.sha256("\n".join(keys).encode("utf-8")).hexdigest()
-        return ident
-
-
-def _fingerprint(identity: dict) -> str:
-    return hashlib.sha256(json.dumps(identity, sort_keys=True).encode("utf-8")).hexdigest()
 
 
 def _attr(v):
@@ -170,20 +103,6 @@ def _file_identity(f) -> dict:
     return ident
 
 
-def _describe_mismatch(path: Path, found: dict, wanted: dict) -> str:
-    diffs = []
-    for k in (*IDENTITY_ATTRS, "shapes", "keys_sha256"):
-        a, b = found.get(k), wanted.get(k)
-        if a != b:
-            if k == "keys_sha256":
-                diffs.append("sample keys differ")
-            elif k == "model_sha256":
-                diffs.append(f"model sha256 {str(a)[:12]}... vs {str(b)[:12]}...")
-            else:
-                diffs.append(f"{k} {a!r} vs {b!r}")
-    return f"{path}: made with other settings ({'; '.join(diffs)} [file vs this run])"
-
-
 # --- reader ----------------------------------------------------------------------------
 
 
@@ -202,6 +121,7 @@ class FeatureCache:
         self.height = int(attrs["height"])
         self.width = int(attrs["width"])
         self.dtype = str(attrs.get("dtype", "float16"))
+        self.compression = str(attrs.get("compression", "none"))  # caches before the attribute: none
 
     @classmethod
     def open(cls, path) -> FeatureCache:
@@ -368,7 +288,13 @@ class FeatureCache:
 # --- writer ----------------------------------------------------------------------------
 
 
-def _new_dataset(f, name: str, row_shape: tuple[int, ...], dtype: str, n: int):
+def _new_dataset(f, name: str, row_shape: tuple[int, ...], dtype: str, n: int, compression: str = "none"):
+    if compression != "none" and n > 0:
+        # A compressed chunk's size is known only when it is written, so chunks are allocated
+        # row by row (HDF5 metadata changes with each batch; a resume checks the last rows).
+        kind, _, level = compression.partition(":")
+        return f.create_dataset(name, shape=(n, *row_shape), dtype=dtype, chunks=(1, *row_shape), shuffle=True,
+                                compression=kind, compression_opts=int(level) if level else None, track_times=False)
     # Early allocation and no fill: every chunk exists from the start, so later row writes
     # only overwrite raw bytes (no HDF5 metadata changes, hence kill-safe).
     dcpl = h5py.h5p.create(h5py.h5p.DATASET_CREATE)
@@ -426,7 +352,7 @@ class CacheWriter:
         if len(keys) != spec.n:
             raise CacheError(f"{path}: {len(keys)} keys for {spec.n} rows")
         identity = spec.identity(keys)
-        fp = _fingerprint(identity)
+        fp = fingerprint(identity)
         try:
             path.parent.mkdir(parents=True, exist_ok=True)
         except (FileExistsError, NotADirectoryError):
@@ -471,7 +397,7 @@ class CacheWriter:
     def _reuse(cls, path: Path, spec: CacheSpec, keys: list[str], identity: dict, fp: str) -> CacheWriter:
         found = cls._identity_of(path)
         if found.get("fingerprint") != fp:
-            raise CacheError(_describe_mismatch(path, found, identity) + "; pass another --out, or --overwrite to replace it")
+            raise CacheError(describe_mismatch(path, found, identity) + "; pass another --out, or --overwrite to replace it")
         return cls(path, spec, keys, identity, None, spec.n, True)
 
     @classmethod
@@ -497,9 +423,10 @@ class CacheWriter:
                 if found.get("fingerprint") != fp:
                     f.close()
                     raise CacheError(
-                        _describe_mismatch(partial, found, identity)
+                        describe_mismatch(partial, found, identity)
                         + "; rerun with the options that started it, or pass --overwrite to start again"
                     )
+                f, spec = cls._check_resumable(f, partial, done_file, fp, spec)
         if f is None:
             cls._create(partial, spec, keys, identity, fp)
             atomic_write_text(done_file, json.dumps({"done": 0, "fingerprint": fp}))
@@ -508,6 +435,28 @@ class CacheWriter:
         if done:
             log.info("%s: resuming at row %d of %d", partial, done, spec.n)
         return cls(path, spec, keys, identity, f, done, False)
+
+    @classmethod
+    def _check_resumable(cls, f, partial: Path, done_file: Path, fp: str, spec: CacheSpec):
+        """(file, spec) to resume with: the file's own compression; (None, spec) if it must restart."""
+        have = str(_attr(f.attrs.get("compression", "none")))
+        if have != spec.compression:
+            log.warning("%s: resuming with the compression it was started with (%s), not %s; pass --overwrite "
+                        "to start again with %s", partial, have, spec.compression, spec.compression)
+            spec = dataclasses.replace(spec, compression=have)
+        done = cls._read_done(done_file, fp, spec.n)
+        if have == "none" or done == 0:
+            return f, spec
+        # compressed chunks change HDF5 metadata as they are written: the committed rows must read back
+        try:
+            for name in spec.datasets():
+                f[name][done - 1]
+        except (OSError, KeyError, ValueError) as exc:
+            log.warning("%s: committed rows do not read back (%s); starting it again", partial, exc)
+            f.close()
+            remove_files(partial, done_file)
+            return None, spec
+        return f, spec
 
     @staticmethod
     def _identity_of(path: Path) -> dict:
@@ -539,7 +488,7 @@ class CacheWriter:
             attrs = {
                 **{k: identity[k] for k in IDENTITY_ATTRS},
                 "dsdtool_version": __version__, "model": spec.model, "n": int(spec.n),
-                "shard": spec.shard, "fingerprint": fp, "complete": False,
+                "shard": spec.shard, "fingerprint": fp, "complete": False, "compression": spec.compression,
             }
             for k, v in spec.provenance.items():
                 attrs.setdefault(k, v)
@@ -547,7 +496,7 @@ class CacheWriter:
                 f.attrs[k] = v
             f.create_dataset("keys", data=np.array(keys, dtype=object), dtype=h5py.string_dtype("utf-8"))
             for name, (row_shape, dtype) in spec.datasets().items():
-                _new_dataset(f, name, row_shape, dtype, spec.n)
+                _new_dataset(f, name, row_shape, dtype, spec.n, spec.compression)
         os.replace(tmp, partial)
 
     def append(self, arrays: dict) -> None:

@@ -121,7 +121,8 @@ def merge_shards(path, *, batch_size: int = 64, remove: bool = True, wait: bool 
                 dtype=first.dtype, row_start=0, row_stop=rows, n_total=rows, shard="",
                 dataset_options=first.attrs.get("dataset_options", "{}"),
                 provenance={k: v for k, v in first.attrs.items() if k not in IDENTITY_ATTRS and k not in
-                            ("dsdtool_version", "model", "n", "shard", "fingerprint", "complete")},
+                            ("dsdtool_version", "model", "n", "shard", "fingerprint", "complete", "compression")},
+                compression=first.compression,  # the merge keeps the shards' filter
             )
             keys = [k for c in caches for k in c.keys]
             writer = CacheWriter.open(path, spec, keys, lock=got)
