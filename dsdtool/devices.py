@@ -1,4 +1,7 @@
-"""The ``--device`` check: a torch device that exists on this machine, or a ConfigError saying so."""
+"""The ``--device`` check (a torch device that exists on this machine, or a ConfigError saying
+so), ``--amp``, and the CUDA-only speed-ups the inference commands share: pinned host memory
+with non-blocking copies, channels_last for the conv nets, ``cudnn.benchmark``. On CPU each
+of them is a no-op."""
 
 from __future__ import annotations
 
@@ -20,6 +23,50 @@ def require_device(device: str, flag: str = "--device"):
             raise ConfigError(f"{flag} {device}: this machine has {torch.cuda.device_count()} CUDA device(s); "
                               f"use cuda:0..cuda:{torch.cuda.device_count() - 1}")
     return dev
+
+
+def check_device(device: str, flag: str = "--device") -> str:
+    """``device`` if :func:`require_device` accepts it; ``cpu`` passes without importing torch."""
+    if str(device) != "cpu":
+        require_device(str(device), flag)
+    return str(device)
+
+
+def is_cuda(device) -> bool:
+    """True for ``cuda`` / ``cuda:K`` (a string or a torch.device)."""
+    return str(device).startswith("cuda")
+
+
+def setup_backends(device, cudnn_benchmark: bool = False) -> None:
+    """``torch.backends.cudnn.benchmark`` on for a CUDA run that asks for it (fixed input sizes:
+    cuDNN times its kernels once and keeps the fastest; results may differ in the last bits)."""
+    if cudnn_benchmark and is_cuda(device):
+        import torch
+
+        torch.backends.cudnn.benchmark = True
+
+
+def pin_memory(device) -> bool:
+    """Whether DataLoaders feeding ``device`` should pin their batches (CUDA only)."""
+    return is_cuda(device)
+
+
+def to_device(x, device):
+    """``x`` on ``device``: a non-blocking copy from pinned memory on CUDA, channels_last for 4-D
+    images there (the layout the tensor cores' convolutions want); unchanged on CPU."""
+    import torch
+
+    if not is_cuda(device):
+        return x
+    x = x.to(device, non_blocking=True)
+    return x.contiguous(memory_format=torch.channels_last) if x.ndim == 4 else x
+
+
+def channels_last(module, device):
+    """``module`` in channels_last memory format on CUDA (conv nets run faster); unchanged on CPU."""
+    import torch
+
+    return module.to(memory_format=torch.channels_last) if is_cuda(device) else module
 
 
 AMP_CHOICES = ("off", "bf16", "fp16")

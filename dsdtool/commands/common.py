@@ -21,6 +21,7 @@ import typer
 
 from dsdtool.configio import parse_value
 from dsdtool.detectors import base as registry
+from dsdtool.devices import check_device
 
 # Set by the root callback (dsdtool.cli.root) on every invocation: the CLI's per-process state.
 ROOT = {"quiet": False, "debug": False}
@@ -103,8 +104,15 @@ def given(**values) -> dict:
 
 
 def build(cls: type, **values):
-    """``cls(**values)`` without the options left out: their defaults are the config's."""
-    return cls(**given(**values))
+    """``cls(**values)`` without the options left out: their defaults are the config's.
+
+    A ``device`` is checked first, for every command alike: ``--device cuda`` on a machine
+    without CUDA is a usage error (exit 2, naming the fix) before any slow step.
+    """
+    values = given(**values)
+    if "device" in values:
+        check_device(values["device"])
+    return cls(**values)
 
 
 def split_items(values) -> list[str]:
