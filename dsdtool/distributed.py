@@ -20,11 +20,21 @@ import logging
 import os
 from dataclasses import dataclass
 
-from dsdtool.errors import ConfigError
+from dsdtool.errors import ConfigError, DsdError
 
 log = logging.getLogger(__name__)
 
 ENV_VARS = ("RANK", "WORLD_SIZE", "LOCAL_RANK")
+# How long a collective waits for the slowest rank. The inference commands wait at their
+# gathers while other ranks still extract and while rank 0 merges, which on a large split
+# takes hours; a rank that dies is caught sooner by torchrun, which then stops the others.
+TIMEOUT_S = 24 * 3600.0
+
+
+class RankFailed(DsdError):
+    """Another rank of the torchrun job failed (its message is in this one's)."""
+
+    exit_code = 1
 
 
 @dataclass(frozen=True)
@@ -91,11 +101,12 @@ def is_initialized() -> bool:
     return td.is_available() and td.is_initialized()
 
 
-def init(device: str = "cpu") -> Dist:
+def init(device: str = "cpu", timeout_s: float = TIMEOUT_S) -> Dist:
     """Join torchrun's process group (once; a no-op in one process); returns :func:`context`.
 
     The backend follows ``device`` (gloo on CPU, nccl on CUDA); a CUDA rank is pinned to its
-    ``cuda:LOCAL_RANK`` first, as nccl needs.
+    ``cuda:LOCAL_RANK`` first, as nccl needs. Log lines get a ``[rank R/N]`` prefix and ranks
+    other than 0 log only warnings and errors.
     """
     dist = context()
     if not dist.active or is_initialized():
@@ -105,12 +116,26 @@ def init(device: str = "cpu") -> Dist:
 
     if not td.is_available():
         raise ConfigError("torchrun: this torch build has no torch.distributed; run the command in one process")
+    import datetime
+
     backend = backend_for(device)
     if backend == "nccl":
         torch.cuda.set_device(torch.device(rank_device(device, dist)))
-    td.init_process_group(backend=backend)
+    td.init_process_group(backend=backend, timeout=datetime.timedelta(seconds=timeout_s))
+    _rank_logging(dist)
     log.info("torchrun: rank %d of %d joined the %s process group", dist.rank, dist.world_size, backend)
     return dist
+
+
+def _rank_logging(dist: Dist) -> None:
+    # Every rank's log lines start with "[rank R/N]"; ranks other than 0 log warnings and errors only.
+    root = logging.getLogger()
+    for h in root.handlers:
+        fmt = getattr(h.formatter, "_fmt", None) or "%(levelname)s %(name)s: %(message)s"
+        if not fmt.startswith("[rank "):
+            h.setFormatter(logging.Formatter(f"[rank {dist.rank}/{dist.world_size}] {fmt}"))
+        if not dist.is_main:
+            h.setLevel(max(h.level, logging.WARNING))
 
 
 def barrier() -> None:
@@ -149,6 +174,31 @@ def agree(ok: bool, message: str) -> None:
     if not all(oks):
         bad = [i for i, o in enumerate(oks) if not o]
         raise ConfigError(f"{message} (rank(s) {', '.join(map(str, bad))})")
+
+
+def gather_or_raise(fn, what: str = "the command"):
+    """``fn()`` on every rank, its results gathered in rank order (``[fn()]`` in one process).
+
+    If any rank raises, every rank raises: the failed rank its own error, the others
+    :class:`RankFailed` naming it. So a failure on one rank never leaves the others waiting
+    in a later collective.
+    """
+    if not is_initialized():
+        return [fn()]
+    err: BaseException | None = None
+    try:
+        mine = (True, fn())
+    except Exception as exc:  # noqa: BLE001 - re-raised below, after the others have heard of it
+        err = exc
+        mine = (False, str(exc) if isinstance(exc, DsdError) else f"{type(exc).__name__}: {exc}")
+    got = all_gather_object(mine)
+    if err is not None:
+        raise err
+    bad = [(r, m) for r, (ok, m) in enumerate(got) if not ok]
+    if bad:
+        r, m = bad[0]
+        raise RankFailed(f"{what}: rank {r} failed: {m}")
+    return [m for _, m in got]
 
 
 def destroy() -> None:

@@ -8,6 +8,11 @@ Killed at any moment, the same command resumes where the last committed batch en
 result is the same as an uninterrupted run. ``shard=(K, N)`` processes the K-th of N
 batch-aligned row ranges into its own file; the run that completes the last shard merges them
 (or run ``--merge``).
+
+Under ``torchrun`` (``WORLD_SIZE`` > 1) rank R runs shard R+1 of WORLD_SIZE on its own device,
+then rank 0 merges while the others wait: one cache, the same content as one process makes
+(docs/scale_out.md). ``compression`` (h5py's lzf or gzip) shrinks the file; ``amp`` changes
+the compute dtype only (the layers are stored in ``dtype`` whatever it is).
 """
 
 from __future__ import annotations
@@ -24,8 +29,18 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from dsdtool.cache import LAYER_DTYPES, CacheSpec, CacheWriter
+from dsdtool import distributed
+from dsdtool.cache import LAYER_DTYPES, CacheSpec, CacheWriter, parse_compression
 from dsdtool.data.base import DatasetRef, split_name
+from dsdtool.devices import (
+    autocast,
+    channels_last,
+    check_amp,
+    check_device,
+    pin_memory,
+    setup_backends,
+    to_device,
+)
 from dsdtool.errors import BusyError, ConfigError, DatasetError
 from dsdtool.features import FEATURE_NAMES
 from dsdtool.lock import lock_path, read_holder
@@ -55,6 +70,9 @@ class ExtractConfig:
     shard: tuple[int, int] | None = None
     merge: bool = False
     overwrite: bool = False
+    compression: str = "none"
+    amp: str = "off"
+    cudnn_benchmark: bool = False
 
     def __post_init__(self):
         bad = [x for x in self.layers if x not in FEATURE_NAMES]
@@ -70,6 +88,9 @@ class ExtractConfig:
             raise ConfigError("--merge and --shard: merge joins finished shards; run it without --shard")
         if self.mde is None and not self.merge:
             raise ConfigError("--mde: required; pass a Monodepth2 weights folder (encoder.pth + depth.pth) or a `dsdtool train-mde` output")
+        object.__setattr__(self, "compression", parse_compression(self.compression))  # gzip -> gzip:4
+        check_device(self.device)
+        check_amp(self.amp, self.device)
 
 
 
@@ -133,13 +154,14 @@ def _collate(items: list[_Prepared]) -> dict:
 
 
 def make_loader(ds, start: int, stop: int, height: int, width: int, has_gt: bool,
-                batch_size: int, workers: int) -> torch.utils.data.DataLoader:
-    """A DataLoader over rows [start, stop) in order, batches aligned to ``start``."""
+                batch_size: int, workers: int, pin: bool = False) -> torch.utils.data.DataLoader:
+    """A DataLoader over rows [start, stop) in order, batches aligned to ``start``; ``pin``:
+    page-locked batches (for CUDA: the host-to-device copy is then asynchronous)."""
     import torch
 
     return torch.utils.data.DataLoader(
         _SampleRows(ds, start, stop, height, width, has_gt), batch_size=batch_size, shuffle=False,
-        num_workers=workers, collate_fn=_collate, persistent_workers=False,
+        num_workers=workers, collate_fn=_collate, persistent_workers=False, pin_memory=pin,
     )
 
 
@@ -187,7 +209,7 @@ def _spec_for(mde: MDE, cfg: ExtractConfig, ds, name: str, split: str, rows: tup
         height=mde.height, width=mde.width, layer_shapes={n: shapes[n] for n in cfg.layers},
         has_gt=has_gt, dtype=cfg.dtype, row_start=rows[0], row_stop=rows[1], n_total=len(ds),
         shard="" if k is None else f"{k[0]}/{k[1]}",
-        dataset_options=json.dumps(cfg.data.option_dict, sort_keys=True, default=str),
+        dataset_options=json.dumps(cfg.data.option_dict, sort_keys=True, default=str), compression=cfg.compression,
         provenance={
             "image_resize": IMAGE_RESIZE, "gt_resize": GT_RESIZE if has_gt else "",
             "gt_source": gt_kind, "split_ref": "" if cfg.data.split is None else str(cfg.data.split), "x0": "the encoder input, RGB in [0, 1] (normalised inside the encoder)",
@@ -202,17 +224,21 @@ def _outputs_to_numpy(feats: dict, layers: tuple[str, ...], dtype: str) -> dict[
 
     # cast on the device first: halves the transfer for float16 and frees the batch early
     tdtype = torch.float16 if dtype == "float16" else torch.float32
-    out = {name: feats[name].to(tdtype).cpu().numpy() for name in layers}
-    out["disp"] = feats["disp"].float().cpu().numpy()
+    out = {name: feats[name].to(tdtype).contiguous().cpu().numpy() for name in layers}
+    out["disp"] = feats["disp"].float().contiguous().cpu().numpy()
     return out
 
 
 def write_features(ds, mde: MDE, writer: CacheWriter, layers: tuple[str, ...], *, batch_size: int = 8,
-                   workers: int = 0, dtype: str = "float16", quiet: bool = False) -> dict:
-    """Fill ``writer`` (from its ``done`` row on) with the tensors of ``ds``; returns timing stats."""
+                   workers: int = 0, dtype: str = "float16", quiet: bool = False, amp: str = "off") -> dict:
+    """Fill ``writer`` (from its ``done`` row on) with the tensors of ``ds``; returns timing stats.
+
+    ``amp``: the autocast dtype of the forward pass (off, bf16, fp16); the stored ``dtype`` stays.
+    """
     spec = writer.spec
     start = spec.row_start + writer.done
-    loader = make_loader(ds, start, spec.row_stop, mde.height, mde.width, spec.has_gt, batch_size, workers)
+    loader = make_loader(ds, start, spec.row_stop, mde.height, mde.width, spec.has_gt, batch_size, workers,
+                         pin=pin_memory(mde.device))
     stats = {"images": 0, "seconds": 0.0, "forward_seconds": 0.0}
     bg = _BackgroundWriter(writer)
     t0 = time.perf_counter()
@@ -220,7 +246,8 @@ def write_features(ds, mde: MDE, writer: CacheWriter, layers: tuple[str, ...], *
         with bar(f"extract {spec.dataset}/{spec.split}", spec.n, quiet=quiet, completed=writer.done) as b:
             for batch in (prefetch(loader) if workers == 0 else loader):
                 tf = time.perf_counter()
-                feats = mde.features(batch["image"])
+                with autocast(mde.device, amp):
+                    feats = mde.features(to_device(batch["image"], mde.device))
                 arrays = _outputs_to_numpy(feats, layers, dtype)
                 stats["forward_seconds"] += time.perf_counter() - tf
                 arrays["native_hw"] = batch["native_hw"]
@@ -239,7 +266,32 @@ def write_features(ds, mde: MDE, writer: CacheWriter, layers: tuple[str, ...], *
 
 
 def extract(cfg: ExtractConfig, *, quiet: bool = False) -> Path:
-    """Run ``dsdtool extract``; returns the path of the finished cache (or of the shard file)."""
+    """Run ``dsdtool extract``; returns the path of the finished cache (or of the shard file).
+
+    Under torchrun every rank extracts its shard, rank 0 merges them, and every rank returns
+    the merged cache once it exists (a failure on any rank raises on all of them).
+    """
+    dist = distributed.context()
+    if not dist.active:
+        return _extract_one(cfg, quiet=quiet)
+    if cfg.shard is not None:
+        raise ConfigError(f"--shard {cfg.shard[0]}/{cfg.shard[1]} under torchrun: each rank takes its own shard; "
+                          "drop --shard, or run the shards without torchrun")
+    distributed.init(cfg.device)
+    try:
+        if not cfg.merge:
+            mine = dataclasses.replace(cfg, shard=dist.shard, device=distributed.rank_device(cfg.device, dist))
+            distributed.gather_or_raise(lambda: _extract_one(mine, quiet=quiet or not dist.is_main, merge=False),
+                                        "extract")
+        merged = dataclasses.replace(cfg, merge=True)
+        return distributed.gather_or_raise(lambda: _extract_one(merged) if dist.is_main else None,
+                                           "extract (rank 0 merging the shards)")[0]
+    finally:
+        distributed.destroy()
+
+
+def _extract_one(cfg: ExtractConfig, *, quiet: bool = False, merge: bool = True) -> Path:
+    """One process's extract: the whole split, one shard (``merge``: merge when it is the last), or ``--merge``."""
     from dsdtool.models.monodepth2 import load_mde
 
     ensure_out_dir(cfg.out, create=False)  # before the slow part: a file in the way is a usage error
@@ -255,7 +307,9 @@ def extract(cfg: ExtractConfig, *, quiet: bool = False) -> Path:
     n = len(ds)
     if n == 0:
         raise DatasetError(f"{cfg.data.root}: split {cfg.data.split!r} of {cfg.data.name} has no samples; check the split file and the root")
+    setup_backends(cfg.device, cfg.cudnn_benchmark)
     mde = load_mde(cfg.mde, cfg.device)
+    channels_last(mde.net, cfg.device)
     first = ds[0]
     has_gt = first.depth_m is not None
     gt_kind = str(first.meta.get("gt_depth_kind", first.meta.get("gt_source", ""))) if has_gt else ""
@@ -277,14 +331,14 @@ def extract(cfg: ExtractConfig, *, quiet: bool = False) -> Path:
             log.info("%s: already complete (same model, resolution, layers); nothing to do", target)
         else:
             stats = write_features(ds, mde, writer, cfg.layers, batch_size=cfg.batch_size,
-                                   workers=cfg.workers, dtype=cfg.dtype, quiet=quiet)
+                                   workers=cfg.workers, dtype=cfg.dtype, quiet=quiet, amp=cfg.amp)
             writer.finalize()
             if stats["images"]:
                 log.info("%s: %d images in %.1f s (%.1f img/s)", target, stats["images"], stats["seconds"],
                          stats["images"] / max(stats["seconds"], 1e-9))
     finally:
         writer.close()
-    if cfg.shard is not None:
+    if cfg.shard is not None and merge:
         merged = merge_shards(final, batch_size=max(cfg.batch_size, 16), wait=True)
         if merged is not None:
             log.info("all %d shards done: merged into %s", cfg.shard[1], merged)

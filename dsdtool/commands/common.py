@@ -19,6 +19,7 @@ from typing import Annotated
 
 import typer
 
+from dsdtool import distributed
 from dsdtool.configio import parse_value
 from dsdtool.detectors import base as registry
 from dsdtool.devices import check_device
@@ -26,7 +27,9 @@ from dsdtool.devices import check_device
 # Set by the root callback (dsdtool.cli.root) on every invocation: the CLI's per-process state.
 ROOT = {"quiet": False, "debug": False}
 
-DEVICE_HELP = "cpu or cuda."
+DEVICE_HELP = "cpu, cuda or cuda:K (under torchrun a bare cuda is each rank's cuda:LOCAL_RANK)."
+AMP_HELP = "Autocast compute dtype: off, bf16 (CPU or CUDA) or fp16 (CUDA); what is stored keeps its dtype."
+CUDNN_HELP = "CUDA: let cuDNN time its convolution kernels and keep the fastest (fixed input sizes)."
 SEED_HELP = "Random seed."
 BATCH_HELP = "Samples per batch."
 WORKERS_HELP = "Decoding worker processes."
@@ -131,8 +134,16 @@ def paths_or_none(values) -> tuple[Path, ...] | None:
     return None if values is None else tuple(Path(p) for p in split_items(values))
 
 
+def echo_main(text: str) -> None:
+    """``typer.echo(text)`` on rank 0 only: under torchrun one line for the job, not one per rank."""
+    if distributed.context().is_main:
+        typer.echo(text)
+
+
 def echo_score(summary: dict) -> None:
-    """The lines `score` and `baselines score` print for a run_score summary."""
+    """The lines `score` and `baselines score` print for a run_score summary (rank 0 only)."""
+    if not distributed.context().is_main:
+        return
     variants = ", ".join(f"{v} {m:.4g}" for v, m in summary["variants"].items())
     typer.echo(f"scored {summary['n']} samples with {summary['detector']} in {summary['seconds']:.2f} s "
                f"({summary['images_per_s']} images/s); mean score: {variants}; appended to {summary['out']}")

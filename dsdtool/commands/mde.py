@@ -9,7 +9,9 @@ import typer
 
 from dsdtool.cache import LAYER_DTYPES
 from dsdtool.commands.common import (
+    AMP_HELP,
     BATCH_HELP,
+    CUDNN_HELP,
     DEVICE_HELP,
     SEED_HELP,
     WORKERS_HELP,
@@ -17,11 +19,13 @@ from dsdtool.commands.common import (
     Quiet,
     build,
     choice,
+    echo_main,
     opt,
     quiet,
 )
 from dsdtool.configio import parse_shard
 from dsdtool.data.base import DatasetRef, dataset_names
+from dsdtool.devices import AMP_CHOICES
 from dsdtool.extract import ExtractConfig, extract
 from dsdtool.features import parse_extract_layers
 from dsdtool.models.train_mde import (
@@ -38,6 +42,7 @@ Supervision = choice("Supervision", MDE_SUPERVISIONS)
 DepthLoss = choice("DepthLoss", MDE_DEPTH_LOSSES)
 Schedule = choice("Schedule", MDE_SCHEDULES)
 LayerDtype = choice("LayerDtype", LAYER_DTYPES)
+Amp = choice("Amp", AMP_CHOICES)
 DATASET_HELP = f"Dataset format ({', '.join(dataset_names())}, or one registered at run time)."
 
 
@@ -93,6 +98,9 @@ def extract_command(
     shard: Annotated[str | None, opt(ExtractConfig, "shard", "--shard", help="K/N: process shard K of N (merged when all are done).")] = None,
     merge: Annotated[bool | None, opt(ExtractConfig, "merge", "--merge", help="Join finished --shard files into the one cache.")] = None,
     overwrite: Annotated[bool | None, opt(ExtractConfig, "overwrite", "--overwrite", help="Replace an existing cache made with other settings.")] = None,
+    compression: Annotated[str | None, opt(ExtractConfig, "compression", "--compression", help="HDF5 filter of the cache: none, lzf or gzip[:LEVEL] (0..9; a resume keeps the file's).")] = None,
+    amp: Annotated[Amp | None, opt(ExtractConfig, "amp", "--amp", help=AMP_HELP)] = None,
+    cudnn_benchmark: Annotated[bool | None, opt(ExtractConfig, "cudnn_benchmark", "--cudnn-benchmark", help=CUDNN_HELP)] = None,
     option: DatasetOption = None,
     out: Annotated[Path | None, opt(ExtractConfig, "out", "--out", help="Cache folder (writes OUT/DATASET/SPLIT.h5).")] = None,
     device: Annotated[str | None, opt(ExtractConfig, "device", "--device", help=DEVICE_HELP)] = None,
@@ -100,9 +108,13 @@ def extract_command(
     workers: Annotated[int | None, opt(ExtractConfig, "workers", "--workers", help=WORKERS_HELP)] = None,
     quiet_: Quiet = False,
 ):
-    """Run the depth network over a split and cache X0..X4 and the disparity to HDF5."""
+    """Run the depth network over a split and cache X0..X4 and the disparity to HDF5.
+
+    Under torchrun (`torchrun --nproc-per-node N -m dsdtool extract ...`) each rank extracts
+    its share of the samples and rank 0 merges them into the one cache (docs/scale_out.md).
+    """
     cfg = build(ExtractConfig, data=DatasetRef.parse(dataset, root, split, option or []), mde=mde, out=out,
                 layers=None if layers is None else parse_extract_layers(layers), dtype=dtype,
                 batch_size=batch_size, workers=workers, device=device, shard=parse_shard(shard), merge=merge,
-                overwrite=overwrite)
-    typer.echo(str(extract(cfg, quiet=quiet(quiet_))))
+                overwrite=overwrite, compression=compression, amp=amp, cudnn_benchmark=cudnn_benchmark)
+    echo_main(str(extract(cfg, quiet=quiet(quiet_))))
