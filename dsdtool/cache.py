@@ -265,6 +265,12 @@ class FeatureCache:
             data = {name: self.read(name, sel) for name in wanted}
             yield idx, (data[wanted[0]] if single else data)
 
+    def rows(self, start: int, stop: int) -> CacheRows:
+        """Rows [start, stop) of this cache as a cache of their own (see :class:`CacheRows`)."""
+        if not 0 <= start <= stop <= self.n:
+            raise IndexError(f"rows [{start}, {stop}) out of range for {self.n} rows of {self.path}")
+        return CacheRows(self, start, stop)
+
     def identity(self) -> dict:
         """The identity attributes of this file (what must match for caches to be comparable)."""
         return {k: self.attrs.get(k) for k in IDENTITY_ATTRS}
@@ -283,6 +289,41 @@ class FeatureCache:
         for name in layers:
             other._dataset(name)
             self._dataset(name)
+
+
+class CacheRows:
+    """Rows [start, stop) of a :class:`FeatureCache`, scored as a cache of their own (one rank's
+    share under torchrun).
+
+    ``n``, ``keys`` and ``len`` are the view's; row numbers (what ``iter_batches`` yields and
+    ``read`` takes) stay those of the whole cache, since detectors seed per row and name map
+    files by it: a sample scores the same in a view as in the whole cache. Everything else
+    (``path``, ``attrs``, ``shape``, ...) is the whole cache's.
+    """
+
+    def __init__(self, cache: FeatureCache, start: int, stop: int):
+        self._cache, self.start, self.stop = cache, int(start), int(stop)
+        self.n = self.stop - self.start
+        self.keys = cache.keys[self.start:self.stop]
+
+    def __getattr__(self, name: str):
+        if name.startswith("__") or name == "_cache":
+            raise AttributeError(name)
+        return getattr(self._cache, name)
+
+    def __getstate__(self):
+        return {"cache": self._cache, "start": self.start, "stop": self.stop}
+
+    def __setstate__(self, state):
+        self.__init__(state["cache"], state["start"], state["stop"])
+
+    def __len__(self) -> int:
+        return self.n
+
+    def iter_batches(self, names, batch_size: int = 32, *, rows=None) -> Iterator[tuple[np.ndarray, object]]:
+        """:meth:`FeatureCache.iter_batches` over this view's rows (or ``rows`` of the whole cache)."""
+        order = np.arange(self.start, self.stop) if rows is None else rows
+        return self._cache.iter_batches(names, batch_size, rows=order)
 
 
 # --- writer ----------------------------------------------------------------------------

@@ -11,6 +11,12 @@ Per-pixel maps (``--maps DIR``, detectors i2i and ts): one float16 ``.npy`` per 
 (``DIR/<variant group>/<row>.npy``, shape (H, W), disparity units), an ``index.csv``
 (row, key, file) and a colour PNG of the first few.
 
+Under torchrun (``WORLD_SIZE`` > 1) each rank scores its batch-aligned share of the rows on
+its own device (a view of the cache, :meth:`dsdtool.cache.FeatureCache.rows`); rank 0 gathers
+the scores and the map indexes and writes ``scores.csv``, ``index.csv`` and the PNGs: the same
+rows in the same order as one process writes. ``amp`` (bf16, fp16) changes the compute dtype
+of the detector's forward passes; scores stay float64.
+
 Thresholds: the operating point at 95 % ID TPR is picked on an **ID validation** scores file
 only (:func:`thresholds_from_scores`, via ``dsdtool.metrics.threshold_at_tpr``): a sample is
 flagged OOD when its score is above the threshold. With ``threshold_from`` the run writes
@@ -23,6 +29,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import logging
+import math
 import os
 import re
 import time
@@ -32,7 +39,9 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from dsdtool import distributed
 from dsdtool.configio import to_dict
+from dsdtool.devices import autocast, check_amp, check_device, setup_backends
 from dsdtool.errors import CheckpointError, ConfigError, ScoresError
 from dsdtool.metrics import threshold_at_tpr
 from dsdtool.scores import append_scores, read_scores
@@ -64,6 +73,8 @@ class ScoreConfig:
     device: str = "cpu"
     batch_size: int = 16
     seed: int = 0
+    amp: str = "off"
+    cudnn_benchmark: bool = False
 
     def __post_init__(self):
         if self.batch_size < 1:
@@ -74,6 +85,8 @@ class ScoreConfig:
             raise ConfigError(f"--maps-vmax: expected >= 0 (0 = per-run 99th percentile), got {self.maps_vmax}")
         if not 0.0 < self.tpr <= 1.0:
             raise ConfigError(f"--tpr: expected (0, 1], got {self.tpr}")
+        check_device(self.device)
+        check_amp(self.amp, self.device)
 
 
 
@@ -132,16 +145,40 @@ class MapWriter:
     """Writes per-sample uncertainty maps (float16 .npy) and colour PNGs of the first few."""
 
     def __init__(self, folder: Path, keys: list[str], *, n_png: int = 8, vmax: float = 0.0, detector: str = "",
-                 cache: Path | None = None):
+                 cache: Path | None = None, defer: bool = False):
         self.folder, self.keys, self.n_png, self.vmax = Path(folder), keys, int(n_png), float(vmax)
         self.detector, self.cache = detector, cache
         self._index: list[tuple] = []
         self._first: list[tuple[int, np.ndarray]] = []
+        # defer: one rank of several; close() writes nothing, rank 0 joins the ranks' parts()
+        self.defer = defer
+        self._children: list[MapWriter] = []
 
     def child(self, name: str) -> MapWriter:
         """A writer into the sub-folder ``name`` (e.g. the I2I layer)."""
-        return MapWriter(self.folder / _SAFE.sub("_", name), self.keys, n_png=self.n_png, vmax=self.vmax,
-                         detector=self.detector, cache=self.cache)
+        c = MapWriter(self.folder / _SAFE.sub("_", name), self.keys, n_png=self.n_png, vmax=self.vmax,
+                      detector=self.detector, cache=self.cache, defer=self.defer)
+        self._children.append(c)
+        return c
+
+    def parts(self) -> list[tuple[str, list[tuple], list[tuple[int, np.ndarray]]]]:
+        """(sub-folder, index rows, first maps) of every child: what :meth:`join` needs from a rank."""
+        return [(c.folder.name, c._index, c._first) for c in self._children]
+
+    def join(self, ranks: list[list[tuple]]) -> None:
+        """Write index.csv and PNGs of each sub-folder from the ranks' :meth:`parts`, in rank order
+        (the same files as one process writes)."""
+        names = list(dict.fromkeys(name for parts in ranks for name, _, _ in parts))
+        for name in names:
+            w = MapWriter(self.folder / name, self.keys, n_png=self.n_png, vmax=self.vmax, detector=self.detector,
+                          cache=self.cache)
+            for parts in ranks:
+                for n, index, first in parts:
+                    if n == name:
+                        w._index += index
+                        w._first += first
+            w._first = w._first[:self.n_png]
+            w.close()
 
     def write(self, rows, maps: np.ndarray, pred: np.ndarray | None = None) -> None:
         """Store maps (b, H, W) of cache rows ``rows``; ``pred`` (b, H, W): the detector's own
@@ -164,7 +201,7 @@ class MapWriter:
         import cv2
         import pandas as pd
 
-        if not self._index:
+        if not self._index or self.defer:
             return
         columns = ["row", "key", "file", "pred"] if any(len(t) == 4 for t in self._index) else ["row", "key", "file"]
         pd.DataFrame(self._index, columns=columns).to_csv(self.folder / MAP_INDEX, index=False)
@@ -249,8 +286,40 @@ def run_score(cfg: ScoreConfig, *, quiet: bool = False) -> dict:
     """Score ``cfg.cache`` with the fitted ``cfg.detector`` at ``cfg.model``; append to ``cfg.out``.
 
     Returns a summary: n, variants, seconds, images_per_s, per-variant mean score and (with
-    thresholds) the flagged fraction, also in percent (``flagged_percent``) as printed.
+    thresholds) the flagged fraction, also in percent (``flagged_percent``) as printed. Under
+    torchrun every rank scores its share and rank 0 writes; every rank returns rank 0's summary.
     """
+    dist = distributed.context()
+    if not dist.active:
+        return _run_score(cfg, quiet=quiet, dist=dist)
+    distributed.init(cfg.device)
+    try:
+        return _run_score(cfg, quiet=quiet or not dist.is_main, dist=dist)
+    finally:
+        distributed.destroy()
+
+
+def _score_rows(det, cache, cfg: ScoreConfig, device: str, maps, quiet: bool, dist) -> dict[str, np.ndarray]:
+    """One detector's scores of every row of ``cache``: in this process, or shared out over the ranks."""
+    from dsdtool.shards import shard_rows
+
+    def score(part):
+        with autocast(device, cfg.amp):
+            return det.score(part, device=device, batch_size=cfg.batch_size, quiet=quiet, maps=maps, seed=cfg.seed)
+
+    if not dist.active or cache.n == 0:
+        return score(cache)
+    # Shares aligned to whole batches (LR batches by parallel_images): every batch holds the
+    # rows it holds in one process, so the gathered scores are bit-identical to one process's.
+    align = math.lcm(int(cfg.batch_size), int(getattr(det.cfg, "parallel_images", 1) or 1))
+    start, stop = shard_rows(cache.n, align, *dist.shard)
+    parts = distributed.gather_or_raise(lambda: score(cache.rows(start, stop)) if stop > start else {},
+                                        f"score {det.name}")
+    variants = next(p for p in parts if p)
+    return {v: np.concatenate([p[v] for p in parts if p]) for v in variants}
+
+
+def _run_score(cfg: ScoreConfig, *, quiet: bool, dist) -> dict:
     import pandas as pd
 
     from dsdtool.cache import FeatureCache
@@ -266,13 +335,15 @@ def run_score(cfg: ScoreConfig, *, quiet: bool = False) -> dict:
         here = f"{cache.attrs.get('dataset')}:{cache.attrs.get('split')}"
         if th.get("id_split") == here:
             log.warning("thresholds were picked on %s, the split being scored: pick them on an ID validation split", here)
+    device = distributed.rank_device(cfg.device, dist)
+    setup_backends(device, cfg.cudnn_benchmark)
     maps = (MapWriter(cfg.maps, cache.keys, n_png=cfg.maps_png, vmax=cfg.maps_vmax, detector=cfg.detector,
-                      cache=Path(cfg.cache).resolve()) if cfg.maps else None)
+                      cache=Path(cfg.cache).resolve(), defer=dist.active) if cfg.maps else None)
     frames, records, summary_variants, seconds = [], [], {}, 0.0
     for det in dets:
         det.with_options(cfg.options)
         t0 = time.perf_counter()
-        scores = det.score(cache, device=cfg.device, batch_size=cfg.batch_size, quiet=quiet, maps=maps, seed=cfg.seed)
+        scores = _score_rows(det, cache, cfg, device, maps, quiet, dist)
         dt = time.perf_counter() - t0
         seconds += dt
         for variant, s in scores.items():
@@ -284,13 +355,29 @@ def run_score(cfg: ScoreConfig, *, quiet: bool = False) -> dict:
         records.append({"config": to_dict(cfg), "model": det.fit_info.get("model_dir"), "detector": det.name,
                         "detector_config": to_dict(det.cfg), "cache": str(cache.path), "n": cache.n,
                         "variants": list(scores), "seconds": round(dt, 3),
-                        "seconds_per_image": round(dt / cache.n, 6), "time": time.strftime("%Y-%m-%dT%H:%M:%S")})
+                        "seconds_per_image": round(dt / cache.n, 6), "time": time.strftime("%Y-%m-%dT%H:%M:%S"),
+                        **({"world_size": dist.world_size} if dist.active else {})})
         log.info("%s %s: %d images in %.2f s (%.2f images/s)", det.name, det.fit_info.get("model_dir"),
                  cache.n, dt, cache.n / dt if dt > 0 else float("inf"))
-    rows = pd.concat(frames, ignore_index=True)
-    append_scores(out, rows, runs=records)  # the rows and the run records under one lock
     summary = {"n": cache.n, "detector": cfg.detector, "variants": summary_variants, "seconds": round(seconds, 3),
                "images_per_s": round(cache.n * len(dets) / seconds, 3) if seconds > 0 else None, "out": str(out)}
+    rows = pd.concat(frames, ignore_index=True)
+    if not dist.active:
+        return _write_results(cfg, rows, records, summary, th)
+    map_parts = distributed.gather_or_raise(lambda: maps.parts() if maps is not None else [], "score maps")
+
+    def write():
+        if maps is not None:
+            maps.join(map_parts)
+        return _write_results(cfg, rows, records, summary, th)
+
+    return distributed.gather_or_raise(lambda: write() if dist.is_main else None, "score (rank 0 writing)")[0]
+
+
+def _write_results(cfg: ScoreConfig, rows, records: list[dict], summary: dict, th: dict | None) -> dict:
+    """Append the rows and run records to ``cfg.out``; with thresholds, the flags and thresholds files."""
+    out = Path(cfg.out)
+    append_scores(out, rows, runs=records)  # the rows and the run records under one lock
     if th is not None:
         flags = apply_thresholds(rows, th, cfg.threshold_from)
         stem = out.with_suffix("")

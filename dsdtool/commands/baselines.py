@@ -12,7 +12,9 @@ from typing import Annotated
 import typer
 
 from dsdtool.commands.common import (
+    AMP_HELP,
     BATCH_HELP,
+    CUDNN_HELP,
     DEVICE_HELP,
     RESTART_HELP,
     SEED_HELP,
@@ -20,6 +22,7 @@ from dsdtool.commands.common import (
     THRESHOLD_SPLIT_HELP,
     TPR_HELP,
     VAL_CACHE_HELP,
+    Amp,
     Opt,
     Quiet,
     baseline_names,
@@ -75,6 +78,8 @@ def baselines_score(
     tpr: Annotated[float | None, opt(ScoreConfig, "tpr", "--tpr", help=TPR_HELP)] = None,
     opt_: Opt = None,
     device: Annotated[str | None, opt(ScoreConfig, "device", "--device", help=DEVICE_HELP)] = None,
+    amp: Annotated[Amp | None, opt(ScoreConfig, "amp", "--amp", help=AMP_HELP)] = None,
+    cudnn_benchmark: Annotated[bool | None, opt(ScoreConfig, "cudnn_benchmark", "--cudnn-benchmark", help=CUDNN_HELP)] = None,
     batch_size: Annotated[int | None, opt(ScoreConfig, "batch_size", "--batch-size", help=BATCH_HELP)] = None,
     seed: Annotated[int | None, opt(ScoreConfig, "seed", "--seed", help=SEED_HELP)] = None,
     quiet_: Quiet = False,
@@ -85,5 +90,6 @@ def baselines_score(
     options = {**parse_opt_pairs(opt_), **detector_options(name, flags, "score", baseline_names())}
     cfg = build(ScoreConfig, cache=cache, detector=name, model=model, out=out, maps=maps,
                 threshold_from=threshold_from, tpr=tpr, threshold_split=parse_split_ref(threshold_split, "--threshold-split"),
-                options=options, device=device, batch_size=batch_size, seed=seed)
+                options=options, device=device, batch_size=batch_size, seed=seed, amp=amp,
+                cudnn_benchmark=cudnn_benchmark)
     echo_score(run_score(cfg, quiet=quiet(quiet_)))

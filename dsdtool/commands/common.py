@@ -22,7 +22,7 @@ import typer
 from dsdtool import distributed
 from dsdtool.configio import parse_value
 from dsdtool.detectors import base as registry
-from dsdtool.devices import check_device
+from dsdtool.devices import AMP_CHOICES, check_device
 
 # Set by the root callback (dsdtool.cli.root) on every invocation: the CLI's per-process state.
 ROOT = {"quiet": False, "debug": False}
@@ -88,6 +88,9 @@ def opt(cls: type, field: str, *decls: str, help: str, **kwargs) -> typer.models
 def choice(name: str, values) -> type[enum.Enum]:
     """A str Enum of ``values`` (the tuple or registry that owns them) for Typer's choices."""
     return enum.Enum(name, {str(v): str(v) for v in values}, type=str)
+
+
+Amp = choice("Amp", AMP_CHOICES)  # --amp of extract, score and baselines score
 
 
 @dataclasses.dataclass(frozen=True)

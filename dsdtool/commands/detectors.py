@@ -13,7 +13,9 @@ from typing import Annotated
 import typer
 
 from dsdtool.commands.common import (
+    AMP_HELP,
     BATCH_HELP,
+    CUDNN_HELP,
     DEVICE_HELP,
     RESTART_HELP,
     SEED_HELP,
@@ -21,6 +23,7 @@ from dsdtool.commands.common import (
     THRESHOLD_SPLIT_HELP,
     TPR_HELP,
     VAL_CACHE_HELP,
+    Amp,
     Opt,
     Quiet,
     build,
@@ -84,6 +87,8 @@ def score(
     tpr: Annotated[float | None, opt(ScoreConfig, "tpr", "--tpr", help=TPR_HELP)] = None,
     opt_: Opt = None,
     device: Annotated[str | None, opt(ScoreConfig, "device", "--device", help=DEVICE_HELP)] = None,
+    amp: Annotated[Amp | None, opt(ScoreConfig, "amp", "--amp", help=AMP_HELP)] = None,
+    cudnn_benchmark: Annotated[bool | None, opt(ScoreConfig, "cudnn_benchmark", "--cudnn-benchmark", help=CUDNN_HELP)] = None,
     batch_size: Annotated[int | None, opt(ScoreConfig, "batch_size", "--batch-size", help=BATCH_HELP)] = None,
     seed: Annotated[int | None, opt(ScoreConfig, "seed", "--seed", help=SEED_HELP)] = None,
     quiet_: Quiet = False,
@@ -95,5 +100,6 @@ def score(
     cfg = build(ScoreConfig, cache=cache, detector=detector, model=model, out=out, maps=maps, maps_png=maps_png,
                 maps_vmax=maps_vmax, threshold_from=threshold_from, tpr=tpr,
                 threshold_split=parse_split_ref(threshold_split, "--threshold-split"),
-                options=options, device=device, batch_size=batch_size, seed=seed)
+                options=options, device=device, batch_size=batch_size, seed=seed, amp=amp,
+                cudnn_benchmark=cudnn_benchmark)
     echo_score(run_score(cfg, quiet=quiet(quiet_)))

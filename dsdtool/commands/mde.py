@@ -15,6 +15,7 @@ from dsdtool.commands.common import (
     DEVICE_HELP,
     SEED_HELP,
     WORKERS_HELP,
+    Amp,
     DatasetOption,
     Quiet,
     build,
@@ -25,7 +26,6 @@ from dsdtool.commands.common import (
 )
 from dsdtool.configio import parse_shard
 from dsdtool.data.base import DatasetRef, dataset_names
-from dsdtool.devices import AMP_CHOICES
 from dsdtool.extract import ExtractConfig, extract
 from dsdtool.features import parse_extract_layers
 from dsdtool.models.train_mde import (
@@ -42,7 +42,6 @@ Supervision = choice("Supervision", MDE_SUPERVISIONS)
 DepthLoss = choice("DepthLoss", MDE_DEPTH_LOSSES)
 Schedule = choice("Schedule", MDE_SCHEDULES)
 LayerDtype = choice("LayerDtype", LAYER_DTYPES)
-Amp = choice("Amp", AMP_CHOICES)
 DATASET_HELP = f"Dataset format ({', '.join(dataset_names())}, or one registered at run time)."
 
 
