@@ -12,6 +12,7 @@ DSD_BENCH_QUICK=1: 96x320 and 12 images; otherwise 192x640 and 32.
 from __future__ import annotations
 
 import os
+import re
 import subprocess
 import sys
 import tempfile
@@ -34,12 +35,14 @@ def _env() -> dict:
     return env
 
 
-def _timed(cmd: list[str]) -> float:
+def _timed(cmd: list[str]) -> tuple[float, float]:
+    """(wall seconds of the command, images/s of rank 0's extraction as it logs it)."""
     t0 = time.perf_counter()
     res = subprocess.run(cmd, env=_env(), capture_output=True, text=True)
     if res.returncode != 0:
         raise SystemExit(f"failed: {' '.join(cmd)}\n{res.stderr[-2000:]}")
-    return time.perf_counter() - t0
+    rates = re.findall(r"images in [0-9.]+ s \(([0-9.]+) img/s\)", res.stderr)
+    return time.perf_counter() - t0, float(rates[0]) if rates else float("nan")
 
 
 def torchrun(nproc: int) -> list[str]:
@@ -56,19 +59,20 @@ def bench_ranks(tmp: Path, height: int, width: int, n: int) -> Path:
     torch.manual_seed(0)
     save_monodepth2(Monodepth2(18), tmp / "weights", height=height, width=width, use_stereo=False)
     make_images(tmp / "images", n)
-    args = ["--quiet", "extract", "--dataset", "folder", "--root", str(tmp / "images"), "--mde", str(tmp / "weights"),
+    args = ["extract", "--dataset", "folder", "--root", str(tmp / "images"), "--mde", str(tmp / "weights"),
             "--batch-size", "4"]
-    one = _timed([sys.executable, "-m", "dsdtool", *args, "--out", str(tmp / "one")])
-    two = _timed([*torchrun(2), "-m", "dsdtool", *args, "--out", str(tmp / "two")])
-    bare_one = _timed([sys.executable, "-m", "dsdtool", "--version"])
-    bare_two = _timed([*torchrun(2), "-m", "dsdtool", "--version"])
-    print(f"extract {n} images at {height}x{width}: 2 ranks {n / two:.2f} img/s vs 1 process {n / one:.2f} img/s "
-          f"-> ratio {one / two:.2f}x (goal ~1x on {os.cpu_count()} cores: the ranks share them)")
-    print(f"torchrun start-up: 2 ranks {bare_two:.1f} s vs 1 process {bare_one:.1f} s -> overhead "
+    # interleaved, so a change of load on a shared machine hits both sides
+    bare_one, _ = _timed([sys.executable, "-m", "dsdtool", "--version"])
+    one, rate_one = _timed([sys.executable, "-m", "dsdtool", *args, "--out", str(tmp / "one")])
+    bare_two, _ = _timed([*torchrun(2), "-m", "dsdtool", "--version"])
+    two, rate_rank0 = _timed([*torchrun(2), "-m", "dsdtool", *args, "--out", str(tmp / "two")])
+    rate_two = 2 * rate_rank0  # the ranks hold equal shares and run side by side
+    print(f"extract {n} images at {height}x{width}, whole command: 2 ranks {n / two:.2f} img/s vs 1 process "
+          f"{n / one:.2f} img/s -> ratio {one / two:.2f}x")
+    print(f"extract loop (as logged, rank 0 x 2): 2 ranks {rate_two:.2f} img/s vs 1 process {rate_one:.2f} img/s "
+          f"-> ratio {rate_two / rate_one:.2f}x (goal ~1x on {os.cpu_count()} cores: the ranks share them)")
+    print(f"torchrun start-up (--version): 2 ranks {bare_two:.1f} s vs 1 process {bare_one:.1f} s -> overhead "
           f"{bare_two - bare_one:.1f} s per command")
-    net_one, net_two = max(one - bare_one, 1e-9), max(two - bare_two, 1e-9)
-    print(f"extract net of start-up: 2 ranks {n / net_two:.2f} img/s vs 1 process {n / net_one:.2f} img/s "
-          f"-> ratio {net_one / net_two:.2f}x")
     return tmp / "one" / "folder" / "all.h5"
 
 
