@@ -19,13 +19,17 @@ from typing import Annotated
 
 import typer
 
+from dsdtool import distributed
 from dsdtool.configio import parse_value
 from dsdtool.detectors import base as registry
+from dsdtool.devices import AMP_CHOICES, check_device
 
 # Set by the root callback (dsdtool.cli.root) on every invocation: the CLI's per-process state.
 ROOT = {"quiet": False, "debug": False}
 
-DEVICE_HELP = "cpu or cuda."
+DEVICE_HELP = "cpu, cuda or cuda:K (under torchrun a bare cuda is each rank's cuda:LOCAL_RANK)."
+AMP_HELP = "Autocast compute dtype: off, bf16 (CPU or CUDA) or fp16 (CUDA); what is stored keeps its dtype."
+CUDNN_HELP = "CUDA: let cuDNN time its convolution kernels and keep the fastest (fixed input sizes)."
 SEED_HELP = "Random seed."
 BATCH_HELP = "Samples per batch."
 WORKERS_HELP = "Decoding worker processes."
@@ -86,6 +90,9 @@ def choice(name: str, values) -> type[enum.Enum]:
     return enum.Enum(name, {str(v): str(v) for v in values}, type=str)
 
 
+Amp = choice("Amp", AMP_CHOICES)  # --amp of extract, score and baselines score
+
+
 @dataclasses.dataclass(frozen=True)
 class Given:
     """A value the user gave that may itself be None (``--crop none``): kept by :func:`given`."""
@@ -103,8 +110,15 @@ def given(**values) -> dict:
 
 
 def build(cls: type, **values):
-    """``cls(**values)`` without the options left out: their defaults are the config's."""
-    return cls(**given(**values))
+    """``cls(**values)`` without the options left out: their defaults are the config's.
+
+    A ``device`` is checked first, for every command alike: ``--device cuda`` on a machine
+    without CUDA is a usage error (exit 2, naming the fix) before any slow step.
+    """
+    values = given(**values)
+    if "device" in values:
+        check_device(values["device"])
+    return cls(**values)
 
 
 def split_items(values) -> list[str]:
@@ -123,8 +137,16 @@ def paths_or_none(values) -> tuple[Path, ...] | None:
     return None if values is None else tuple(Path(p) for p in split_items(values))
 
 
+def echo_main(text: str) -> None:
+    """``typer.echo(text)`` on rank 0 only: under torchrun one line for the job, not one per rank."""
+    if distributed.context().is_main:
+        typer.echo(text)
+
+
 def echo_score(summary: dict) -> None:
-    """The lines `score` and `baselines score` print for a run_score summary."""
+    """The lines `score` and `baselines score` print for a run_score summary (rank 0 only)."""
+    if not distributed.context().is_main:
+        return
     variants = ", ".join(f"{v} {m:.4g}" for v, m in summary["variants"].items())
     typer.echo(f"scored {summary['n']} samples with {summary['detector']} in {summary['seconds']:.2f} s "
                f"({summary['images_per_s']} images/s); mean score: {variants}; appended to {summary['out']}")
