@@ -158,3 +158,19 @@ def destroy() -> None:
 
         with contextlib.suppress(Exception):
             td.destroy_process_group()
+
+
+@contextlib.contextmanager
+def session(device: str = "cpu"):
+    """The process group for one command: :func:`init` on entry, :func:`destroy` on exit if it joined here.
+
+    Yields :func:`context`. In one process it does nothing; a library call that already runs
+    inside a joined group (a caller's session) leaves the group to that caller.
+    """
+    joined = not is_initialized()
+    dist = init(device)
+    try:
+        yield dist
+    finally:
+        if joined:
+            destroy()

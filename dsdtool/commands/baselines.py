@@ -12,7 +12,9 @@ from typing import Annotated
 import typer
 
 from dsdtool.commands.common import (
+    AMP_HELP,
     BATCH_HELP,
+    CUDNN_BENCHMARK_HELP,
     DEVICE_HELP,
     RESTART_HELP,
     SEED_HELP,
@@ -24,6 +26,8 @@ from dsdtool.commands.common import (
     Quiet,
     baseline_names,
     build,
+    choice,
+    echo_main,
     echo_score,
     opt,
     quiet,
@@ -32,9 +36,11 @@ from dsdtool.commands.common import (
 from dsdtool.configio import parse_opt_pairs, parse_split_ref
 from dsdtool.detectors.base import detector_config, detector_options
 from dsdtool.detectors.fitting import BaselineFitConfig, fit_baseline
+from dsdtool.devices import AMP_CHOICES
 from dsdtool.scoring import ScoreConfig, run_score
 
 app = typer.Typer(help="The baseline detectors: fit and score.", no_args_is_help=True)
+Amp = choice("Amp", AMP_CHOICES)
 
 
 @app.command("fit")
@@ -49,17 +55,24 @@ def baselines_fit(
     restart: Annotated[bool | None, opt(BaselineFitConfig, "restart", "--restart", help=RESTART_HELP)] = None,
     device: Annotated[str | None, opt(BaselineFitConfig, "device", "--device", help=DEVICE_HELP)] = None,
     seed: Annotated[int | None, opt(BaselineFitConfig, "seed", "--seed", help=SEED_HELP)] = None,
+    amp: Annotated[Amp | None, opt(BaselineFitConfig, "amp", "--amp", help=AMP_HELP)] = None,
+    cudnn_benchmark: Annotated[bool | None, opt(BaselineFitConfig, "cudnn_benchmark", "--cudnn-benchmark", help=CUDNN_BENCHMARK_HELP)] = None,
     quiet_: Quiet = False,
     **flags,
 ):
-    """Fit a baseline detector on an ID training cache (its own flags: see each flag's detectors)."""
+    """Fit a baseline detector on an ID training cache (its own flags: see each flag's detectors).
+
+    Under torchrun the processes share the training (DDP; --batch-size is the global batch)
+    and rank 0 writes --out.
+    """
     name = getattr(name, "value", name)
     options = {**parse_opt_pairs(opt_), **detector_options(name, flags, "fit", baseline_names())}
     cfg = build(BaselineFitConfig, name=name, cache=cache, out=out, detector=detector_config(name, options),
-                val_cache=val_cache, tpr=tpr, device=device, seed=seed, restart=restart)
+                val_cache=val_cache, tpr=tpr, device=device, seed=seed, restart=restart, amp=amp,
+                cudnn_benchmark=cudnn_benchmark)
     r = fit_baseline(cfg, quiet=quiet(quiet_))
     extra = f"; thresholds {r['thresholds']}" if "thresholds" in r else ""
-    typer.echo(f"{name}: fitted into {r['folder']} in {r['fit_seconds']} s{extra}")
+    echo_main(f"{name}: fitted into {r['folder']} in {r['fit_seconds']} s{extra}")
 
 
 @app.command("score")

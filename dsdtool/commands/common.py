@@ -28,6 +28,9 @@ ROOT = {"quiet": False, "debug": False}
 DEVICE_HELP = "cpu or cuda."
 SEED_HELP = "Random seed."
 BATCH_HELP = "Samples per batch."
+TRAIN_BATCH_HELP = "Samples per batch; under torchrun the GLOBAL batch, split evenly among the processes."
+AMP_HELP = "Mixed precision for training: off, bf16 (CPU or CUDA) or fp16 (CUDA, with a GradScaler); checkpoints stay float32."
+CUDNN_BENCHMARK_HELP = "Let cuDNN time its convolution algorithms (CUDA; faster at fixed input sizes)."
 WORKERS_HELP = "Decoding worker processes."
 OPTION_HELP = "Loader option KEY=VALUE (repeatable), e.g. -o gt=velodyne."
 VAL_CACHE_HELP = "ID validation cache: scored after fitting; its 95 %-TPR thresholds go to thresholds.json."
@@ -121,6 +124,14 @@ def items_or_none(values) -> tuple[str, ...] | None:
 
 def paths_or_none(values) -> tuple[Path, ...] | None:
     return None if values is None else tuple(Path(p) for p in split_items(values))
+
+
+def echo_main(text: str) -> None:
+    """``typer.echo`` on rank 0 only: under torchrun every rank returns the same summary."""
+    from dsdtool.distributed import context
+
+    if context().is_main:
+        typer.echo(text)
 
 
 def echo_score(summary: dict) -> None:

@@ -13,7 +13,9 @@ from typing import Annotated
 import typer
 
 from dsdtool.commands.common import (
+    AMP_HELP,
     BATCH_HELP,
+    CUDNN_BENCHMARK_HELP,
     DEVICE_HELP,
     RESTART_HELP,
     SEED_HELP,
@@ -24,7 +26,9 @@ from dsdtool.commands.common import (
     Opt,
     Quiet,
     build,
+    choice,
     detector_names,
+    echo_main,
     echo_score,
     opt,
     quiet,
@@ -34,12 +38,16 @@ from dsdtool.configio import parse_opt_pairs, parse_split_ref
 from dsdtool.detectors.base import detector_options
 from dsdtool.detectors.fitting import TrainI2IConfig, train_i2i
 from dsdtool.detectors.i2i import I2IConfig
+from dsdtool.devices import AMP_CHOICES
 from dsdtool.features import parse_layers
 from dsdtool.scoring import ScoreConfig, run_score
 
 app = typer.Typer()  # train-i2i and score: top-level commands
 
 I2I = "i2i"
+Amp = choice("Amp", AMP_CHOICES)
+SPLIT_LAYERS_HELP = ("Under torchrun: each process trains whole layers (rank r: layers r, r+N, ...; no DDP) "
+                     "instead of all processes sharing each layer's batches.")
 
 
 @app.command("train-i2i")
@@ -55,17 +63,25 @@ def train_i2i_command(
     restart: Annotated[bool | None, opt(TrainI2IConfig, "restart", "--restart", help=RESTART_HELP)] = None,
     device: Annotated[str | None, opt(TrainI2IConfig, "device", "--device", help=DEVICE_HELP)] = None,
     seed: Annotated[int | None, opt(TrainI2IConfig, "seed", "--seed", help=SEED_HELP)] = None,
+    amp: Annotated[Amp | None, opt(TrainI2IConfig, "amp", "--amp", help=AMP_HELP)] = None,
+    cudnn_benchmark: Annotated[bool | None, opt(TrainI2IConfig, "cudnn_benchmark", "--cudnn-benchmark", help=CUDNN_BENCHMARK_HELP)] = None,
+    split_layers: Annotated[bool | None, opt(TrainI2IConfig, "split_layers", "--split-layers", help=SPLIT_LAYERS_HELP)] = None,
     quiet_: Quiet = False,
     **flags,
 ):
-    """Fit one pix2pix image-to-image translator per chosen layer from a cache."""
+    """Fit one pix2pix image-to-image translator per chosen layer from a cache.
+
+    Under torchrun (`torchrun --nproc-per-node N -m dsdtool train-i2i ...`) the processes share
+    each layer's training (DDP; --batch-size is the global batch) and rank 0 writes --out.
+    """
     i2i = I2IConfig.from_options({**parse_opt_pairs(opt_), **detector_options(I2I, flags, "fit", (I2I,))})
     cfg = build(TrainI2IConfig, cache=cache, out=out, layers=None if layer is None else parse_layers(layer), i2i=i2i,
-                val_cache=val_cache, init_from=init_from, tpr=tpr, device=device, seed=seed, restart=restart)
+                val_cache=val_cache, init_from=init_from, tpr=tpr, device=device, seed=seed, restart=restart,
+                amp=amp, cudnn_benchmark=cudnn_benchmark, split_layers=split_layers)
     for r in train_i2i(cfg, quiet=quiet(quiet_)):
         last = r.get("last_epoch", {})
         extra = f"; thresholds {r['thresholds']}" if "thresholds" in r else ""
-        typer.echo(f"{r['layer']}: {r['folder']} (L1_disp {last.get('L1_disp', float('nan')):.4f} in the last epoch){extra}")
+        echo_main(f"{r['layer']}: {r['folder']} (L1_disp {last.get('L1_disp', float('nan')):.4f} in the last epoch){extra}")
 
 
 @app.command("score")

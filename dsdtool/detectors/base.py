@@ -130,7 +130,7 @@ FLAG_TIMES = ("fit", "score")
 # The flags most trained detectors share (each detector lists those its config has).
 TRAINING_FLAGS = (
     CliFlag("--epochs", ("epochs",), "Training epochs.", type=int),
-    CliFlag("--batch-size", ("batch_size",), "Samples per batch.", type=int),
+    CliFlag("--batch-size", ("batch_size",), "Samples per batch; under torchrun the GLOBAL batch, split evenly among the processes.", type=int),
     CliFlag("--lr", ("lr",), "Learning rate.", type=float),
 )
 IMAGE_SIZE_FLAG = CliFlag("--image-size", ("image_height", "image_width"), "Network input HEIGHTxWIDTH.")
@@ -288,6 +288,7 @@ class Detector:
         if not isinstance(self.cfg, self.config_cls):
             raise ConfigError(f"{self.name}: expected a {self.config_cls.__name__}, got {type(self.cfg).__name__}")
         self.fit_info: dict = {}
+        self.runtime = self.dist = None  # how fit() trains (set by fit; see parallel())
         self.history: list[dict] = []
         self.train_log: list[dict] = []  # one row per optimisation step (train_log.csv)
 
@@ -317,13 +318,17 @@ class Detector:
     # --- the protocol ---------------------------------------------------------------------
 
     def fit(self, train, cfg=None, *, device: str = "cpu", seed: int = 0, quiet: bool = True,
-            work_dir: Path | None = None, restart: bool = False):
+            work_dir: Path | None = None, restart: bool = False, runtime=None, dist=None):
         """Fit on the ID training cache ``train``; returns self.
 
         ``work_dir`` holds a per-epoch checkpoint (optimizer state included): an interrupted
-        fit with the same config resumes there; ``restart`` ignores it.
+        fit with the same config resumes there; ``restart`` ignores it. ``runtime``
+        (:class:`dsdtool.parallel.TrainRuntime`: ``--amp``, ``--cudnn-benchmark``) and ``dist``
+        (a :class:`dsdtool.distributed.Dist`: under torchrun, the fit shared by DDP) say how the
+        gradient-trained models train (:meth:`parallel`); one process at the defaults otherwise.
         """
         require_device(device)
+        self.runtime, self.dist = runtime, dist
         if cfg is not None:
             if not isinstance(cfg, self.config_cls):
                 raise ConfigError(f"{self.name}: expected a {self.config_cls.__name__}, got {type(cfg).__name__}")
@@ -344,6 +349,13 @@ class Detector:
             log.warning("%s: training criterion not met: %s (measured %s = %s); raise the epochs or see "
                         "docs/detectors.md", self.name, crit["text"], crit["measured_as"], crit["measured"])
         return self
+
+    def parallel(self, device: str):
+        """The :class:`dsdtool.parallel.Parallel` this fit trains its models with (``fit``'s runtime, dist)."""
+        from dsdtool.parallel import Parallel, TrainRuntime
+
+        kw = {"dist": self.dist} if self.dist is not None else {}
+        return Parallel(device, self.runtime or TrainRuntime(), **kw)
 
     def criterion_for(self) -> Criterion:
         """The criterion this fitted configuration is held to (the class's, by default)."""

@@ -5,6 +5,12 @@ model folder), save, drop the checkpoint, and with a validation cache score it a
 95 %-TPR operating point (``thresholds.json``) picked on that ID validation split only. A
 rerun of a finished fit with the same options loads it instead of refitting; other options
 in the same folder are refused (pass ``restart`` to refit).
+
+Under torchrun (docs/scale_out_training.md) every rank trains its share of each global batch
+(DistributedDataParallel, :mod:`dsdtool.parallel`) and rank 0 alone writes the model folder:
+config.json, the checkpoint, weights.pt, detector.json, train_log.csv and the validation
+scores. ``train-i2i --split-layers`` instead gives each rank whole layers (no DDP): rank r
+trains layers r, r + N, ... in one process, exactly as a sequential run trains them.
 """
 
 from __future__ import annotations
@@ -16,12 +22,15 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from dsdtool import distributed
 from dsdtool.configio import to_dict, write_config
 from dsdtool.detectors.base import DETECTOR_FILE, baseline_names, get_detector, read_detector_meta
 from dsdtool.detectors.i2i import I2IConfig
 from dsdtool.detectors.training import fingerprint, remove_checkpoint
+from dsdtool.devices import check_amp, require_device
 from dsdtool.errors import CheckpointError, ConfigError
 from dsdtool.features import LAYER_NAMES
+from dsdtool.parallel import TrainRuntime, check_global_batch
 
 if TYPE_CHECKING:
     import pandas as pd
@@ -41,8 +50,12 @@ class TrainI2IConfig:
     device: str = "cpu"
     seed: int = 0
     restart: bool = False
+    amp: str = "off"
+    cudnn_benchmark: bool = False
+    split_layers: bool = False  # under torchrun: whole layers per rank instead of DDP per layer
 
     def __post_init__(self):
+        check_amp(self.amp, self.device)
         if not self.layers or any(x not in LAYER_NAMES for x in self.layers):
             raise ConfigError(f"--layer: expected some of {', '.join(LAYER_NAMES)}, got {list(self.layers)}")
         if self.init_from is not None and self.layers != ("X0",):
@@ -64,8 +77,11 @@ class BaselineFitConfig:
     device: str = "cpu"
     seed: int = 0
     restart: bool = False
+    amp: str = "off"
+    cudnn_benchmark: bool = False
 
     def __post_init__(self):
+        check_amp(self.amp, self.device)
         if not 0.0 < self.tpr <= 1.0:
             raise ConfigError(f"--tpr: expected (0, 1], got {self.tpr}")
 
@@ -84,14 +100,22 @@ def _score_frame(cache, det, scores: dict) -> pd.DataFrame:
 
 
 def fit_detector(det, train, folder: Path, *, val=None, tpr: float = 0.95, device: str = "cpu",
-                 seed: int = 0, quiet: bool = True, restart: bool = False, extra_fp: dict | None = None) -> dict:
-    """Fit ``det`` on cache ``train`` into ``folder`` (resumable); returns a summary dict."""
-    from dsdtool.scoring import thresholds_from_scores
+                 seed: int = 0, quiet: bool = True, restart: bool = False, extra_fp: dict | None = None,
+                 runtime: TrainRuntime | None = None, dist: distributed.Dist | None = None) -> dict:
+    """Fit ``det`` on cache ``train`` into ``folder`` (resumable); returns a summary dict.
 
+    ``dist`` (under torchrun): every rank fits (DDP shares the gradient-trained models), rank 0
+    alone writes ``folder`` and scores ``val``; every rank returns rank 0's summary.
+    """
     folder = Path(folder)
+    dist = dist or distributed.Dist()
+    runtime = runtime or TrainRuntime()
     fp = fingerprint({"detector": det.name, "config": to_dict(det.cfg), "seed": seed,
-                      "train": train.attrs.get("fingerprint") or str(train.path), **(extra_fp or {})})
+                      "train": train.attrs.get("fingerprint") or str(train.path), **(extra_fp or {}),
+                      **runtime.fingerprint()})
     done = (folder / DETECTOR_FILE).is_file()
+    if dist.active:
+        done = distributed.broadcast_object(done)  # rank 0's view, before it may remove the file
     if done and not restart:
         meta = read_detector_meta(folder)
         if meta.get("fit", {}).get("fit_fingerprint") != fp:
@@ -102,25 +126,39 @@ def fit_detector(det, train, folder: Path, *, val=None, tpr: float = 0.95, devic
         log.info("%s: already fitted with these options; loading it (pass --restart to refit)", folder)
         det = type(det).load(folder)
     else:
-        if done:
+        if done and dist.is_main:
             (folder / DETECTOR_FILE).unlink()
-        det.fit(train, device=device, seed=seed, quiet=quiet, work_dir=folder, restart=restart)
+        det.fit(train, device=device, seed=seed, quiet=quiet or not dist.is_main, work_dir=folder,
+                restart=restart, runtime=runtime, dist=dist)
         det.fit_info["fit_fingerprint"] = fp
-        det.save(folder)
-        remove_checkpoint(folder)
+        det.fit_info.update({"world_size": dist.world_size} if dist.active else {},
+                            **({"amp": runtime.amp} if runtime.amp != "off" else {}))
+        if dist.is_main:
+            det.save(folder)
+            remove_checkpoint(folder)
     summary = {"folder": str(folder), "detector": det.name, "fit_seconds": det.fit_info.get("fit_seconds"),
                "last_epoch": det.history[-1] if det.history else {}, "criterion": det.fit_info.get("criterion")}
-    if val is not None:
-        scores = det.score(val, device=device, quiet=quiet, seed=seed)
-        df = _score_frame(val, det, scores)
-        vpath = folder / "val_scores.csv"
-        tmp = vpath.with_name(vpath.name + ".tmp")
-        df.to_csv(tmp, index=False, float_format="%.9g")
-        tmp.replace(vpath)
-        th = thresholds_from_scores(df, tpr=tpr, source=vpath)
-        (folder / "thresholds.json").write_text(json.dumps(th, indent=2) + "\n")
-        summary["thresholds"] = {t["variant"]: t["threshold"] for t in th["thresholds"]}
+    if val is not None and dist.is_main:
+        summary["thresholds"] = _score_val(det, val, folder, tpr=tpr, device=device, seed=seed, quiet=quiet)
+    if dist.active:
+        distributed.barrier()
+        summary = distributed.broadcast_object(summary)
     return summary
+
+
+def _score_val(det, val, folder: Path, *, tpr: float, device: str, seed: int, quiet: bool) -> dict:
+    """Score the validation cache into ``val_scores.csv`` and write ``thresholds.json``; variant -> threshold."""
+    from dsdtool.scoring import thresholds_from_scores
+
+    scores = det.score(val, device=device, quiet=quiet, seed=seed)
+    df = _score_frame(val, det, scores)
+    vpath = folder / "val_scores.csv"
+    tmp = vpath.with_name(vpath.name + ".tmp")
+    df.to_csv(tmp, index=False, float_format="%.9g")
+    tmp.replace(vpath)
+    th = thresholds_from_scores(df, tpr=tpr, source=vpath)
+    (folder / "thresholds.json").write_text(json.dumps(th, indent=2) + "\n")
+    return {t["variant"]: t["threshold"] for t in th["thresholds"]}
 
 
 def _open(path: Path):
@@ -129,38 +167,75 @@ def _open(path: Path):
     return FeatureCache.open(path)
 
 
+def _start(device: str, batch_size: int | None) -> None:
+    """Checks before any work: the device exists; under DDP the global batch divides among the ranks."""
+    require_device(device)
+    dist = distributed.context()
+    if dist.active and batch_size is not None:
+        check_global_batch(int(batch_size), dist)
+
+
 def train_i2i(cfg: TrainI2IConfig, *, quiet: bool = False) -> list[dict]:
-    """Fit one pix2pix I2I per layer of ``cfg.layers`` into ``cfg.out/<layer>``; summaries per layer."""
+    """Fit one pix2pix I2I per layer of ``cfg.layers`` into ``cfg.out/<layer>``; summaries per layer.
+
+    Under torchrun: each layer trained by DDP over every rank, or (``split_layers``) whole
+    layers per rank; rank 0 writes config.json and returns every layer's summary.
+    """
+    _start(cfg.device, None if cfg.split_layers else cfg.i2i.batch_size)
+    with distributed.session(cfg.device) as dist:
+        return _train_i2i(cfg, dist, quiet=quiet)
+
+
+def _train_i2i(cfg: TrainI2IConfig, dist: distributed.Dist, *, quiet: bool) -> list[dict]:
     from dsdtool.detectors.i2i import I2IDetector
 
+    device = distributed.rank_device(cfg.device, dist)
     train = _open(cfg.cache)
     val = _open(cfg.val_cache) if cfg.val_cache is not None else None
     if val is not None:
         train.check_compatible(val, layers=cfg.layers)
     for layer in cfg.layers:
         train.shape(layer)  # fail before any training if a layer is missing
-    write_config(cfg, cfg.out)
+    if dist.is_main:
+        write_config(cfg, cfg.out)
+    runtime = TrainRuntime(cfg.amp, cfg.cudnn_benchmark)
+    split = cfg.split_layers and dist.active
+    layers = cfg.layers[dist.rank::dist.world_size] if split else cfg.layers
+    if split:
+        log.info("train-i2i --split-layers: rank %d of %d trains %s", dist.rank, dist.world_size,
+                 ", ".join(layers) or "no layer (more ranks than layers)")
     out = []
-    for layer in cfg.layers:
+    for layer in layers:
         det = I2IDetector(dataclasses.replace(cfg.i2i, layer=layer), init_from=cfg.init_from)
         out.append({"layer": layer, **fit_detector(
-            det, train, Path(cfg.out) / layer, val=val, tpr=cfg.tpr, device=cfg.device, seed=cfg.seed,
-            quiet=quiet, restart=cfg.restart, extra_fp={"init_from": str(cfg.init_from or "")})})
+            det, train, Path(cfg.out) / layer, val=val, tpr=cfg.tpr, device=device, seed=cfg.seed,
+            quiet=quiet or (split and not dist.is_main), restart=cfg.restart,
+            extra_fp={"init_from": str(cfg.init_from or "")}, runtime=runtime,
+            dist=distributed.Dist() if split else dist)})
+    if split:  # rank 0 waits for every rank's layers and returns them in the order asked
+        done = {r["layer"]: r for part in distributed.all_gather_object(out) for r in part}
+        out = [done[layer] for layer in cfg.layers]
     return out
 
 
 def fit_baseline(cfg: BaselineFitConfig, *, quiet: bool = False) -> dict:
-    """Fit baseline ``cfg.name`` on ``cfg.cache`` into ``cfg.out``; returns its summary."""
+    """Fit baseline ``cfg.name`` on ``cfg.cache`` into ``cfg.out``; returns its summary (DDP under torchrun)."""
     baselines = baseline_names()
     if cfg.name not in baselines:
         raise ConfigError(f"NAME: {cfg.name!r} is not a baseline; choose one of {', '.join(baselines)} "
                           "(the I2I is fit with `dsdtool train-i2i`)")
     cls = get_detector(cfg.name)
     det = cls(cfg.detector) if cfg.detector is not None else cls()
-    train = _open(cfg.cache)
-    val = _open(cfg.val_cache) if cfg.val_cache is not None else None
-    if val is not None:
-        train.check_compatible(val, layers=det.inputs())
-    write_config(cfg, cfg.out)
-    return fit_detector(det, train, cfg.out, val=val, tpr=cfg.tpr, device=cfg.device, seed=cfg.seed,
-                        quiet=quiet, restart=cfg.restart)
+    trained = hasattr(det.cfg, "epochs") and hasattr(det.cfg, "batch_size")
+    _start(cfg.device, det.cfg.batch_size if trained else None)
+    with distributed.session(cfg.device) as dist:
+        device = distributed.rank_device(cfg.device, dist)
+        train = _open(cfg.cache)
+        val = _open(cfg.val_cache) if cfg.val_cache is not None else None
+        if val is not None:
+            train.check_compatible(val, layers=det.inputs())
+        if dist.is_main:
+            write_config(cfg, cfg.out)
+        return fit_detector(det, train, cfg.out, val=val, tpr=cfg.tpr, device=device, seed=cfg.seed,
+                            quiet=quiet, restart=cfg.restart, runtime=TrainRuntime(cfg.amp, cfg.cudnn_benchmark),
+                            dist=dist)

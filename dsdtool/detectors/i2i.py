@@ -152,7 +152,7 @@ class I2IDetector(Detector):
     cli_flags = (
         CliFlag("--epochs", ("epochs",), "Total epochs; given without --decay-epochs, the last half decay.", type=int),
         CliFlag("--decay-epochs", ("decay_epochs",), "Last epochs with linear LR decay.", type=int),
-        CliFlag("--batch-size", ("batch_size",), "Samples per batch.", type=int),
+        CliFlag("--batch-size", ("batch_size",), "Samples per batch; under torchrun the GLOBAL batch, split evenly among the processes.", type=int),
         CliFlag("--lr", ("lr",), "Adam learning rate.", type=float),
         CliFlag("--lambda-l1", ("lambda_l1",), "Weight of the L1 term.", type=float),
         CliFlag("--num-downs", ("num_downs",), "U-Net downsamplings (0 = auto from the size; 8 = unet_256).", type=int),
@@ -245,6 +245,8 @@ class I2IDetector(Detector):
             self._load_published(G, init, init_sd)
         G.to(device)
         D.to(device)
+        par = self.parallel(device)
+        Gw, Dw = par.wrap(G), par.wrap(D)  # G, D themselves under DDP; the step calls these
         opt_g = torch.optim.Adam(G.parameters(), lr=cfg.lr, betas=(cfg.beta1, 0.999))
         opt_d = torch.optim.Adam(D.parameters(), lr=cfg.lr, betas=(cfg.beta1, 0.999))
         rule = linear_decay(cfg.epochs, cfg.decay_epochs)
@@ -256,34 +258,35 @@ class I2IDetector(Detector):
         def step(batch):
             a = prep(batch[layer])
             b = (batch["disp"] / scale).clamp(0.0, 1.0) * 2.0 - 1.0
-            fake = G(a)
+            with par.autocast():
+                fake = Gw(a)
             # D: real pairs -> 1, fake pairs -> 0 (fake detached: no gradient into G)
             for p in D.parameters():
                 p.requires_grad_(True)
             opt_d.zero_grad(set_to_none=True)
-            pred_fake = D(a, fake.detach())
-            pred_real = D(a, b)
-            loss_d = 0.5 * (bce(pred_fake, torch.zeros_like(pred_fake)) + bce(pred_real, torch.ones_like(pred_real)))
-            loss_d.backward()
-            opt_d.step()
-            # G: fool D + lambda * L1
+            with par.autocast():
+                pred_fake = Dw(a, fake.detach())
+                pred_real = Dw(a, b)
+                loss_d = 0.5 * (bce(pred_fake, torch.zeros_like(pred_fake)) + bce(pred_real, torch.ones_like(pred_real)))
+            par.step(loss_d, opt_d)
+            # G: fool D + lambda * L1 (D unwrapped: its frozen parameters are not DDP's to reduce)
             for p in D.parameters():
                 p.requires_grad_(False)
             opt_g.zero_grad(set_to_none=True)
-            pred = D(a, fake)
-            loss_gan = bce(pred, torch.ones_like(pred))
-            l1 = F.l1_loss(fake, b)
-            (loss_gan + lam * l1).backward()
-            opt_g.step()
+            with par.autocast():
+                pred = D(a, fake)
+                loss_gan = bce(pred, torch.ones_like(pred))
+                l1 = F.l1_loss(fake.float(), b)
+            par.step(loss_gan + lam * l1, opt_g)
             return {"G_GAN": loss_gan.item(), "L1_disp": 0.5 * scale * l1.item(), "D": loss_d.item()}
 
         task = TrainTask(modules={"G": G, "D": D}, optimizers={"G": opt_g, "D": opt_d}, step=step,
                          schedulers=scheds, lr_of="G")
-        batches = CacheBatches(train, (layer, "disp"), cfg.batch_size, device=device)
+        batches = CacheBatches(train, (layer, "disp"), cfg.batch_size, device=device, par=par)
         fp = fingerprint({"config": self.cfg, "train": train.attrs.get("fingerprint", str(train.path)),
                           "seed": seed, "init_from": str(self.init_from or "")})
         self.history = run_training(task, batches, epochs=cfg.epochs, seed=seed, work_dir=work_dir, fp=fp,
-                                    restart=restart, quiet=quiet, description=f"i2i {layer}", device=device)
+                                    restart=restart, quiet=quiet, description=f"i2i {layer}", device=device, par=par)
         for p in D.parameters():
             p.requires_grad_(True)
         self.generator = G.cpu().eval()

@@ -282,22 +282,24 @@ class FeatureDecoderDetector(Detector):
         opt = torch.optim.Adam(decoder.parameters(), lr=c.lr)
         sched = torch.optim.lr_scheduler.StepLR(opt, c.step_epochs, c.gamma)
         features = self.features
+        par = self.parallel(device)
+        decoder_w = par.wrap(decoder)
 
         def step(batch):
-            out = decoder(features(batch))
-            loss, logs = self._loss(out, batch)
+            with par.autocast():
+                out = {k: v.float() for k, v in decoder_w(features(batch)).items()}
+                loss, logs = self._loss(out, batch)
             opt.zero_grad(set_to_none=True)
-            loss.backward()
-            opt.step()
+            par.step(loss, opt)
             return {"loss": loss.item(), **logs}
 
         task = TrainTask(modules={"decoder": decoder}, optimizers={"opt": opt}, step=step,
                          schedulers={"step": sched}, lr_of="opt")
-        batches = CacheBatches(train, self.fit_inputs(), c.batch_size, device=device)
+        batches = CacheBatches(train, self.fit_inputs(), c.batch_size, device=device, par=par)
         fp = fingerprint({"config": c, "train": train.attrs.get("fingerprint", str(train.path)), "seed": seed,
                           "stem": self.stem_source})
         self.history = run_training(task, batches, epochs=c.epochs, seed=seed, work_dir=work_dir, fp=fp,
-                                    restart=restart, quiet=quiet, description=f"{self.name} decoder", device=device)
+                                    restart=restart, quiet=quiet, description=f"{self.name} decoder", device=device, par=par)
         self.decoder = decoder.cpu().eval()
         if stem is not None:
             self.stem_module = stem.cpu().eval()

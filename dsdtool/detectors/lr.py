@@ -202,26 +202,28 @@ class LRDetector(Detector):
         opt_e = torch.optim.Adam(enc.parameters(), lr=c.lr, weight_decay=c.weight_decay)
         opt_d = torch.optim.Adam(dec.parameters(), lr=c.lr, weight_decay=c.weight_decay)
         beta = float(c.beta)
+        par = self.parallel(device)
+        enc_w, dec_w = par.wrap(enc), par.wrap(dec)
 
         def step(batch):
             x = self._images(batch["X0"])
-            mu, logvar = enc(x)
-            z = mu + torch.randn_like(mu) * torch.exp(0.5 * logvar)
-            recl = -log_px_z(dec(z), to_levels(x)).mean()
-            kld = kl_normal(mu, logvar).mean()
-            loss = recl + beta * kld
+            with par.autocast():
+                mu, logvar = enc_w(x)
+                mu, logvar = mu.float(), logvar.float()
+                z = mu + par.randn_like(mu) * torch.exp(0.5 * logvar)
+                recl = -log_px_z(dec_w(z).float(), to_levels(x)).mean()
+                kld = kl_normal(mu, logvar).mean()
+                loss = recl + beta * kld
             opt_e.zero_grad(set_to_none=True)
             opt_d.zero_grad(set_to_none=True)
-            loss.backward()
-            opt_e.step()
-            opt_d.step()
+            par.step(loss, opt_e, opt_d)
             return {"recon_nats": recl.item(), "kl": kld.item()}
 
         task = TrainTask(modules={"enc": enc, "dec": dec}, optimizers={"enc": opt_e, "dec": opt_d}, step=step, lr_of="enc")
-        batches = CacheBatches(train, ("X0",), c.batch_size, device=device)
+        batches = CacheBatches(train, ("X0",), c.batch_size, device=device, par=par)
         fp = fingerprint({"config": c, "train": train.attrs.get("fingerprint", str(train.path)), "seed": seed})
         self.history = run_training(task, batches, epochs=c.epochs, seed=seed, work_dir=work_dir, fp=fp,
-                                    restart=restart, quiet=quiet, description="lr vae", device=device)
+                                    restart=restart, quiet=quiet, description="lr vae", device=device, par=par)
         self.encoder, self.decoder = enc.cpu().eval(), dec.cpu().eval()
 
     # --- score -----------------------------------------------------------------------------

@@ -229,22 +229,25 @@ class SSDDetector(Detector):
             opt = torch.optim.Adam(params, lr=c.lr, weight_decay=c.weight_decay)
             sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=c.epochs)
             temp = float(c.temperature)
+            par = self.parallel(device)
+            enc_w, head_w = par.wrap(enc), par.wrap(head)
 
             def step(batch):
                 x = self._maps(batch["disp"])
                 v1, v2 = augment(x), augment(x)
-                loss = nt_xent(head(enc(v1)), head(enc(v2)), temp)
+                with par.autocast():
+                    # under DDP the NT-Xent negatives are the other images of this rank's share
+                    loss = nt_xent(head_w(enc_w(v1)).float(), head_w(enc_w(v2)).float(), temp)
                 opt.zero_grad(set_to_none=True)
-                loss.backward()
-                opt.step()
+                par.step(loss, opt)
                 return {"nt_xent": loss.item()}
 
             task = TrainTask(modules={"enc": enc, "head": head}, optimizers={"opt": opt}, step=step,
                              schedulers={"cos": sched}, lr_of="opt")
-            batches = CacheBatches(train, ("disp",), c.batch_size, device=device)
+            batches = CacheBatches(train, ("disp",), c.batch_size, device=device, par=par)
             fp = fingerprint({"config": c, "train": train.attrs.get("fingerprint", str(train.path)), "seed": seed})
             self.history = run_training(task, batches, epochs=c.epochs, seed=seed, work_dir=work_dir, fp=fp,
-                                        restart=restart, quiet=quiet, description="ssd simclr", device=device)
+                                        restart=restart, quiet=quiet, description="ssd simclr", device=device, par=par)
             self.encoder = enc.cpu().eval()
         feats = self._features(train, device=device, batch_size=64, quiet=quiet)
         self.stats = {v: fit_gaussians(f, clusters=c.clusters, covariance=c.covariance, seed=seed, what=f"ssd/{v}")

@@ -11,6 +11,11 @@ Every optimisation step is logged (:class:`TrainHistory`'s ``steps``: epoch, ste
 lr, seconds since the fit began); the fitted detector writes them to ``train_log.csv``. Training
 runs with ``torch.use_deterministic_algorithms(True)`` (restored afterwards), so a seeded fit
 repeats bit for bit on one machine and thread count.
+
+Under torchrun a :class:`~dsdtool.parallel.Parallel` shares the fit between the ranks:
+``batch_size`` is the global batch, each rank trains on its slice of every batch of the
+single-process order, the logged losses are the mean over ranks, every rank resumes from the
+same checkpoint and only rank 0 writes it (docs/scale_out_training.md).
 """
 
 from __future__ import annotations
@@ -35,6 +40,8 @@ from dsdtool.progress import bar
 if TYPE_CHECKING:
     import torch
 
+    from dsdtool.parallel import Parallel
+
 log = logging.getLogger(__name__)
 
 CHECKPOINT_FILE = "checkpoint.pt"
@@ -57,12 +64,18 @@ class CacheBatches:
     Small caches (< ``preload_max_bytes`` as float32) are read once into memory; larger ones
     stream from the HDF5 file with the next batch read on a background thread. Each epoch is
     a seeded permutation; a trailing batch of a single sample is dropped (BatchNorm).
+
+    With ``par`` under torchrun, ``batch_size`` is the global batch and each epoch yields this
+    rank's slice of every global batch (a trailing batch that does not split evenly between
+    the ranks is dropped). Batches bound for a GPU are copied from pinned memory.
     """
 
     def __init__(self, cache, names: tuple[str, ...], batch_size: int, *, device: str = "cpu",
-                 preload_max_bytes: int = PRELOAD_MAX_BYTES, transform: Callable | None = None):
+                 preload_max_bytes: int = PRELOAD_MAX_BYTES, transform: Callable | None = None,
+                 par: Parallel | None = None):
         self.cache, self.names, self.batch_size = cache, tuple(names), int(batch_size)
-        self.device, self.transform = device, transform
+        self.device, self.transform, self.par = device, transform, par
+        self.pin = str(device).startswith("cuda")
         self.n = cache.n
         per_row = sum(int(np.prod(cache.shape(nm))) * 4 for nm in self.names)
         self.arrays = None
@@ -71,11 +84,17 @@ class CacheBatches:
 
     def __len__(self) -> int:
         full, rest = divmod(self.n, self.batch_size)
+        if self.par is not None and self.par.active:
+            return full + (1 if rest and self.par.splits_evenly(rest) else 0)
         return full + (1 if rest > 1 or (rest == 1 and full == 0) else 0)
 
     def _rows(self, seed: int) -> list[np.ndarray]:
         perm = np.random.default_rng(seed).permutation(self.n)
         chunks = [perm[i:i + self.batch_size] for i in range(0, self.n, self.batch_size)]
+        if self.par is not None and self.par.active:
+            if chunks and not self.par.splits_evenly(chunks[-1].size):
+                chunks = chunks[:-1]
+            return [self.par.rows(c) for c in chunks]
         if len(chunks) > 1 and chunks[-1].size == 1:
             chunks = chunks[:-1]
         return chunks
@@ -89,7 +108,10 @@ class CacheBatches:
     def _to_device(self, data: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
         import torch
 
-        out = {k: torch.from_numpy(np.ascontiguousarray(v)).to(self.device, non_blocking=True) for k, v in data.items()}
+        host = {k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in data.items()}
+        if self.pin:  # a pinned page-locked copy lets the host-to-GPU copy run asynchronously
+            host = {k: v.pin_memory() for k, v in host.items()}
+        out = {k: v.to(self.device, non_blocking=True) for k, v in host.items()}
         return self.transform(out) if self.transform is not None else out
 
     def epoch(self, seed: int) -> Iterator[dict[str, torch.Tensor]]:
@@ -142,7 +164,8 @@ class TrainTask:
     lr_of: str | None = None
 
 
-def _save_checkpoint(path: Path, task: TrainTask, epoch: int, history: TrainHistory, fp: str) -> None:
+def _save_checkpoint(path: Path, task: TrainTask, epoch: int, history: TrainHistory, fp: str,
+                     scalers: list | None = None) -> None:
     import torch
 
     state = {
@@ -151,12 +174,15 @@ def _save_checkpoint(path: Path, task: TrainTask, epoch: int, history: TrainHist
         "optimizers": {k: o.state_dict() for k, o in task.optimizers.items()},
         "schedulers": {k: s.state_dict() for k, s in task.schedulers.items()},
     }
+    if scalers:  # fp16 GradScalers (their loss scale); absent otherwise, as before
+        state["scalers"] = scalers
     tmp = path.with_name(path.name + f".tmp{os.getpid()}")
     torch.save(state, tmp)
     tmp.replace(path)
 
 
-def _load_checkpoint(path: Path, task: TrainTask, fp: str, device: str) -> tuple[int, TrainHistory]:
+def _load_checkpoint(path: Path, task: TrainTask, fp: str, device: str,
+                     par: Parallel | None = None) -> tuple[int, TrainHistory]:
     import torch
 
     try:
@@ -174,37 +200,55 @@ def _load_checkpoint(path: Path, task: TrainTask, fp: str, device: str) -> tuple
         o.load_state_dict(state["optimizers"][k])
     for k, s in task.schedulers.items():
         s.load_state_dict(state["schedulers"][k])
+    if par is not None:
+        par.load_scaler_states(state.get("scalers"))
     return int(state["epoch"]), TrainHistory(state.get("history", []), state.get("steps", []))
 
 
 def run_training(task: TrainTask, batches: CacheBatches, *, epochs: int, seed: int,
                  work_dir: Path | None = None, fp: str = "", restart: bool = False,
-                 quiet: bool = True, description: str = "train", device: str = "cpu") -> TrainHistory:
+                 quiet: bool = True, description: str = "train", device: str = "cpu",
+                 par: Parallel | None = None) -> TrainHistory:
     """Train ``task`` for ``epochs`` epochs over ``batches``; returns the per-epoch history.
 
     With ``work_dir`` a checkpoint is written after every epoch and resumed from on rerun
     (same ``fp`` required). History rows: epoch, mean of each loss, lr, seconds, samples/s;
     ``.steps`` of the result: epoch, step, each loss, lr, seconds (cumulative) per step.
+    ``par`` (under torchrun): losses averaged over ranks, every rank resumes from the same
+    checkpoint, rank 0 alone writes it; the wrapped modules get plain BatchNorm back at the end.
     """
-    with deterministic_torch():
-        return _run_training(task, batches, epochs=epochs, seed=seed, work_dir=work_dir, fp=fp, restart=restart,
-                             quiet=quiet, description=description, device=device)
+    with deterministic_torch(), (par.backend_flags() if par is not None else _null()):
+        try:
+            return _run_training(task, batches, epochs=epochs, seed=seed, work_dir=work_dir, fp=fp, restart=restart,
+                                 quiet=quiet, description=description, device=device, par=par)
+        finally:
+            if par is not None:
+                par.release()
+
+
+@contextmanager
+def _null():
+    yield
 
 
 def _run_training(task: TrainTask, batches: CacheBatches, *, epochs: int, seed: int, work_dir: Path | None,
-                  fp: str, restart: bool, quiet: bool, description: str, device: str) -> TrainHistory:
+                  fp: str, restart: bool, quiet: bool, description: str, device: str,
+                  par: Parallel | None) -> TrainHistory:
     import torch
 
+    main = par is None or par.dist.is_main  # the one process that writes the checkpoint
+    world = par.dist.world_size if par is not None and par.active else 1
     ckpt = Path(work_dir) / CHECKPOINT_FILE if work_dir is not None else None
     start, history = 0, TrainHistory()
     if ckpt is not None:
-        ckpt.parent.mkdir(parents=True, exist_ok=True)
+        if main:
+            ckpt.parent.mkdir(parents=True, exist_ok=True)
         if ckpt.exists() and not restart:
-            start, history = _load_checkpoint(ckpt, task, fp, device)
+            start, history = _load_checkpoint(ckpt, task, fp, device, par)
             if start < epochs:
                 log.info("%s: resuming at epoch %d of %d", ckpt, start + 1, epochs)
     per_epoch = len(batches)
-    with bar(description, epochs * per_epoch, quiet=quiet, completed=start * per_epoch) as b:
+    with bar(description, epochs * per_epoch, quiet=quiet or not main, completed=start * per_epoch) as b:
         for epoch in range(start, epochs):
             torch.manual_seed(epoch_seed(seed, epoch))
             for m in task.modules.values():
@@ -214,13 +258,15 @@ def _run_training(task: TrainTask, batches: CacheBatches, *, epochs: int, seed: 
             base = history.steps[-1]["seconds"] if history.steps else 0.0
             for batch in batches.epoch(epoch_seed(seed, epoch)):
                 losses = task.step(batch)
+                if world > 1:
+                    losses = par.mean(losses)  # the global batch's loss: the mean of the ranks' equal shares
                 steps += 1
                 row = {"epoch": epoch + 1, "step": len(history.steps) + 1, **{k: float(v) for k, v in losses.items()}}
                 if task.lr_of is not None:
                     row["lr"] = task.optimizers[task.lr_of].param_groups[0]["lr"]
                 row["seconds"] = round(base + time.perf_counter() - t0, 4)
                 history.steps.append(row)
-                samples += int(next(iter(batch.values())).shape[0])
+                samples += int(next(iter(batch.values())).shape[0]) * world
                 for k, v in losses.items():
                     sums[k] = sums.get(k, 0.0) + float(v)
                 b.advance(1, info=f"ep {epoch + 1}/{epochs} " + " ".join(f"{k} {v:.4g}" for k, v in losses.items()))
@@ -234,8 +280,8 @@ def _run_training(task: TrainTask, batches: CacheBatches, *, epochs: int, seed: 
             history.append(rec)
             log.info("%s epoch %d/%d: %s", description, epoch + 1, epochs,
                      ", ".join(f"{k} {v:.4g}" for k, v in rec.items() if isinstance(v, float)))
-            if ckpt is not None:
-                _save_checkpoint(ckpt, task, epoch + 1, history, fp)
+            if ckpt is not None and main:
+                _save_checkpoint(ckpt, task, epoch + 1, history, fp, par.scaler_states() if par is not None else None)
     total_steps = epochs * per_epoch
     if total_steps < 200:
         log.warning("%s: only %d optimisation steps in total; the model is likely undertrained "

@@ -151,22 +151,29 @@ class TSDetector(Detector):
         opt = torch.optim.Adam(net.parameters(), lr=c.lr)
         sched = torch.optim.lr_scheduler.StepLR(opt, c.step_epochs, c.gamma)
         scales = tuple(c.scales)
+        par = self.parallel(device)
+        batches = CacheBatches(train, ("X0", "disp"), c.batch_size, device=device, par=par)
+        # the sigma start comes from the first GLOBAL batch, the same on every rank (before DDP)
+        first = CacheBatches(train, ("X0", "disp"), c.batch_size, device=device) if par.active else batches
+        if c.sigma_init == "first_batch":
+            self.fit_info["sigma_init"] = self._init_sigma(net, next(iter(first.epoch(epoch_seed(seed, 0)))))
+        net_w = par.wrap(net)
 
         def step(batch):
             x, target = batch["X0"], batch["disp"]
-            out = net(x)
-            size = target.shape[-2:]
-            losses = []
-            for s in scales:
-                mu, ls = out[("disp", s)], out[("uncert", s)]
-                if s:
-                    mu = F.interpolate(mu, size=size, mode="bilinear", align_corners=False)
-                    ls = F.interpolate(ls, size=size, mode="bilinear", align_corners=False)
-                losses.append(self_teaching_loss(mu, ls, target))
-            loss = torch.stack(losses).mean()
+            with par.autocast():
+                out = {k: v.float() for k, v in net_w(x).items()}
+                size = target.shape[-2:]
+                losses = []
+                for s in scales:
+                    mu, ls = out[("disp", s)], out[("uncert", s)]
+                    if s:
+                        mu = F.interpolate(mu, size=size, mode="bilinear", align_corners=False)
+                        ls = F.interpolate(ls, size=size, mode="bilinear", align_corners=False)
+                    losses.append(self_teaching_loss(mu, ls, target))
+                loss = torch.stack(losses).mean()
             opt.zero_grad(set_to_none=True)
-            loss.backward()
-            opt.step()
+            par.step(loss, opt)
             with torch.no_grad():
                 l1 = (out[("disp", scales[0])] - F.interpolate(target, size=out[("disp", scales[0])].shape[-2:],
                                                                mode="bilinear", align_corners=False)).abs().mean()
@@ -174,12 +181,9 @@ class TSDetector(Detector):
 
         task = TrainTask(modules={"student": net}, optimizers={"opt": opt}, step=step,
                          schedulers={"step": sched}, lr_of="opt")
-        batches = CacheBatches(train, ("X0", "disp"), c.batch_size, device=device)
-        if c.sigma_init == "first_batch":
-            self.fit_info["sigma_init"] = self._init_sigma(net, next(iter(batches.epoch(epoch_seed(seed, 0)))))
         fp = fingerprint({"config": c, "train": train.attrs.get("fingerprint", str(train.path)), "seed": seed})
         self.history = run_training(task, batches, epochs=c.epochs, seed=seed, work_dir=work_dir, fp=fp,
-                                    restart=restart, quiet=quiet, description="ts student", device=device)
+                                    restart=restart, quiet=quiet, description="ts student", device=device, par=par)
         self.student = net.cpu().eval()
         self._sigma_vs_error(train, device=device)
 

@@ -150,25 +150,29 @@ class VAEDetector(Detector):
         opt = torch.optim.Adam(model.parameters(), lr=c.lr)
         n_values = 3 * c.image_height * c.image_width
         kl_w = float(c.kl_weight)
+        par = self.parallel(device)
+        net = par.wrap(model)
+        # under DDP each sample's z-noise is the one a single process draws for it (global draw, sliced)
+        noise = {"noise": par.randn_like} if par.active else {}
 
         def step(batch):
             x = resize_images(batch["X0"], c.image_height, c.image_width)
-            recon, mu, logvar = model(x, sample=True)
-            mse = F.mse_loss(recon, x)
-            loss = mse
-            kl = kl_normal(mu, logvar).mean()
-            if kl_w > 0:
-                loss = mse + kl_w * kl / n_values
+            with par.autocast():
+                recon, mu, logvar = net(x, sample=True, **noise)
+                mse = F.mse_loss(recon.float(), x)
+                loss = mse
+                kl = kl_normal(mu.float(), logvar.float()).mean()
+                if kl_w > 0:
+                    loss = mse + kl_w * kl / n_values
             opt.zero_grad(set_to_none=True)
-            loss.backward()
-            opt.step()
+            par.step(loss, opt)
             return {"mse": mse.item(), "kl": kl.item()}
 
         task = TrainTask(modules={"vae": model}, optimizers={"vae": opt}, step=step, lr_of="vae")
-        batches = CacheBatches(train, ("X0",), c.batch_size, device=device)
+        batches = CacheBatches(train, ("X0",), c.batch_size, device=device, par=par)
         fp = fingerprint({"config": c, "train": train.attrs.get("fingerprint", str(train.path)), "seed": seed})
         self.history = run_training(task, batches, epochs=c.epochs, seed=seed, work_dir=work_dir, fp=fp,
-                                    restart=restart, quiet=quiet, description="vae", device=device)
+                                    restart=restart, quiet=quiet, description="vae", device=device, par=par)
         self.model = model.cpu().eval()
         self.fit_info["kl_weight"] = kl_w
         train_scores = self._l2(train, device=device, batch_size=64, quiet=True)

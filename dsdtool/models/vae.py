@@ -45,10 +45,14 @@ class MLPVAE(nn.Module):
         """(B, latent) -> (B, C, H, W) in [0, 1]."""
         return self.dec(z).view(z.shape[0], *self.shape)
 
-    def forward(self, x: torch.Tensor, sample: bool = True):
-        """Reconstruction, mu, logvar; ``sample`` draws z (training), else z = mu (scoring)."""
+    def forward(self, x: torch.Tensor, sample: bool = True, noise=None):
+        """Reconstruction, mu, logvar; ``sample`` draws z (training), else z = mu (scoring).
+
+        ``noise``: draws the standard normal like mu (default ``torch.randn_like``; under DDP
+        the rank's slice of a global draw, :meth:`dsdtool.parallel.Parallel.randn_like`).
+        """
         mu, logvar = self.encode(x)
-        z = mu + torch.randn_like(mu) * torch.exp(0.5 * logvar) if sample else mu
+        z = mu + (noise or torch.randn_like)(mu) * torch.exp(0.5 * logvar) if sample else mu
         return self.decode(z), mu, logvar
 
 
