@@ -111,11 +111,12 @@ class Parallel:
 
     # --- modules ---------------------------------------------------------------------------
 
-    def wrap(self, module):
+    def wrap(self, module, *, find_unused: bool = False):
         """``module`` ready to train here: under DDP synchronised BatchNorm + DistributedDataParallel.
 
         Call after ``module.to(device)``. The module itself (its parameters, its state_dict keys)
         is what optimizers and checkpoints keep using; call the returned one in the step.
+        ``find_unused``: the module has parameters the loss does not reach (DDP then looks for them).
         """
         import torch
 
@@ -138,7 +139,7 @@ class Parallel:
         # construction only, not at every forward (newer torch names that option differently)
         params = inspect.signature(DistributedDataParallel).parameters
         sync = {"forward_sync_buffers": False} if "forward_sync_buffers" in params else {"broadcast_buffers": False}
-        return DistributedDataParallel(module, device_ids=ids, **sync)
+        return DistributedDataParallel(module, device_ids=ids, find_unused_parameters=find_unused, **sync)
 
     def release(self) -> None:
         """Plain BatchNorm back in the wrapped modules (after training: scoring runs per rank)."""
@@ -207,3 +208,29 @@ class Parallel:
             yield
         finally:
             torch.backends.cudnn.benchmark = was
+
+
+class RankBatches:
+    """This rank's slice of each global batch, in the order one process's shuffled DataLoader draws.
+
+    A ``batch_sampler`` for torch's DataLoader, given the loader's own ``generator``: the
+    permutation is drawn from it after the loader's worker seed, exactly where its
+    RandomSampler would draw it, cut into global batches of ``batch_size`` (the trailing
+    partial batch dropped, as ``drop_last``), of which rank r takes the r-th of ``world``
+    equal parts. A split smaller than one batch is one batch, cut to a multiple of ``world``.
+    """
+
+    def __init__(self, n: int, batch_size: int, rank: int, world: int, generator):
+        self.n, self.batch_size, self.rank, self.world, self.generator = n, batch_size, rank, world, generator
+
+    def __len__(self) -> int:
+        return max(1, self.n // self.batch_size)
+
+    def __iter__(self):
+        import torch
+
+        perm = torch.randperm(self.n, generator=self.generator).tolist()
+        size = self.batch_size if self.n >= self.batch_size else self.n - self.n % self.world
+        per = size // self.world
+        for b in range(len(self)):
+            yield perm[b * size + self.rank * per:b * size + (self.rank + 1) * per]

@@ -9,19 +9,24 @@ import typer
 
 from dsdtool.cache import LAYER_DTYPES
 from dsdtool.commands.common import (
+    AMP_HELP,
     BATCH_HELP,
+    CUDNN_BENCHMARK_HELP,
     DEVICE_HELP,
     SEED_HELP,
+    TRAIN_BATCH_HELP,
     WORKERS_HELP,
     DatasetOption,
     Quiet,
     build,
     choice,
+    echo_main,
     opt,
     quiet,
 )
 from dsdtool.configio import parse_shard
 from dsdtool.data.base import DatasetRef, dataset_names
+from dsdtool.devices import AMP_CHOICES
 from dsdtool.extract import ExtractConfig, extract
 from dsdtool.features import parse_extract_layers
 from dsdtool.models.train_mde import (
@@ -38,6 +43,7 @@ Supervision = choice("Supervision", MDE_SUPERVISIONS)
 DepthLoss = choice("DepthLoss", MDE_DEPTH_LOSSES)
 Schedule = choice("Schedule", MDE_SCHEDULES)
 LayerDtype = choice("LayerDtype", LAYER_DTYPES)
+Amp = choice("Amp", AMP_CHOICES)
 DATASET_HELP = f"Dataset format ({', '.join(dataset_names())}, or one registered at run time)."
 
 
@@ -63,23 +69,29 @@ def train_mde_command(
     out: Annotated[Path | None, opt(TrainMDEConfig, "out", "--out", help="Checkpoint folder.")] = None,
     device: Annotated[str | None, opt(TrainMDEConfig, "device", "--device", help=DEVICE_HELP)] = None,
     seed: Annotated[int | None, opt(TrainMDEConfig, "seed", "--seed", help=SEED_HELP)] = None,
-    batch_size: Annotated[int | None, opt(TrainMDEConfig, "batch_size", "--batch-size", help=BATCH_HELP)] = None,
+    batch_size: Annotated[int | None, opt(TrainMDEConfig, "batch_size", "--batch-size", help=TRAIN_BATCH_HELP)] = None,
     workers: Annotated[int | None, opt(TrainMDEConfig, "workers", "--workers", help=WORKERS_HELP)] = None,
+    amp: Annotated[Amp | None, opt(TrainMDEConfig, "amp", "--amp", help=AMP_HELP)] = None,
+    cudnn_benchmark: Annotated[bool | None, opt(TrainMDEConfig, "cudnn_benchmark", "--cudnn-benchmark", help=CUDNN_BENCHMARK_HELP)] = None,
     quiet_: Quiet = False,
 ):
-    """Train the Monodepth2-architecture depth network (ResNet-18 encoder)."""
+    """Train the Monodepth2-architecture depth network (ResNet-18 encoder).
+
+    Under torchrun (`torchrun --nproc-per-node N -m dsdtool train-mde ...`) the processes share
+    every batch (DDP; --batch-size is the global batch) and rank 0 writes --out.
+    """
     cfg = build(TrainMDEConfig, data=DatasetRef.parse(dataset, root, split, option or []), out=out,
                 val_split=val_split, supervision=supervision, depth_loss=depth_loss, epochs=epochs, lr=lr,
                 schedule=schedule, warmup=warmup, crop_width=crop_width, height=height, width=width,
                 batch_size=batch_size, num_layers=num_layers, augment=augment, max_samples=max_samples,
-                device=device, seed=seed, workers=workers)
+                device=device, seed=seed, workers=workers, amp=amp, cudnn_benchmark=cudnn_benchmark)
     summary = train_mde(cfg, quiet=quiet(quiet_))
     last = summary["history"][-1] if summary.get("history") else {}
     val = last.get("val") or {}
     msg = f"{cfg.out}: {summary.get('epochs_done', 0)} epochs"
     if val:
         msg += f", val abs_rel {val['abs_rel']:.4f} (median-scaled {val['abs_rel_median']:.4f}) on {val['n']} images"
-    typer.echo(msg)
+    echo_main(msg)
 
 
 @app.command("extract")

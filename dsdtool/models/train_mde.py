@@ -10,10 +10,16 @@ Output folder: ``encoder.pth`` (with height, width, use_stereo) and ``depth.pth`
 Monodepth2 format, ``mde_config.json`` (the config, per-epoch history, validation metrics),
 ``config.json`` and ``train_state.pt`` (model, optimiser, scheduler and RNG state after the
 last finished epoch: rerunning the same command resumes from there).
+
+Under torchrun (docs/scale_out_training.md) the ranks share every batch with
+DistributedDataParallel: ``batch_size`` is the global batch, each rank loads its slice of the
+single-process order, BatchNorm statistics span the ranks, rank 0 validates and writes the
+folder, and every rank resumes from the same ``train_state.pt``.
 """
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import logging
@@ -26,9 +32,10 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from dsdtool import __version__
+from dsdtool import __version__, distributed
 from dsdtool.configio import to_dict, write_config
 from dsdtool.data.base import DatasetRef, require_intrinsics
+from dsdtool.devices import check_amp, require_device
 from dsdtool.errors import CheckpointError, ConfigError, DatasetError
 from dsdtool.metrics.depth import MAX_DEPTH_M, MIN_DEPTH_M
 from dsdtool.progress import bar
@@ -38,6 +45,7 @@ if TYPE_CHECKING:
 
     from dsdtool.models.losses import SSIM
     from dsdtool.models.monodepth2 import Monodepth2
+    from dsdtool.parallel import Parallel
 
 MDE_SUPERVISIONS = ("depth", "stereo")
 MDE_DEPTH_LOSSES = ("silog", "berhu", "l1_log")
@@ -86,8 +94,11 @@ class TrainMDEConfig:
     device: str = "cpu"
     seed: int = 0
     workers: int = 0
+    amp: str = "off"
+    cudnn_benchmark: bool = False
 
     def __post_init__(self):
+        check_amp(self.amp, self.device)
         if self.supervision not in MDE_SUPERVISIONS:
             raise ConfigError(f"--supervision: expected one of {', '.join(MDE_SUPERVISIONS)}, got {self.supervision!r}")
         if self.depth_loss not in MDE_DEPTH_LOSSES:
@@ -126,7 +137,7 @@ DEFAULT_PRIOR_DEPTH_M = 10.0  # initial prediction without ground truth (a typic
 JITTER = (0.2, 0.2, 0.2, 0.1)
 # config fields that may change between a run and its resumption (epochs too, but only with a
 # constant learning rate: the one-cycle and step schedules are laid out over the epoch count)
-RESUMABLE_FIELDS = ("device", "workers")
+RESUMABLE_FIELDS = ("device", "workers", "cudnn_benchmark")
 
 
 # --- augmentation ----------------------------------------------------------------------
@@ -293,6 +304,8 @@ def _identity(cfg: TrainMDEConfig) -> dict:
     d = to_dict(cfg)
     for k in RESUMABLE_FIELDS:
         d.pop(k, None)
+    if cfg.amp == "off":
+        d.pop("amp", None)  # the identity of runs from before --amp existed
     if cfg.schedule == "constant":
         d.pop("epochs", None)
     return d
@@ -391,21 +404,28 @@ def _check_supervision(ds, cfg: TrainMDEConfig, what: str) -> None:
                            "--supervision stereo needs rectified stereo pairs (use --supervision depth)")
 
 
-def fit_mde(train_ds, val_ds, cfg: TrainMDEConfig, *, quiet: bool = False) -> dict:
-    """Train (or resume) on ``train_ds``; writes the checkpoint folder ``cfg.out``; returns a summary."""
+def fit_mde(train_ds, val_ds, cfg: TrainMDEConfig, *, quiet: bool = False,
+            dist: distributed.Dist | None = None) -> dict:
+    """Train (or resume) on ``train_ds``; writes the checkpoint folder ``cfg.out``; returns a summary.
+
+    ``dist`` (under torchrun): the ranks share each batch (DDP), rank 0 validates and writes.
+    """
     import torch
 
     from dsdtool.models.losses import SSIM
     from dsdtool.models.monodepth2 import CONFIG_FILE, Monodepth2
+    from dsdtool.parallel import Parallel, TrainRuntime
 
-    device = torch.device(cfg.device)
+    dist = dist or distributed.Dist()
+    device = torch.device(distributed.rank_device(cfg.device, dist))
     if device.type == "cuda" and not torch.cuda.is_available():
         raise ConfigError(f"--device {cfg.device}: CUDA is not available on this machine; use --device cpu")
     if len(train_ds) == 0:
         raise DatasetError(f"{cfg.data.root}: the training split {cfg.data.split!r} is empty")
     _check_supervision(train_ds, cfg, "training")
     out = Path(cfg.out)
-    out.mkdir(parents=True, exist_ok=True)
+    if dist.is_main:
+        out.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(cfg.seed)
     indices = _train_indices(len(train_ds), cfg)
     rows = _TrainRows(train_ds, indices, cfg, augment=cfg.augment)
@@ -413,26 +433,33 @@ def fit_mde(train_ds, val_ds, cfg: TrainMDEConfig, *, quiet: bool = False) -> di
     net = Monodepth2(cfg.num_layers, scales=range(cfg.scales))
     init_depth_prior(net, _median_depth(train_ds, indices, cfg), cfg.min_depth, cfg.max_depth)
     net.to(device)
+    par = Parallel(str(device), TrainRuntime(cfg.amp, cfg.cudnn_benchmark), dist)
+    net_w = par.wrap(net, find_unused=True)  # the encoder's classifier head is never used
     opt = torch.optim.Adam(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     sched = _make_scheduler(opt, cfg, steps_per_epoch)
     state_path = out / STATE_FILE
     start_epoch, history = _resume(state_path, cfg, net, opt, sched, device)
-    write_config(cfg, out)
+    if dist.is_main:
+        write_config(cfg, out)
     ssim = SSIM().to(device)
     t_start = time.perf_counter()
-    for epoch in range(start_epoch, cfg.epochs):
-        t0 = time.perf_counter()
-        losses = _train_epoch(net, rows, opt, sched, ssim, cfg, epoch, device, quiet)
-        if cfg.schedule == "step":
-            sched.step()
-        entry = {"epoch": epoch + 1, "loss": float(np.mean(losses)) if losses else math.nan,
-                 "seconds": time.perf_counter() - t0, "lr": opt.param_groups[0]["lr"]}
-        if val_ds is not None and len(val_ds):
-            entry["val"] = validate(net, val_ds, cfg, device=device)
-        history.append(entry)
-        log.info("epoch %d: loss %.4f%s", epoch + 1, entry["loss"],
-                 f", val abs_rel {entry['val'].get('abs_rel', math.nan):.4f} (median-scaled {entry['val'].get('abs_rel_median', math.nan):.4f})" if entry.get("val") else "")
-        _save_epoch(out, state_path, cfg, net, opt, sched, epoch, history)
+    with par.backend_flags():
+        for epoch in range(start_epoch, cfg.epochs):
+            t0 = time.perf_counter()
+            losses = _train_epoch(net_w, rows, opt, sched, ssim, cfg, epoch, device, quiet or not dist.is_main, par)
+            if cfg.schedule == "step":
+                sched.step()
+            entry = {"epoch": epoch + 1, "loss": float(np.mean(losses)) if losses else math.nan,
+                     "seconds": time.perf_counter() - t0, "lr": opt.param_groups[0]["lr"]}
+            if dist.is_main:  # the others go on to the next epoch and wait for rank 0 in its first step
+                if val_ds is not None and len(val_ds):
+                    entry["val"] = validate(net, val_ds, cfg, device=device)
+                log.info("epoch %d: loss %.4f%s", epoch + 1, entry["loss"],
+                         f", val abs_rel {entry['val'].get('abs_rel', math.nan):.4f} (median-scaled {entry['val'].get('abs_rel_median', math.nan):.4f})" if entry.get("val") else "")
+                _save_epoch(out, state_path, cfg, net, opt, sched, epoch, history + [entry])
+            history.append(entry)
+    par.release()
+    distributed.barrier()  # rank 0's last save is done before anyone reads the summary
     summary = json.loads((out / CONFIG_FILE).read_text()) if (out / CONFIG_FILE).is_file() else {}
     summary["seconds_this_run"] = time.perf_counter() - t_start
     return summary
@@ -468,17 +495,33 @@ def _resume(state_path: Path, cfg: TrainMDEConfig, net: Monodepth2, opt, sched, 
     return start_epoch, history
 
 
+def _loader(rows: _TrainRows, cfg: TrainMDEConfig, gen, par: Parallel | None):
+    """The epoch's DataLoader: one process's shuffled drop_last batches, or this rank's slices of them."""
+    import torch
+
+    from dsdtool.parallel import RankBatches
+
+    pin = par.loader_kwargs if par is not None else {}
+    if par is not None and par.active:
+        sampler = RankBatches(len(rows), cfg.batch_size, par.dist.rank, par.dist.world_size, gen)
+        return torch.utils.data.DataLoader(rows, batch_sampler=sampler, num_workers=cfg.workers, generator=gen, **pin)
+    return torch.utils.data.DataLoader(rows, batch_size=cfg.batch_size, shuffle=True, drop_last=len(rows) >= cfg.batch_size,
+                                       num_workers=cfg.workers, generator=gen, **pin)
+
+
 def _train_epoch(net: Monodepth2, rows: _TrainRows, opt, sched, ssim, cfg: TrainMDEConfig, epoch: int, device,
-                 quiet: bool) -> list[float]:
-    """One pass over ``rows`` (shuffled and cropped from seeds of (cfg.seed, epoch)); the batch losses."""
+                 quiet: bool, par: Parallel | None = None) -> list[float]:
+    """One pass over ``rows`` (shuffled and cropped from seeds of (cfg.seed, epoch)); the batch losses.
+
+    ``par`` under torchrun: this rank's slice of each global batch, the loss averaged over ranks.
+    """
     import torch
 
     rows.epoch = epoch
     gen = torch.Generator()
     gen.manual_seed(cfg.seed * 1000003 + epoch)
     crop_rng = np.random.default_rng([cfg.seed, epoch, 17])
-    loader = torch.utils.data.DataLoader(rows, batch_size=cfg.batch_size, shuffle=True, drop_last=len(rows) >= cfg.batch_size,
-                                         num_workers=cfg.workers, generator=gen)
+    loader = _loader(rows, cfg, gen, par)
     use_stereo = cfg.supervision == "stereo"
     net.train()
     losses = []
@@ -489,17 +532,22 @@ def _train_epoch(net: Monodepth2, rows: _TrainRows, opt, sched, ssim, cfg: Train
                 x0 = int(crop_rng.integers(0, cfg.width - cfg.crop_width + 1))
                 batch = {k: (v[..., x0:x0 + cfg.crop_width] if torch.is_tensor(v) and v.ndim == 4 else v)
                          for k, v in batch.items()}
-            batch = {k: (v.to(device) if torch.is_tensor(v) else v) for k, v in batch.items()}
-            outputs = net(batch["color_aug"])
-            loss = _stereo_loss(outputs, batch, cfg, ssim) if use_stereo else _depth_loss(outputs, batch, cfg)
-            if not torch.isfinite(loss):
-                raise ConfigError(f"train-mde: the loss became {loss.item()} at epoch {epoch + 1}; lower --lr")
+            batch = {k: (v.to(device, non_blocking=True) if torch.is_tensor(v) else v) for k, v in batch.items()}
+            with par.autocast() if par is not None else contextlib.nullcontext():
+                outputs = {k: v.float() for k, v in net(batch["color_aug"]).items()}
+                loss = _stereo_loss(outputs, batch, cfg, ssim) if use_stereo else _depth_loss(outputs, batch, cfg)
+            value = par.mean({"loss": loss.item()})["loss"] if par is not None else loss.item()
+            if not math.isfinite(value):
+                raise ConfigError(f"train-mde: the loss became {value} at epoch {epoch + 1}; lower --lr")
             opt.zero_grad(set_to_none=True)
-            loss.backward()
-            opt.step()
+            if par is not None:
+                par.step(loss, opt)
+            else:
+                loss.backward()
+                opt.step()
             if cfg.schedule == "onecycle":
                 sched.step()
-            losses.append(loss.item())
+            losses.append(value)
             b.advance(1, info=f"loss {np.mean(losses[-20:]):.4f}")
     return losses
 
@@ -526,7 +574,13 @@ def _save_epoch(out: Path, state_path: Path, cfg: TrainMDEConfig, net: Monodepth
 
 
 def train_mde(cfg: TrainMDEConfig, *, quiet: bool = False) -> dict:
-    """Run ``dsdtool train-mde``: open the splits, train, write the checkpoint folder."""
-    train_ds = cfg.data.open()
-    val_ds = cfg.data.with_split(cfg.val_split).open() if cfg.val_split else None
-    return fit_mde(train_ds, val_ds, cfg, quiet=quiet)
+    """Run ``dsdtool train-mde``: open the splits, train, write the checkpoint folder (DDP under torchrun)."""
+    from dsdtool.parallel import check_global_batch
+
+    require_device(cfg.device)
+    if distributed.context().active:
+        check_global_batch(cfg.batch_size, distributed.context())
+    with distributed.session(cfg.device) as dist:
+        train_ds = cfg.data.open()
+        val_ds = cfg.data.with_split(cfg.val_split).open() if cfg.val_split else None
+        return fit_mde(train_ds, val_ds, cfg, quiet=quiet, dist=dist)
