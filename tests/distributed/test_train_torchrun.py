@@ -162,7 +162,7 @@ def test_killed_torchrun_fit_resumes(cache, tmp_path):
     ckpt = tmp_path / "k" / "checkpoint.pt"
     proc = subprocess.Popen(two(*args, "--out", tmp_path / "k"), env=ENV, stdout=subprocess.DEVNULL,
                             stderr=subprocess.DEVNULL)
-    deadline = time.monotonic() + 120
+    deadline = time.monotonic() + 600  # a loaded 2-core box can take minutes to start 2 ranks
     while not ckpt.exists() and proc.poll() is None and time.monotonic() < deadline:
         time.sleep(0.05)
     killed = proc.poll() is None
