@@ -28,10 +28,12 @@ from dsdtool.devices import AMP_CHOICES, check_device
 ROOT = {"quiet": False, "debug": False}
 
 DEVICE_HELP = "cpu, cuda or cuda:K (under torchrun a bare cuda is each rank's cuda:LOCAL_RANK)."
-AMP_HELP = "Autocast compute dtype: off, bf16 (CPU or CUDA) or fp16 (CUDA); what is stored keeps its dtype."
+AMP_HELP = ("Mixed precision (autocast): off, bf16 (CPU or CUDA) or fp16 (CUDA; training adds a GradScaler); "
+            "what is stored keeps its dtype (float16 cache, float32 checkpoints, float64 scores).")
 CUDNN_HELP = "CUDA: let cuDNN time its convolution kernels and keep the fastest (fixed input sizes)."
 SEED_HELP = "Random seed."
 BATCH_HELP = "Samples per batch."
+TRAIN_BATCH_HELP = "Samples per batch; under torchrun the GLOBAL batch, split evenly among the processes."
 WORKERS_HELP = "Decoding worker processes."
 OPTION_HELP = "Loader option KEY=VALUE (repeatable), e.g. -o gt=velodyne."
 VAL_CACHE_HELP = "ID validation cache: scored after fitting; its 95 %-TPR thresholds go to thresholds.json."
@@ -90,7 +92,7 @@ def choice(name: str, values) -> type[enum.Enum]:
     return enum.Enum(name, {str(v): str(v) for v in values}, type=str)
 
 
-Amp = choice("Amp", AMP_CHOICES)  # --amp of extract, score and baselines score
+Amp = choice("Amp", AMP_CHOICES)  # --amp of every command that computes
 
 
 @dataclasses.dataclass(frozen=True)
