@@ -256,6 +256,7 @@ class _CheapMDE:
 
     def __init__(self, mde):
         self.height, self.width, self.shapes = mde.height, mde.width, mde.layer_shapes()
+        self.device = mde.device
 
     def features(self, x):
         b = x.shape[0]
