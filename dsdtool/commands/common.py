@@ -19,15 +19,21 @@ from typing import Annotated
 
 import typer
 
+from dsdtool import distributed
 from dsdtool.configio import parse_value
 from dsdtool.detectors import base as registry
+from dsdtool.devices import AMP_CHOICES, check_device
 
 # Set by the root callback (dsdtool.cli.root) on every invocation: the CLI's per-process state.
 ROOT = {"quiet": False, "debug": False}
 
-DEVICE_HELP = "cpu or cuda."
+DEVICE_HELP = "cpu, cuda or cuda:K (under torchrun a bare cuda is each rank's cuda:LOCAL_RANK)."
+AMP_HELP = ("Mixed precision (autocast): off, bf16 (CPU or CUDA) or fp16 (CUDA; training adds a GradScaler); "
+            "what is stored keeps its dtype (float16 cache, float32 checkpoints, float64 scores).")
+CUDNN_HELP = "CUDA: let cuDNN time its convolution kernels and keep the fastest (fixed input sizes)."
 SEED_HELP = "Random seed."
 BATCH_HELP = "Samples per batch."
+TRAIN_BATCH_HELP = "Samples per batch; under torchrun the GLOBAL batch, split evenly among the processes."
 WORKERS_HELP = "Decoding worker processes."
 OPTION_HELP = "Loader option KEY=VALUE (repeatable), e.g. -o gt=velodyne."
 VAL_CACHE_HELP = "ID validation cache: scored after fitting; its 95 %-TPR thresholds go to thresholds.json."
@@ -86,6 +92,9 @@ def choice(name: str, values) -> type[enum.Enum]:
     return enum.Enum(name, {str(v): str(v) for v in values}, type=str)
 
 
+Amp = choice("Amp", AMP_CHOICES)  # --amp of every command that computes
+
+
 @dataclasses.dataclass(frozen=True)
 class Given:
     """A value the user gave that may itself be None (``--crop none``): kept by :func:`given`."""
@@ -103,8 +112,15 @@ def given(**values) -> dict:
 
 
 def build(cls: type, **values):
-    """``cls(**values)`` without the options left out: their defaults are the config's."""
-    return cls(**given(**values))
+    """``cls(**values)`` without the options left out: their defaults are the config's.
+
+    A ``device`` is checked first, for every command alike: ``--device cuda`` on a machine
+    without CUDA is a usage error (exit 2, naming the fix) before any slow step.
+    """
+    values = given(**values)
+    if "device" in values:
+        check_device(values["device"])
+    return cls(**values)
 
 
 def split_items(values) -> list[str]:
@@ -123,8 +139,16 @@ def paths_or_none(values) -> tuple[Path, ...] | None:
     return None if values is None else tuple(Path(p) for p in split_items(values))
 
 
+def echo_main(text: str) -> None:
+    """``typer.echo(text)`` on rank 0 only: under torchrun one line for the job, not one per rank."""
+    if distributed.context().is_main:
+        typer.echo(text)
+
+
 def echo_score(summary: dict) -> None:
-    """The lines `score` and `baselines score` print for a run_score summary."""
+    """The lines `score` and `baselines score` print for a run_score summary (rank 0 only)."""
+    if not distributed.context().is_main:
+        return
     variants = ", ".join(f"{v} {m:.4g}" for v, m in summary["variants"].items())
     typer.echo(f"scored {summary['n']} samples with {summary['detector']} in {summary['seconds']:.2f} s "
                f"({summary['images_per_s']} images/s); mean score: {variants}; appended to {summary['out']}")

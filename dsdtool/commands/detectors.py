@@ -13,7 +13,9 @@ from typing import Annotated
 import typer
 
 from dsdtool.commands.common import (
+    AMP_HELP,
     BATCH_HELP,
+    CUDNN_HELP,
     DEVICE_HELP,
     RESTART_HELP,
     SEED_HELP,
@@ -21,10 +23,12 @@ from dsdtool.commands.common import (
     THRESHOLD_SPLIT_HELP,
     TPR_HELP,
     VAL_CACHE_HELP,
+    Amp,
     Opt,
     Quiet,
     build,
     detector_names,
+    echo_main,
     echo_score,
     opt,
     quiet,
@@ -40,6 +44,8 @@ from dsdtool.scoring import ScoreConfig, run_score
 app = typer.Typer()  # train-i2i and score: top-level commands
 
 I2I = "i2i"
+SPLIT_LAYERS_HELP = ("Under torchrun: each process trains whole layers (rank r: layers r, r+N, ...; no DDP) "
+                     "instead of all processes sharing each layer's batches.")
 
 
 @app.command("train-i2i")
@@ -55,17 +61,25 @@ def train_i2i_command(
     restart: Annotated[bool | None, opt(TrainI2IConfig, "restart", "--restart", help=RESTART_HELP)] = None,
     device: Annotated[str | None, opt(TrainI2IConfig, "device", "--device", help=DEVICE_HELP)] = None,
     seed: Annotated[int | None, opt(TrainI2IConfig, "seed", "--seed", help=SEED_HELP)] = None,
+    amp: Annotated[Amp | None, opt(TrainI2IConfig, "amp", "--amp", help=AMP_HELP)] = None,
+    cudnn_benchmark: Annotated[bool | None, opt(TrainI2IConfig, "cudnn_benchmark", "--cudnn-benchmark", help=CUDNN_HELP)] = None,
+    split_layers: Annotated[bool | None, opt(TrainI2IConfig, "split_layers", "--split-layers", help=SPLIT_LAYERS_HELP)] = None,
     quiet_: Quiet = False,
     **flags,
 ):
-    """Fit one pix2pix image-to-image translator per chosen layer from a cache."""
+    """Fit one pix2pix image-to-image translator per chosen layer from a cache.
+
+    Under torchrun (`torchrun --nproc-per-node N -m dsdtool train-i2i ...`) the processes share
+    each layer's training (DDP; --batch-size is the global batch) and rank 0 writes --out.
+    """
     i2i = I2IConfig.from_options({**parse_opt_pairs(opt_), **detector_options(I2I, flags, "fit", (I2I,))})
     cfg = build(TrainI2IConfig, cache=cache, out=out, layers=None if layer is None else parse_layers(layer), i2i=i2i,
-                val_cache=val_cache, init_from=init_from, tpr=tpr, device=device, seed=seed, restart=restart)
+                val_cache=val_cache, init_from=init_from, tpr=tpr, device=device, seed=seed, restart=restart,
+                amp=amp, cudnn_benchmark=cudnn_benchmark, split_layers=split_layers)
     for r in train_i2i(cfg, quiet=quiet(quiet_)):
         last = r.get("last_epoch", {})
         extra = f"; thresholds {r['thresholds']}" if "thresholds" in r else ""
-        typer.echo(f"{r['layer']}: {r['folder']} (L1_disp {last.get('L1_disp', float('nan')):.4f} in the last epoch){extra}")
+        echo_main(f"{r['layer']}: {r['folder']} (L1_disp {last.get('L1_disp', float('nan')):.4f} in the last epoch){extra}")
 
 
 @app.command("score")
@@ -84,6 +98,8 @@ def score(
     tpr: Annotated[float | None, opt(ScoreConfig, "tpr", "--tpr", help=TPR_HELP)] = None,
     opt_: Opt = None,
     device: Annotated[str | None, opt(ScoreConfig, "device", "--device", help=DEVICE_HELP)] = None,
+    amp: Annotated[Amp | None, opt(ScoreConfig, "amp", "--amp", help=AMP_HELP)] = None,
+    cudnn_benchmark: Annotated[bool | None, opt(ScoreConfig, "cudnn_benchmark", "--cudnn-benchmark", help=CUDNN_HELP)] = None,
     batch_size: Annotated[int | None, opt(ScoreConfig, "batch_size", "--batch-size", help=BATCH_HELP)] = None,
     seed: Annotated[int | None, opt(ScoreConfig, "seed", "--seed", help=SEED_HELP)] = None,
     quiet_: Quiet = False,
@@ -95,5 +111,6 @@ def score(
     cfg = build(ScoreConfig, cache=cache, detector=detector, model=model, out=out, maps=maps, maps_png=maps_png,
                 maps_vmax=maps_vmax, threshold_from=threshold_from, tpr=tpr,
                 threshold_split=parse_split_ref(threshold_split, "--threshold-split"),
-                options=options, device=device, batch_size=batch_size, seed=seed)
+                options=options, device=device, batch_size=batch_size, seed=seed, amp=amp,
+                cudnn_benchmark=cudnn_benchmark)
     echo_score(run_score(cfg, quiet=quiet(quiet_)))

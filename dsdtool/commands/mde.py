@@ -9,14 +9,19 @@ import typer
 
 from dsdtool.cache import LAYER_DTYPES
 from dsdtool.commands.common import (
+    AMP_HELP,
     BATCH_HELP,
+    CUDNN_HELP,
     DEVICE_HELP,
     SEED_HELP,
+    TRAIN_BATCH_HELP,
     WORKERS_HELP,
+    Amp,
     DatasetOption,
     Quiet,
     build,
     choice,
+    echo_main,
     opt,
     quiet,
 )
@@ -63,23 +68,29 @@ def train_mde_command(
     out: Annotated[Path | None, opt(TrainMDEConfig, "out", "--out", help="Checkpoint folder.")] = None,
     device: Annotated[str | None, opt(TrainMDEConfig, "device", "--device", help=DEVICE_HELP)] = None,
     seed: Annotated[int | None, opt(TrainMDEConfig, "seed", "--seed", help=SEED_HELP)] = None,
-    batch_size: Annotated[int | None, opt(TrainMDEConfig, "batch_size", "--batch-size", help=BATCH_HELP)] = None,
+    batch_size: Annotated[int | None, opt(TrainMDEConfig, "batch_size", "--batch-size", help=TRAIN_BATCH_HELP)] = None,
     workers: Annotated[int | None, opt(TrainMDEConfig, "workers", "--workers", help=WORKERS_HELP)] = None,
+    amp: Annotated[Amp | None, opt(TrainMDEConfig, "amp", "--amp", help=AMP_HELP)] = None,
+    cudnn_benchmark: Annotated[bool | None, opt(TrainMDEConfig, "cudnn_benchmark", "--cudnn-benchmark", help=CUDNN_HELP)] = None,
     quiet_: Quiet = False,
 ):
-    """Train the Monodepth2-architecture depth network (ResNet-18 encoder)."""
+    """Train the Monodepth2-architecture depth network (ResNet-18 encoder).
+
+    Under torchrun (`torchrun --nproc-per-node N -m dsdtool train-mde ...`) the processes share
+    every batch (DDP; --batch-size is the global batch) and rank 0 writes --out.
+    """
     cfg = build(TrainMDEConfig, data=DatasetRef.parse(dataset, root, split, option or []), out=out,
                 val_split=val_split, supervision=supervision, depth_loss=depth_loss, epochs=epochs, lr=lr,
                 schedule=schedule, warmup=warmup, crop_width=crop_width, height=height, width=width,
                 batch_size=batch_size, num_layers=num_layers, augment=augment, max_samples=max_samples,
-                device=device, seed=seed, workers=workers)
+                device=device, seed=seed, workers=workers, amp=amp, cudnn_benchmark=cudnn_benchmark)
     summary = train_mde(cfg, quiet=quiet(quiet_))
     last = summary["history"][-1] if summary.get("history") else {}
     val = last.get("val") or {}
     msg = f"{cfg.out}: {summary.get('epochs_done', 0)} epochs"
     if val:
         msg += f", val abs_rel {val['abs_rel']:.4f} (median-scaled {val['abs_rel_median']:.4f}) on {val['n']} images"
-    typer.echo(msg)
+    echo_main(msg)
 
 
 @app.command("extract")
@@ -93,6 +104,9 @@ def extract_command(
     shard: Annotated[str | None, opt(ExtractConfig, "shard", "--shard", help="K/N: process shard K of N (merged when all are done).")] = None,
     merge: Annotated[bool | None, opt(ExtractConfig, "merge", "--merge", help="Join finished --shard files into the one cache.")] = None,
     overwrite: Annotated[bool | None, opt(ExtractConfig, "overwrite", "--overwrite", help="Replace an existing cache made with other settings.")] = None,
+    compression: Annotated[str | None, opt(ExtractConfig, "compression", "--compression", help="HDF5 filter of the cache: none, lzf or gzip[:LEVEL] (0..9; a resume keeps the file's).")] = None,
+    amp: Annotated[Amp | None, opt(ExtractConfig, "amp", "--amp", help=AMP_HELP)] = None,
+    cudnn_benchmark: Annotated[bool | None, opt(ExtractConfig, "cudnn_benchmark", "--cudnn-benchmark", help=CUDNN_HELP)] = None,
     option: DatasetOption = None,
     out: Annotated[Path | None, opt(ExtractConfig, "out", "--out", help="Cache folder (writes OUT/DATASET/SPLIT.h5).")] = None,
     device: Annotated[str | None, opt(ExtractConfig, "device", "--device", help=DEVICE_HELP)] = None,
@@ -100,9 +114,13 @@ def extract_command(
     workers: Annotated[int | None, opt(ExtractConfig, "workers", "--workers", help=WORKERS_HELP)] = None,
     quiet_: Quiet = False,
 ):
-    """Run the depth network over a split and cache X0..X4 and the disparity to HDF5."""
+    """Run the depth network over a split and cache X0..X4 and the disparity to HDF5.
+
+    Under torchrun (`torchrun --nproc-per-node N -m dsdtool extract ...`) each rank extracts
+    its share of the samples and rank 0 merges them into the one cache (docs/scale_out.md).
+    """
     cfg = build(ExtractConfig, data=DatasetRef.parse(dataset, root, split, option or []), mde=mde, out=out,
                 layers=None if layers is None else parse_extract_layers(layers), dtype=dtype,
                 batch_size=batch_size, workers=workers, device=device, shard=parse_shard(shard), merge=merge,
-                overwrite=overwrite)
-    typer.echo(str(extract(cfg, quiet=quiet(quiet_))))
+                overwrite=overwrite, compression=compression, amp=amp, cudnn_benchmark=cudnn_benchmark)
+    echo_main(str(extract(cfg, quiet=quiet(quiet_))))
