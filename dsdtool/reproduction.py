@@ -222,20 +222,20 @@ def depth_table(runs: list[Path]) -> str:
 
 
 def stage_table(runs: list[Path]) -> str:
-    rows = {}
-    for run in runs:
+    rows: dict[str, list[float]] = {}
+    for i, run in enumerate(runs):
         for marker in sorted((run / "stages").glob("*.json")):
             rec = json.loads(marker.read_text())
-            rows.setdefault(marker.stem, []).append(float(rec.get("seconds", np.nan)))
+            rows.setdefault(marker.stem, [np.nan] * len(runs))[i] = float(rec.get("seconds", np.nan))
     head = [s for s in ("data", "mde", "calibrate", "tests", "corrupt", "extract", "depth", "i2i") if s in rows]
     tail = [s for s in ("score", "report") if s in rows]
     order = head + sorted(s for s in rows if s not in head and s not in tail) + tail
     lines = ["| stage | " + " | ".join(r.name for r in runs) + " |", "| --- |" + " ---: |" * len(runs)]
     totals = np.zeros(len(runs))
     for stage in order:
-        vals = rows[stage] + [np.nan] * (len(runs) - len(rows[stage]))
+        vals = rows[stage]
         totals += np.nan_to_num(vals)
-        lines.append(f"| {stage} | " + " | ".join(f"{v:.0f}" for v in vals) + " |")
+        lines.append(f"| {stage} | " + " | ".join("–" if np.isnan(v) else f"{v:.0f}" for v in vals) + " |")
     lines.append("| **total** | " + " | ".join(f"**{t:.0f}** ({t / 60:.1f} min)" for t in totals) + " |")
     return "\n".join(lines)
 
