@@ -178,7 +178,7 @@ def test_demo_stage_list():
                                         "score", "uncertainty", "report"]
     by_name = {s.name: s for s in stages}
     assert by_name["score"].reads == ("baseline_vae", "i2i", "baseline_lr")  # in the order asked
-    assert by_name["baseline_lr"].options == {"detector": "lr", "preset": get_detector("lr").presets["tiny"]}
+    assert by_name["baseline_lr"].options == {"detector": "lr", "preset": get_detector("lr").presets["tiny"], "seed": 0}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -203,7 +203,7 @@ def test_a_registered_detector_brings_its_own_preset(tmp_path, monkeypatch):
     cfg = DemoConfig(out=tmp_path, size="tiny", detectors=("i2i", "toy"))
     stages = {s.name: s for s in demo_stages(cfg)}
     toy = stages["baseline_toy"]
-    assert toy.options == {"detector": "toy", "preset": {"epochs": 1, "width": 4}}
+    assert toy.options == {"detector": "toy", "preset": {"epochs": 1, "width": 4}, "seed": 0}
     assert toy.reads == "extract" and toy.outputs == (tmp_path / "models" / "toy",)
     assert stages["score"].reads == ("i2i", "baseline_toy")
     # its stage fits it with those options
@@ -247,7 +247,8 @@ def test_reproduction_report_from_finished_runs(demo_run, tmp_path):
     assert "| X3 | **36.01** | **13.34** | **93.90** | **94.65** | **92.13** |" in text  # seed 000, DDAD
     assert "Per layer (i2i, mean aggregate): ID kitti:test_clear, OOD kitti:test_domain" in text
     assert " ± " in text and "n/a" in text  # mean ± std cells; the illegible published row
-    assert set(facts) == {f"kitti:test_{c}" for c in ("fog", "night", "rain", "domain")}
+    assert set(facts) == {f"kitti:test_{c}" for c in ("fog", "night", "rain", "domain")} | {"intervals"}
+    assert facts["intervals"]["cells"] >= 0 and "Seed-to-seed spread against the intervals" in text
     assert facts["kitti:test_fog"]["best_layer_auroc"] in {f"X{i}" for i in range(5)}
     # a doc without the markers is refused with a one-line error, and left as it was
     bad = tmp_path / "bad.md"
