@@ -5,6 +5,8 @@ of them is a no-op."""
 
 from __future__ import annotations
 
+import contextlib
+
 from dsdtool.errors import ConfigError
 
 
@@ -44,6 +46,23 @@ def setup_backends(device, cudnn_benchmark: bool = False) -> None:
         import torch
 
         torch.backends.cudnn.benchmark = True
+
+
+@contextlib.contextmanager
+def cudnn_benchmark(device, enabled: bool = False):
+    """``torch.backends.cudnn.benchmark`` on for the block of a CUDA run that asks for it (restored
+    after); nothing on CPU. :func:`setup_backends` is the same for the rest of a command."""
+    if not (enabled and is_cuda(device)):
+        yield
+        return
+    import torch
+
+    was = torch.backends.cudnn.benchmark
+    torch.backends.cudnn.benchmark = True
+    try:
+        yield
+    finally:
+        torch.backends.cudnn.benchmark = was
 
 
 def pin_memory(device) -> bool:
@@ -90,7 +109,6 @@ def autocast(device, amp: str = "off"):
     Only the compute dtype changes: what the commands store (the float16 cache, float32
     checkpoints and scores) does not.
     """
-    import contextlib
 
     import torch
 

@@ -16,13 +16,20 @@ gradient, the loss and the BatchNorm statistics of one process at the same globa
 
 from __future__ import annotations
 
-import contextlib
 import inspect
 import logging
 from dataclasses import dataclass, field
 
 from dsdtool import distributed
-from dsdtool.devices import autocast, check_amp, grad_scaler
+from dsdtool.devices import (
+    autocast,
+    channels_last,
+    check_amp,
+    cudnn_benchmark,
+    grad_scaler,
+    is_cuda,
+    pin_memory,
+)
 from dsdtool.errors import ConfigError
 
 log = logging.getLogger(__name__)
@@ -75,12 +82,12 @@ class Parallel:
 
     @property
     def cuda(self) -> bool:
-        return str(self.device).startswith("cuda")
+        return is_cuda(self.device)
 
     @property
     def loader_kwargs(self) -> dict:
         """DataLoader options for the device: pinned host memory when batches go to a GPU."""
-        return {"pin_memory": True} if self.cuda else {}
+        return {"pin_memory": True} if pin_memory(self.device) else {}
 
     # --- data ------------------------------------------------------------------------------
 
@@ -120,8 +127,8 @@ class Parallel:
         """
         import torch
 
-        if self.cuda and any(isinstance(m, torch.nn.Conv2d) for m in module.modules()):
-            module.to(memory_format=torch.channels_last)  # tensor cores want NHWC; a no-op for the values
+        if any(isinstance(m, torch.nn.Conv2d) for m in module.modules()):
+            channels_last(module, self.device)  # CUDA: tensor cores want NHWC; a no-op for the values
         if not self.active:
             return module
         from torch.nn.parallel import DistributedDataParallel
@@ -194,20 +201,9 @@ class Parallel:
         td.all_reduce(t)
         return dict(zip(values, (t / self.dist.world_size).tolist(), strict=True))
 
-    @contextlib.contextmanager
     def backend_flags(self):
         """``--cudnn-benchmark`` for the block (restored after); nothing on CPU."""
-        if not (self.cuda and self.runtime.cudnn_benchmark):
-            yield
-            return
-        import torch
-
-        was = torch.backends.cudnn.benchmark
-        torch.backends.cudnn.benchmark = True
-        try:
-            yield
-        finally:
-            torch.backends.cudnn.benchmark = was
+        return cudnn_benchmark(self.device, self.runtime.cudnn_benchmark)
 
 
 class RankBatches:
