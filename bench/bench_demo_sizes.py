@@ -12,16 +12,13 @@ from __future__ import annotations
 
 import json
 import os
+import sys
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
 
-
-def _stage_seconds(folder: Path) -> dict[str, float]:
-    out = {}
-    for marker in sorted((folder / "stages").glob("*.json"), key=lambda p: p.stat().st_mtime):
-        out[marker.stem] = float(json.loads(marker.read_text()).get("seconds", 0.0))
-    return out
+from dsdtool.stages import recorded_seconds  # noqa: E402
 
 
 def _line(label: str, seconds: dict[str, float]) -> str:
@@ -45,16 +42,16 @@ def main() -> int:
     found = False
     if (runs_root / "world" / "stages").is_dir():
         found = True
-        world = _stage_seconds(runs_root / "world")
+        world = recorded_seconds(runs_root / "world")
         print(_line(f"bench world ({runs_root.name}/world, shared by the seeds)", world))
         for run in sorted(p for p in runs_root.glob("seed*") if p.is_dir()):
-            print(_line(f"bench {run.name} (detectors)", _stage_seconds(run)) + f"; {_reference(run)}")
+            print(_line(f"bench {run.name} (detectors)", recorded_seconds(run)) + f"; {_reference(run)}")
     for run in sorted(p for p in runs_root.glob("seed*") if p.is_dir()) if not found else []:
         found = True
-        print(_line(f"{runs_root.name}/{run.name}", _stage_seconds(run)) + f"; {_reference(run)}")
+        print(_line(f"{runs_root.name}/{run.name}", recorded_seconds(run)) + f"; {_reference(run)}")
     if (demo_out / "stages").is_dir():
         found = True
-        print(_line(f"demo ({demo_out.name})", _stage_seconds(demo_out)) + f"; {_reference(demo_out)}")
+        print(_line(f"demo ({demo_out.name})", recorded_seconds(demo_out)) + f"; {_reference(demo_out)}")
     if not found:
         print(f"no recorded demo run under {runs_root} or {demo_out}: run `make reproduction` (bench size, three "
               "seeds) or `make demo` first; this script only reads their stage markers")

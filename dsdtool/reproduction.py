@@ -222,11 +222,12 @@ def depth_table(runs: list[Path]) -> str:
 
 
 def stage_table(runs: list[Path]) -> str:
+    from dsdtool.stages import recorded_seconds
+
     rows: dict[str, list[float]] = {}
     for i, run in enumerate(runs):
-        for marker in sorted((run / "stages").glob("*.json")):
-            rec = json.loads(marker.read_text())
-            rows.setdefault(marker.stem, [np.nan] * len(runs))[i] = float(rec.get("seconds", np.nan))
+        for stage, seconds in recorded_seconds(run).items():
+            rows.setdefault(stage, [np.nan] * len(runs))[i] = seconds
     head = [s for s in ("data", "mde", "calibrate", "tests", "corrupt", "extract", "depth", "i2i") if s in rows]
     tail = [s for s in ("score", "report") if s in rows]
     order = head + sorted(s for s in rows if s not in head and s not in tail) + tail

@@ -135,3 +135,9 @@ def run_stages(stages: list[Stage], out: Path) -> StageRun:
         run.seconds[stage.name] = run.seconds_when_run[stage.name] = dt
         log.info("%s: %.1f s", tag, dt)
     return run
+
+
+def recorded_seconds(home) -> dict[str, float]:
+    """{stage: seconds of the run that did it} from the markers under ``home/stages``, in the order they were written."""
+    markers = sorted((Path(home) / "stages").glob("*.json"), key=lambda p: p.stat().st_mtime)
+    return {m.stem: float(json.loads(m.read_text()).get("seconds", float("nan"))) for m in markers}
