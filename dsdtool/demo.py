@@ -237,23 +237,11 @@ def _refs(d: _Demo, done: dict) -> tuple[tuple, tuple, tuple]:
     ds_name = str(FeatureCache.open(_caches(done)["train"]).attrs.get("dataset", d.fmt))
     ood_refs = tuple((ds_name, s) for s in _test_splits(done) if s != "test_clear")
     if done.get("calibrate"):  # bench: the tables take each family's middle severity
-        middle = set(_main_splits(done["calibrate"]))
+        from dsdtool.graded import table_splits
+
+        middle = set(table_splits(done["calibrate"]))
         return (ds_name, "test_clear"), ood_refs, tuple(r for r in ood_refs if r[1] in middle)
     return (ds_name, "test_clear"), ood_refs, tuple(r for r in ood_refs if not r[1].startswith("test_fog_b"))
-
-
-def _main_splits(sev: dict) -> list[str]:
-    """The split of each family's middle target (+50 %): the columns of the bench's Tables S1/S2."""
-    from dsdtool.data.synth.shifts import parse_condition
-
-    out = []
-    for fam, rec in sev["families"].items():
-        mid = rec["chosen"][len(rec["chosen"]) // 2]
-        if rec["kind"] == "synth":
-            out.append(f"test_{parse_condition(f'{fam}:{mid:g}').name}")
-        elif fam in sev["corrupt_picked"]:
-            out.append(f"test_clear_{fam}_s{mid}")
-    return out
 
 
 def _data(d: _Demo, done: dict) -> dict:

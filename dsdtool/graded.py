@@ -164,6 +164,21 @@ def corrupt_levels(severities: dict) -> dict[str, tuple[int, ...]]:
     return {fam: tuple(sorted(set(severities["families"][fam]["chosen"]))) for fam in severities["corrupt_picked"]}
 
 
+def table_splits(severities: dict, clear: str = "test_clear") -> list[str]:
+    """Each family's middle-target split (+50 %), the columns of the bench's Tables S1/S2, in family order."""
+    from dsdtool.data.corrupt import corrupted_split_name
+    from dsdtool.data.synth.shifts import parse_condition
+
+    out = []
+    for fam, rec in severities["families"].items():
+        mid = rec["chosen"][len(rec["chosen"]) // 2]
+        if rec["kind"] == "synth":
+            out.append(f"test_{parse_condition(f'{fam}:{mid:g}').name}")
+        elif fam in severities["corrupt_picked"]:
+            out.append(corrupted_split_name(clear, fam, mid))
+    return out
+
+
 def read_severities(path) -> dict:
     """A ``severities.json`` written by :func:`calibrate` (ConfigError naming the file otherwise)."""
     path = Path(path)

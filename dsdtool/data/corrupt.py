@@ -243,13 +243,18 @@ def _aligned_depth(sample, rgb: np.ndarray) -> np.ndarray | None:
     return cv2.resize(d, (W, H), interpolation=cv2.INTER_NEAREST)
 
 
+def corrupted_split_name(split: str, corruption: str, severity: int) -> str:
+    """The split name of ``split`` corrupted by ``corruption`` at level ``severity``: ``<split>_<corruption>_s<k>``."""
+    return f"{split}_{corruption}_s{severity}"
+
+
 class _Target:
     """Book-keeping of one (corruption, severity) output: manifest, done keys, split file."""
 
     def __init__(self, job: int, corruption: str, severity: int, root: Path, identity: dict, label: str):
         self.job, self.corruption, self.severity, self.root = job, corruption, severity, root
         self.identity = {**identity, "corruption": corruption, "severity": severity}
-        self.split_name = f"{label}_{corruption}_s{severity}"
+        self.split_name = corrupted_split_name(label, corruption, severity)
         self.split_file: Path | None = root / SPLITS_DIR / f"{self.split_name}.txt"
         self.manifest_path = root / MANIFEST_NAME
         self.done: set[str] = set()
