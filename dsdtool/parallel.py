@@ -163,11 +163,22 @@ class Parallel:
         """The forward pass's autocast context (null with ``--amp off``)."""
         return autocast(self.device, self.runtime.amp)
 
-    def step(self, loss, *optimizers) -> None:
-        """``loss.backward()`` then each optimizer's step; scaled by a GradScaler under fp16."""
+    def step(self, loss, *optimizers, clip_norm: float = 0.0) -> None:
+        """``loss.backward()`` then each optimizer's step; scaled by a GradScaler under fp16.
+
+        ``clip_norm`` > 0 clips the gradient norm of each optimizer's parameters (after unscaling
+        under fp16; under DDP the gradients are already averaged, so every rank clips alike).
+        """
+        import torch
+
+        def clip(o):
+            if clip_norm > 0:
+                torch.nn.utils.clip_grad_norm_([p for g in o.param_groups for p in g["params"]], clip_norm)
+
         if self.runtime.amp != "fp16":
             loss.backward()
             for o in optimizers:
+                clip(o)
                 o.step()
             return
         key = id(optimizers[0])
@@ -178,6 +189,9 @@ class Parallel:
                 scaler.load_state_dict(self._pending[len(self._scalers) - 1])
         scaler.scale(loss).backward()
         for o in optimizers:
+            if clip_norm > 0:
+                scaler.unscale_(o)
+                clip(o)
             scaler.step(o)
         scaler.update()
 

@@ -72,7 +72,10 @@ class TSConfig:
     log-sigma heads' bias to log of the student's mean error on the first training batch
     (``default``: PyTorch's init, sigma ~ 1); ``calibrate_sigma`` shifts the log-sigma biases
     after training by the loss's closed-form optimum over a constant shift on the training
-    cache (sigma times a constant: every ranking metric is unchanged).
+    cache (sigma times a constant: every ranking metric is unchanged). ``grad_clip`` > 0 clips
+    the gradient norm at each step (0: off, as the reference); the demo's raised learning rates
+    use it, because L = |e| / sigma turns one large error under a small sigma into a step that
+    diverges (measured: loss inf after 71 steps at lr 1e-3 without it, docs/detectors.md).
     """
 
     epochs: int = 20
@@ -84,9 +87,12 @@ class TSConfig:
     num_layers: int = 18
     sigma_init: str = "first_batch"
     calibrate_sigma: bool = True
+    grad_clip: float = 0.0
 
     def __post_init__(self):
         check_positive(self, "epochs", "batch_size", "lr", "step_epochs", "gamma")
+        if not self.grad_clip >= 0:
+            raise ConfigError(f"grad_clip: expected a gradient norm >= 0 (0 = off), got {self.grad_clip}")
         if self.sigma_init not in TS_SIGMA_INITS:
             raise ConfigError(f"sigma_init: expected one of {', '.join(TS_SIGMA_INITS)}, got {self.sigma_init!r}")
         if not self.scales or any(s not in (0, 1, 2, 3) for s in self.scales):
@@ -119,9 +125,12 @@ class TSDetector(Detector):
     presets: ClassVar[dict[str, dict]] = {
         "tiny": {"epochs": 1, "step_epochs": 1, "batch_size": 8},
         # a few dozen steps at size small: the learning rate (reference: 1e-4) is raised so that
-        # the student leaves the start of training (docs/demo.md, measured)
-        "small": {"epochs": 1, "step_epochs": 1, "batch_size": 8, "lr": 1e-3},
-        "bench": {"epochs": 1, "step_epochs": 1, "batch_size": 8, "lr": 1e-3},
+        # the student leaves the start of training (docs/demo.md, measured), and the gradient
+        # norm clipped so that the raised rate cannot diverge
+        "small": {"epochs": 1, "step_epochs": 1, "batch_size": 8, "lr": 1e-3, "grad_clip": 1.0},
+        # bench: lr 1e-3 for one epoch diverged (seed 2) or missed the criterion (seed 0);
+        # 3e-4 for two epochs, clipped, met it on both (docs/detectors.md, measured)
+        "bench": {"epochs": 2, "step_epochs": 2, "batch_size": 8, "lr": 3e-4, "grad_clip": 1.0},
         "paper": {},
     }
 
@@ -174,7 +183,7 @@ class TSDetector(Detector):
                     losses.append(self_teaching_loss(mu, ls, target))
                 loss = torch.stack(losses).mean()
             opt.zero_grad(set_to_none=True)
-            par.step(loss, opt)
+            par.step(loss, opt, clip_norm=c.grad_clip)
             with torch.no_grad():
                 l1 = (out[("disp", scales[0])] - F.interpolate(target, size=out[("disp", scales[0])].shape[-2:],
                                                                mode="bilinear", align_corners=False)).abs().mean()

@@ -46,3 +46,25 @@ def test_ts_maps_are_sigma(fitted, caches, tmp_path):
     m = np.load(tmp_path / "sigma" / "000003.npy")
     assert m.shape == (64, 64) and (m > 0).all()
     assert abs(m.mean(dtype=np.float64) - s[3]) <= 2e-3 * s[3]
+
+
+def test_step_clips_the_gradient_norm():
+    """Parallel.step(clip_norm=c) rescales the gradients to norm c before the optimizer step."""
+    from dsdtool.parallel import Parallel
+
+    w = torch.nn.Parameter(torch.tensor([3.0, 4.0]))
+    opt = torch.optim.SGD([w], lr=1.0)
+    Parallel().step((w * torch.tensor([30.0, 40.0])).sum(), opt, clip_norm=1.0)  # gradient (30, 40): norm 50
+    np.testing.assert_allclose(w.detach().numpy(), [3.0 - 0.6, 4.0 - 0.8], rtol=1e-6)
+    v = torch.nn.Parameter(torch.tensor([3.0, 4.0]))
+    Parallel().step((v * torch.tensor([30.0, 40.0])).sum(), torch.optim.SGD([v], lr=1.0))  # 0: no clipping
+    np.testing.assert_allclose(v.detach().numpy(), [-27.0, -36.0])
+
+
+def test_ts_grad_clip_must_be_a_norm():
+    from dsdtool.detectors.ts import TSConfig
+    from dsdtool.errors import ConfigError
+
+    assert TSConfig().grad_clip == 0.0  # the reference: no clipping
+    with pytest.raises(ConfigError, match="grad_clip"):
+        TSConfig(grad_clip=-1.0)
