@@ -338,24 +338,34 @@ def _depth(d: _Demo, done: dict) -> list[str]:
     return written
 
 
+def _fit_owned(fit, cfg, quiet: bool):
+    """``fit(cfg)``; the stage owns its folder, so a finished fit with other options left there by
+    a failed run (no stage marker) is refit, while a same-options fit still loads or resumes."""
+    from dsdtool.errors import StaleFitError
+
+    try:
+        return fit(cfg, quiet=quiet)
+    except StaleFitError:
+        log.warning("%s: a finished fit with other options (left by a failed run); refitting it", cfg.out)
+        return fit(dataclasses.replace(cfg, restart=True), quiet=quiet)
+
+
 def _fit_i2i(d: _Demo, i2i_cfg, done: dict) -> list:
     from dsdtool.detectors.fitting import TrainI2IConfig, train_i2i
-
     caches = _caches(done)
-    res = train_i2i(TrainI2IConfig(
+    cfg = TrainI2IConfig(
         cache=caches["train"], out=d.out / "models" / "i2i", layers=tuple(d.cfg.layers), i2i=i2i_cfg,
-        val_cache=caches["val"], device=d.cfg.device, seed=d.cfg.seed), quiet=d.quiet)
-    return res
+        val_cache=caches["val"], device=d.cfg.device, seed=d.cfg.seed)
+    return _fit_owned(train_i2i, cfg, d.quiet)
 
 
 def _fit_baseline(d: _Demo, name: str, det_cfg, done: dict) -> dict:
     from dsdtool.detectors.fitting import BaselineFitConfig, fit_baseline
-
     caches = _caches(done)
-    res = fit_baseline(BaselineFitConfig(
+    cfg = BaselineFitConfig(
         name=name, cache=caches["train"], out=d.out / "models" / name, detector=det_cfg,
-        val_cache=caches["val"], device=d.cfg.device, seed=d.cfg.seed), quiet=d.quiet)
-    return res
+        val_cache=caches["val"], device=d.cfg.device, seed=d.cfg.seed)
+    return _fit_owned(fit_baseline, cfg, d.quiet)
 
 
 def _score(d: _Demo, done: dict) -> dict:
@@ -528,7 +538,9 @@ def size_notice(cfg: DemoConfig, done: dict) -> str:
     sizes = (f"{p['frames']} training frames, {p['test_frames']} ID and {p['test_frames']} images per OOD split "
              f"({n_ood} OOD splits), MDE {p['mde_epochs']} epochs")
     if cfg.size in ("bench", "paper"):
-        return f"size {cfg.size}: {sizes}; intervals are bootstrap 95 % over the test images."
+        return (f"size {cfg.size}: {sizes}; intervals are bootstrap 95 % over the test images of this one run, "
+                "and another seed moves a cell by more than that: compare detectors on `make reproduction` "
+                "(three seeds; its run intervals hold both).")
     return (f"note: size {cfg.size} is a smoke run ({sizes}; detectors train a few dozen steps): its numbers "
             "check that every stage works and do not rank detectors. For rankings run "
             "`dsdtool demo --size bench` (300 + 300 images per split, graded shifts; ~30-40 min per seed on 2 cores) "

@@ -30,6 +30,10 @@ class CheckpointError(DsdError):
     """A weights file does not match the expected architecture or format."""
 
 
+class StaleFitError(CheckpointError):
+    """A model folder holds a finished fit with other options or data (``--restart`` refits it)."""
+
+
 class ScoresError(DsdError):
     """A scores file is missing columns, holds NaN, or lacks a requested split."""
 

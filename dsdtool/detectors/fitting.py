@@ -28,7 +28,7 @@ from dsdtool.detectors.base import DETECTOR_FILE, baseline_names, get_detector, 
 from dsdtool.detectors.i2i import I2IConfig
 from dsdtool.detectors.training import fingerprint, remove_checkpoint
 from dsdtool.devices import check_amp, require_device
-from dsdtool.errors import CheckpointError, ConfigError
+from dsdtool.errors import ConfigError, StaleFitError
 from dsdtool.features import LAYER_NAMES
 from dsdtool.parallel import TrainRuntime, check_global_batch
 
@@ -119,7 +119,7 @@ def fit_detector(det, train, folder: Path, *, val=None, tpr: float = 0.95, devic
     if done and not restart:
         meta = read_detector_meta(folder)
         if meta.get("fit", {}).get("fit_fingerprint") != fp:
-            raise CheckpointError(
+            raise StaleFitError(
                 f"{folder}: holds a {meta['detector']} detector fit with other options or data; pass "
                 "--restart to refit it there, or another --out"
             )
