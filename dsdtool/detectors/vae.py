@@ -121,7 +121,7 @@ class VAEDetector(Detector):
     # The demo's options per size (``dsdtool demo --size``); fields of the config, defaults otherwise.
     presets: ClassVar[dict[str, dict]] = {
         "tiny": {"epochs": 1, "image_height": 16, "image_width": 32, "hidden": 32},
-        "small": {"epochs": 8},
+        "small": {"epochs": 5},  # the 10-minute budget of `make demo` (docs/demo.md)
         "bench": {"epochs": 8},
         "paper": {},
     }
