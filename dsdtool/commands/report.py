@@ -44,7 +44,7 @@ def _variants(variant: list[str] | None):
 @app.command("tables")
 def tables(
     scores: Annotated[Path | None, opt(ReportTablesConfig, "scores", "--scores", help="A scores.csv file.")] = None,
-    runs: Annotated[list[str] | None, opt(ReportTablesConfig, "runs", "--runs", help="Scores files of runs with different seeds (mean ± std); repeat or comma-separate.")] = None,
+    runs: Annotated[list[str] | None, opt(ReportTablesConfig, "runs", "--runs", help="Scores files of runs with different seeds: mean ± std, and the run interval (where another run is expected to print); repeat or comma-separate.")] = None,
     id_: Annotated[str | None, opt(ReportTablesConfig, "id_ref", "--id", help=ID_HELP)] = None,
     ood: Annotated[list[str] | None, opt(ReportTablesConfig, "ood_refs", "--ood", help=OOD_HELP)] = None,
     out: Annotated[Path | None, opt(ReportTablesConfig, "out", "--out", help="Tables folder.")] = None,
@@ -52,7 +52,7 @@ def tables(
     aggregate: Annotated[str | None, opt(ReportTablesConfig, "aggregate", "--aggregate", help=AGGREGATE_HELP)] = None,
     convention: Annotated[Convention | None, opt(ReportTablesConfig, "convention", "--convention", help=CONVENTION_HELP)] = None,
     variant: Annotated[list[str] | None, opt(ReportTablesConfig, "variants", "--variant", help=VARIANT_HELP)] = None,
-    bootstrap: Annotated[int | None, opt(ReportTablesConfig, "bootstrap", "--bootstrap", help="Bootstrap resamples for percentile CIs (0 = none).")] = None,
+    bootstrap: Annotated[int | None, opt(ReportTablesConfig, "bootstrap", "--bootstrap", help="Bootstrap resamples for percentile CIs, per run with --runs (0 = none).")] = None,
     ci: Annotated[float | None, opt(ReportTablesConfig, "ci", "--ci", help="Coverage of the bootstrap interval.")] = None,
     seed: Annotated[int | None, opt(ReportTablesConfig, "seed", "--seed", help=SEED_HELP)] = None,
     depth: Annotated[list[str] | None, opt(ReportTablesConfig, "depth", "--depth", help="Depth-metric CSV(s) (eval depth); repeat or comma-separate.")] = None,

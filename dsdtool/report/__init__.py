@@ -1,7 +1,7 @@
 """Report tables (CSV + Markdown) and plots (PNG) from scores files and metric CSVs.
 
 ``write_tables(cfg)`` and ``write_plots(cfg)`` are what ``dsdtool report tables`` /
-``report plots`` (and the demo) call; ``dsdtool.report.tables`` owns the column names.
+``report plots`` (and the demo) call; ``dsdtool.report.columns`` owns the column names, ``dsdtool.report.runs`` the tables over runs.
 """
 
 from dsdtool.report.plots import write_plots

@@ -89,12 +89,11 @@ def ood_markdown(table: pd.DataFrame, *, title: str, label_header: str, show_var
         cells = [r.row + (f" {UNMET_MARK}" if i in unmet else "")] + ([r.variant] if show_variant else [])
         for c in OOD_COLUMNS:
             text = wrap_mark(f"{shown[c][i]:.2f}", marks[c][i])
+            if runs:
+                text += f" ± {100 * table[std_column(c)].iloc[i]:.2f}"
             if boot:
                 lo, hi = table[ci_columns(c)[0]].iloc[i], table[ci_columns(c)[1]].iloc[i]
                 text += f" [{100 * lo:.2f}, {100 * hi:.2f}]"
-            if runs:
-                sd = table[std_column(c)].iloc[i]
-                text += f" ± {100 * sd:.2f}"
             cells.append(text)
         body.append(cells)
     grid = markdown_grid(headers, body, ["l"] * (len(headers) - len(OOD_COLUMNS)) + ["r"] * len(OOD_COLUMNS))
@@ -104,11 +103,16 @@ def ood_markdown(table: pd.DataFrame, *, title: str, label_header: str, show_var
              f"{table['convention'].iloc[0]}). Best **bold**, second best <ins>underlined</ins> "
              "(↓ lower is better, ↑ higher)."]
     notes.append(f"n_id = {', '.join(map(str, n_id))}; n_ood = {', '.join(map(str, n_ood))}.")
-    if boot:
-        notes.append(f"[lo, hi]: {100 * table['ci'].iloc[0]:.0f} % percentile bootstrap interval, "
-                     f"{int(table['n_boot'].iloc[0])} resamples of ID and OOD scores apart.")
     if runs:
         notes.append(f"Mean ± sample std over {int(table['n_runs'].iloc[0])} runs.")
+    if boot and runs:
+        notes.append(f"[lo, hi]: {100 * table['ci'].iloc[0]:.0f} % run interval, where another run is "
+                     "expected to print: mean ± t * sqrt((1 + 1/n) std² + v), Student's t on the runs' "
+                     "spread, v the runs' mean bootstrap variance of their test images "
+                     f"({int(table['n_boot'].iloc[0])} resamples each; docs/report.md).")
+    elif boot:
+        notes.append(f"[lo, hi]: {100 * table['ci'].iloc[0]:.0f} % percentile bootstrap interval, "
+                     f"{int(table['n_boot'].iloc[0])} resamples of ID and OOD scores apart.")
     tail = "".join(f"\n{line}\n" for line in unmet_notes(table, unmet))
     return f"### {title}\n\n{grid}\n\n" + " ".join(notes) + "\n" + tail
 

@@ -36,9 +36,9 @@ from dsdtool.report.columns import (
     OOD_COLUMNS,
     ci_columns,
     metric_format,
-    std_column,
 )
 from dsdtool.report.markdown import metric_markdown, ood_markdown
+from dsdtool.report.runs import runs_table
 from dsdtool.report.staging import StagedFolder
 from dsdtool.scores import read_scores, select
 
@@ -92,7 +92,7 @@ class ReportTablesConfig:
     aggregate: str = "mean"
     convention: str = "dsdtool"
     variants: tuple[tuple[str, str], ...] = ()
-    bootstrap: int | None = None  # None: DEFAULT_BOOTSTRAP for one scores file, 0 with runs
+    bootstrap: int | None = None  # None: DEFAULT_BOOTSTRAP (per run with --runs)
     ci: float = 0.95
     seed: int = 0
     depth: tuple[Path, ...] = ()
@@ -103,7 +103,7 @@ class ReportTablesConfig:
     def __post_init__(self):
         check_report_common(self, "report tables")
         if self.bootstrap is None:  # resolved here, so config.json records what was used
-            object.__setattr__(self, "bootstrap", 0 if self.runs else DEFAULT_BOOTSTRAP)
+            object.__setattr__(self, "bootstrap", DEFAULT_BOOTSTRAP)
         if self.scores is not None and self.runs:
             raise ConfigError("--scores and --runs: give one scores file, or several with --runs, not both")
         if len(self.runs) == 1:
@@ -112,8 +112,6 @@ class ReportTablesConfig:
             raise ConfigError("--runs: the same file is listed twice; each run must be its own scores file")
         if self.bootstrap < 0:
             raise ConfigError(f"--bootstrap: expected a number of resamples >= 0, got {self.bootstrap}")
-        if self.bootstrap and self.runs:
-            raise ConfigError("--bootstrap and --runs: choose one kind of spread (CI of one run, or std over runs)")
         if not 0.0 < self.ci < 1.0:
             raise ConfigError(f"--ci: expected a coverage in (0, 1) such as 0.95, got {self.ci}")
         if self.scores is None and not self.runs and not (self.depth or self.stereo or self.scale or self.uncertainty):
@@ -257,8 +255,13 @@ def _cell_seed(seed: int, id_ref, ood_ref, spec: RowSpec) -> int:
 
 
 def _ood_rows_table(id_ref, ood_ref, rows: list[RowSpec], id_rows, ood_rows, counts, *,
-                    convention: str, bootstrap: int, ci: float, seed: int, source) -> pd.DataFrame:
-    """The table of ``rows`` for one pair: ROW_COLUMNS, OOD_COLUMNS (fractions), spreads."""
+                    convention: str, bootstrap: int, ci: float, seed: int, source,
+                    replicates: dict | None = None) -> pd.DataFrame:
+    """The table of ``rows`` for one pair: ROW_COLUMNS, OOD_COLUMNS (fractions), spreads.
+
+    ``replicates``, when given, receives each row's (n_boot, 5) bootstrap metrics by (detector, variant),
+    for the run interval of several runs (:func:`runs_table`).
+    """
     import pandas as pd
 
     check_both_classes(rows, counts, id_ref, ood_ref, source)
@@ -280,6 +283,8 @@ def _ood_rows_table(id_ref, ood_ref, rows: list[RowSpec], id_rows, ood_rows, cou
             boot = bootstrap_ood_metrics(sel_id["score"].to_numpy(), sel_ood["score"].to_numpy(),
                                          n_boot=bootstrap, seed=_cell_seed(seed, id_ref, ood_ref, r),
                                          convention=convention)
+            if replicates is not None:
+                replicates[(r.detector, r.variant)] = boot
             lo, hi = np.percentile(boot, [50 * (1 - ci), 50 * (1 + ci)], axis=0)
             for j, c in enumerate(OOD_COLUMNS):
                 rec[ci_columns(c)[0]], rec[ci_columns(c)[1]] = float(lo[j]), float(hi[j])
@@ -294,12 +299,13 @@ def _ood_rows_table(id_ref, ood_ref, rows: list[RowSpec], id_rows, ood_rows, cou
 
 def layer_table(df: pd.DataFrame, id_ref, ood_ref, *, aggregate: str = "mean",
                 convention: str = "dsdtool", bootstrap: int = 0, ci: float = 0.95, seed: int = 0,
-                source=None) -> pd.DataFrame | None:
+                source=None, replicates: dict | None = None) -> pd.DataFrame | None:
     """Table S1 for one (ID, OOD) pair: rows X0..X4 of detector i2i; None if no i2i scores.
 
     Args:
         df: scores rows (``read_scores``); id_ref / ood_ref: (dataset, split).
         bootstrap: resamples for percentile intervals (0 = none), at coverage ``ci``.
+        replicates: if given, filled with each row's bootstrap metrics (see ``_ood_rows_table``).
 
     Returns:
         ROW_COLUMNS + OOD_COLUMNS as fractions (+ ``*_lo``/``*_hi``, ``n_boot``, ``ci``), convention.
@@ -310,12 +316,13 @@ def layer_table(df: pd.DataFrame, id_ref, ood_ref, *, aggregate: str = "mean",
     if not rows:
         return None
     return _ood_rows_table(id_ref, ood_ref, rows, id_rows, ood_rows, counts, convention=convention,
-                           bootstrap=bootstrap, ci=ci, seed=seed, source=source)
+                           bootstrap=bootstrap, ci=ci, seed=seed, source=source, replicates=replicates)
 
 
 def method_table(df: pd.DataFrame, id_ref, ood_ref, *, layer: int = 3, aggregate: str = "mean",
                  variants: dict[str, str] | None = None, convention: str = "dsdtool",
-                 bootstrap: int = 0, ci: float = 0.95, seed: int = 0, source=None) -> pd.DataFrame:
+                 bootstrap: int = 0, ci: float = 0.95, seed: int = 0, source=None,
+                 replicates: dict | None = None) -> pd.DataFrame:
     """Table S2 for one (ID, OOD) pair: ts, lr, ssd, vae, i2i at ``layer``, then other detectors.
 
     Returns the same columns as :func:`layer_table` (fractions).
@@ -324,46 +331,7 @@ def method_table(df: pd.DataFrame, id_ref, ood_ref, *, layer: int = 3, aggregate
     pair = f"{ref_text(id_ref)} vs {ref_text(ood_ref)}"
     rows = method_rows(counts, layer, aggregate, variants, pair=pair, source=source)
     return _ood_rows_table(id_ref, ood_ref, rows, id_rows, ood_rows, counts, convention=convention,
-                           bootstrap=bootstrap, ci=ci, seed=seed, source=source)
-
-
-def runs_table(tables: list[pd.DataFrame], sources: list) -> pd.DataFrame:
-    """Mean ± sample std (ddof=1) over runs of the same table computed on each run's scores.
-
-    Args:
-        tables: one table per run (as :func:`layer_table` returns), rows in the same order.
-        sources: the run files, for error messages.
-
-    Returns:
-        ROW_COLUMNS + OOD_COLUMNS (means) + ``*_std`` + ``n_runs`` + convention.
-    """
-    import pandas as pd
-
-    key = ["id", "ood", "row", "detector", "variant"]
-    first = tables[0]
-    ref = set(map(tuple, first[key].to_numpy()))
-    for t, src in zip(tables[1:], sources[1:], strict=True):
-        got = set(map(tuple, t[key].to_numpy()))
-        if got != ref:
-            diff = sorted(ref ^ got)[0]
-            where = src if diff in ref else sources[0]
-            raise ScoresError(
-                f"{where}: run lacks table row {diff[2]} ({diff[3]}/{diff[4]}) for {diff[0]} vs {diff[1]} "
-                "that another run has; every run must score the same detectors on the same splits"
-            )
-    stacked = pd.concat(tables, ignore_index=True)
-    grouped = stacked.groupby(key, sort=False)
-    mean = grouped[list(OOD_COLUMNS)].mean()
-    std = grouped[list(OOD_COLUMNS)].std(ddof=1)
-    out = first[key + ["n_id", "n_ood"]].copy()
-    idx = pd.MultiIndex.from_frame(out[key])
-    for c in OOD_COLUMNS:
-        out[c] = mean.loc[idx, c].to_numpy()
-    for c in OOD_COLUMNS:
-        out[std_column(c)] = std.loc[idx, c].to_numpy()
-    out["n_runs"] = len(tables)
-    out["convention"] = first["convention"].iloc[0]
-    return out.reset_index(drop=True)
+                           bootstrap=bootstrap, ci=ci, seed=seed, source=source, replicates=replicates)
 
 
 # --- metric CSV tables (depth, stereo, scale) --------------------------------------------------
@@ -500,17 +468,20 @@ def _ood_tables(cfg: ReportTablesConfig, quiet: bool) -> list[tuple[str, pd.Data
     """[(pair name, layer table or None, method table)] per OOD split, fractions."""
     sources = [cfg.scores] if cfg.scores is not None else list(cfg.runs)
     variants = dict(cfg.variants)
-    per_run = []
+    per_run, reps = [], []
     for src in sources:
         df = read_scores(src)
-        pairs = []
+        pairs, run_reps = [], []
         for ood_ref in track(cfg.ood_refs, description=f"tables {Path(src).name}", quiet=quiet):
             kw = dict(convention=cfg.convention, bootstrap=cfg.bootstrap, ci=cfg.ci, seed=cfg.seed, source=src)
-            lt = layer_table(df, cfg.id_ref, ood_ref, aggregate=cfg.aggregate, **kw)
+            lrep, mrep = {}, {}
+            lt = layer_table(df, cfg.id_ref, ood_ref, aggregate=cfg.aggregate, replicates=lrep, **kw)
             mt = method_table(df, cfg.id_ref, ood_ref, layer=cfg.layer, aggregate=cfg.aggregate,
-                              variants=variants, **kw)
+                              variants=variants, replicates=mrep, **kw)
             pairs.append((pair_name(cfg.id_ref, ood_ref), lt, mt))
+            run_reps.append((lrep, mrep))
         per_run.append(pairs)
+        reps.append(run_reps)
     if len(per_run) == 1:
         return per_run[0]
     out = []
@@ -520,8 +491,10 @@ def _ood_tables(cfg: ReportTablesConfig, quiet: bool) -> list[tuple[str, pd.Data
             bad = sources[[t is None for t in lts].index(lt is not None)]
             raise ScoresError(f"{bad}: i2i scores are missing in this run but present in another; "
                               "every run must score the same detectors")
-        out.append((name, None if lt is None else runs_table(lts, sources),
-                    runs_table([run[j][2] for run in per_run], sources)))
+        lrep = [r[j][0] for r in reps] if cfg.bootstrap else None
+        mrep = [r[j][1] for r in reps] if cfg.bootstrap else None
+        out.append((name, None if lt is None else runs_table(lts, sources, lrep, cfg.ci),
+                    runs_table([run[j][2] for run in per_run], sources, mrep, cfg.ci)))
     return out
 
 

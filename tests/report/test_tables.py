@@ -7,11 +7,13 @@ import json
 import numpy as np
 import pandas as pd
 import pytest
+from scipy import stats as scipy_stats
 from sklearn.metrics import average_precision_score, roc_auc_score
 
 from dsdtool.errors import ConfigError, ScoresError
 from dsdtool.report.columns import OOD_COLUMNS, ROW_COLUMNS
 from dsdtool.report.markdown import best_marks
+from dsdtool.report.runs import prediction_interval
 from dsdtool.report.tables import (
     ReportTablesConfig,
     layer_table,
@@ -111,12 +113,18 @@ def test_no_i2i_skips_layer_table(tmp_path):
     assert f"ood_methods__{PAIR}.csv" in written and f"ood_layers__{PAIR}.csv" not in written
 
 
-def test_runs_mean_and_std(tmp_path):
+def _three_runs(tmp_path) -> list:
+    """Three scores files of the toy spec, seeds 0..2 (one per run)."""
     paths = []
     for seed in range(3):
         p = tmp_path / f"scores_seed{seed}.csv"
         scores_frame(toy_spec(seed=seed)).to_csv(p, index=False)
         paths.append(p)
+    return paths
+
+
+def test_runs_mean_and_std(tmp_path):
+    paths = _three_runs(tmp_path)
     per = [method_table(read_scores(p), ID_REF, FOG) for p in paths]
     t = runs_table(per, paths)
     for c in OOD_COLUMNS:
@@ -125,11 +133,44 @@ def test_runs_mean_and_std(tmp_path):
         np.testing.assert_allclose(t[f"{c}_std"], vals.std(0, ddof=1))
     assert (t["n_runs"] == 3).all()
     out = tmp_path / "o"
-    write_tables(ReportTablesConfig(out=out, runs=tuple(paths), id_ref=ID_REF, ood_refs=(FOG,)))
+    write_tables(ReportTablesConfig(out=out, runs=tuple(paths), id_ref=ID_REF, ood_refs=(FOG,), bootstrap=0))
     md = (out / f"ood_methods__{PAIR}.md").read_text()
-    assert " ± " in md and "over 3 runs" in md
+    assert " ± " in md and "over 3 runs" in md and "interval" not in md
     csv = pd.read_csv(out / f"ood_methods__{PAIR}.csv")
     np.testing.assert_allclose(csv["AUROC_std"], 100 * t["AUROC_std"], atol=1e-4)
+
+
+def test_runs_interval_is_the_prediction_interval_for_another_run(tmp_path):
+    """mean ± t(dof) sqrt((1 + 1/n) s² + v): s² the runs' variance, v their mean bootstrap variance."""
+    paths = _three_runs(tmp_path)
+    reps = [{} for _ in paths]
+    per = [method_table(read_scores(p), ID_REF, FOG, bootstrap=200, seed=5, replicates=r)
+           for p, r in zip(paths, reps, strict=True)]
+    t = runs_table(per, paths, reps, ci=0.9)
+    for i, (det, var) in enumerate(zip(t["detector"], t["variant"], strict=True)):
+        vals = np.stack([x[x["detector"].eq(det) & x["variant"].eq(var)][list(OOD_COLUMNS)].to_numpy()[0] for x in per])
+        v = np.mean([np.var(r[(det, var)], axis=0, ddof=1) for r in reps], axis=0)
+        between = (1 + 1 / 3) * vals.var(0, ddof=1)
+        total = between + v
+        dof = np.where(between > 0, total**2 * 2 / np.where(between > 0, between, 1) ** 2, np.inf)
+        half = scipy_stats.t.ppf(0.95, dof) * np.sqrt(total)
+        np.testing.assert_allclose([t.loc[i, f"{c}_lo"] for c in OOD_COLUMNS], np.clip(vals.mean(0) - half, 0, 1))
+        np.testing.assert_allclose([t.loc[i, f"{c}_hi"] for c in OOD_COLUMNS], np.clip(vals.mean(0) + half, 0, 1))
+    assert (t["n_boot"] == 200).all() and (t["ci"] == 0.9).all()
+    # A run drawn like the others falls inside the interval of the others at the stated rate.
+    rng = np.random.default_rng(0)
+    draws = 0.7 + 0.05 * rng.standard_normal((20000, 4))
+    lo, hi = prediction_interval(draws[:, :3].mean(1), draws[:, :3].var(1, ddof=1), np.zeros(20000), 3, 0.9)
+    assert abs(np.mean((lo <= draws[:, 3]) & (draws[:, 3] <= hi)) - 0.9) < 0.01
+    # Runs that agree keep their images' uncertainty: the interval is the normal one on v.
+    lo, hi = prediction_interval(np.array([0.8]), np.array([0.0]), np.array([0.01**2]), 3, 0.95)
+    np.testing.assert_allclose([lo[0], hi[0]], [0.8 - 1.959964 * 0.01, 0.8 + 1.959964 * 0.01], atol=1e-6)
+    out = tmp_path / "o"
+    write_tables(ReportTablesConfig(out=out, runs=tuple(paths), id_ref=ID_REF, ood_refs=(FOG,), bootstrap=50))
+    md = (out / f"ood_methods__{PAIR}.md").read_text()
+    assert "run interval" in md and " ± " in md and "] |" in md
+    csv = pd.read_csv(out / f"ood_methods__{PAIR}.csv")
+    assert (csv["AUROC_lo"] <= csv["AUROC_hi"]).all() and (csv["n_boot"] == 50).all()
 
 
 def test_runs_with_a_missing_detector_fail(tmp_path):
@@ -190,7 +231,6 @@ def test_duplicate_rows_refused(tmp_path):
 @pytest.mark.parametrize("kw, msg", [
     ({"layer": 5}, "--layer"), ({"bootstrap": -1}, "--bootstrap"), ({"ci": 1.0}, "--ci"),
     ({"convention": "odin"}, "--convention"), ({"runs": ("a.csv",), "scores": None}, "at least two"),
-    ({"bootstrap": 10, "runs": ("a.csv", "b.csv"), "scores": None}, "choose one kind"),
     ({"scores": None}, "nothing to tabulate"), ({"ood_refs": ()}, "--ood"),
 ])
 def test_config_checks(kw, msg, tmp_path):

@@ -1,4 +1,4 @@
-"""Tables carry their uncertainty by default (bootstrap intervals; off with 0; none with --runs),
+"""Tables carry their uncertainty by default (bootstrap intervals; off with 0; with --runs the run interval),
 severity plots draw the interval as a band, and rows of a model that missed its training
 criterion are marked † with the criterion and the measured value under the table."""
 
@@ -26,11 +26,11 @@ def test_bootstrap_is_on_by_default_and_zero_turns_it_off(toy_scores, tmp_path):
     assert "AUROC_lo" not in pd.read_csv(tmp_path / "b" / "ood_methods__toy-test_clear__toy-test_fog.csv").columns
 
 
-def test_runs_default_to_no_bootstrap(toy_scores, tmp_path):
+def test_runs_default_to_the_run_interval(toy_scores, tmp_path):
     other = tmp_path / "run2.csv"
     other.write_bytes(toy_scores.read_bytes())
     cfg = ReportTablesConfig(out=tmp_path / "t", runs=(toy_scores, other), id_ref=ID_REF, ood_refs=(FOG,))
-    assert cfg.bootstrap == 0
+    assert cfg.bootstrap == DEFAULT_BOOTSTRAP
 
 
 def _model(folder, detector, met, measured):
