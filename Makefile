@@ -4,18 +4,23 @@ VENV   ?= .venv
 PY     := $(VENV)/bin/python
 PIP    := $(VENV)/bin/pip
 STAMP  := $(VENV)/.installed
+DEV    := $(VENV)/.installed-dev
 OUT    ?= demo_out
 
 .PHONY: install demo test test-quick golden bench lint clean reproduction
 
 # constraints.txt pins the exact tested versions; pyproject.toml keeps loose ranges.
+# The demo needs the package only; the tests add the dev tools (pytest, pytest-xdist, ...).
 $(STAMP): pyproject.toml constraints.txt
 	$(PYTHON) -m venv $(VENV)
-	$(PIP) install -q --upgrade pip
 	# CPU build of torch from the local wheel cache first, so nothing pulls a CUDA build.
 	$(PIP) install -q -c constraints.txt torch
-	$(PIP) install -q -c constraints.txt -e ".[dev]"
+	$(PIP) install -q -c constraints.txt -e .
 	touch $(STAMP)
+
+$(DEV): $(STAMP)
+	$(PIP) install -q -c constraints.txt -e ".[dev]"
+	touch $(DEV)
 
 install: $(STAMP)
 
@@ -26,18 +31,20 @@ demo:
 	$(VENV)/bin/dsdtool demo --out $(OUT) && \
 	echo "make demo: $$(( $$(date +%s) - start )) s wall, installation included"
 
-test: $(STAMP)
-	$(PY) -m pytest tests
+# Two workers on a 2-core machine (pytest-xdist; each test module stays on one worker, so its
+# module fixtures are built once); the suite keeps every library single-threaded.
+test: $(DEV)
+	$(PY) -m pytest tests -n auto --dist loadscope
 
 # The inner loop: everything but the tests marked slow (about a minute on 2 cores).
-test-quick: $(STAMP)
-	$(PY) -m pytest tests -m "not slow"
+test-quick: $(DEV)
+	$(PY) -m pytest tests -n auto --dist loadscope -m "not slow"
 
 # Rewrite the golden AUROCs of tests/detectors after an intended change (review the diff).
-golden: $(STAMP)
+golden: $(DEV)
 	$(PY) -m pytest tests/detectors/golden/write_golden.py
 
-bench: $(STAMP)
+bench: $(DEV)
 	$(PY) bench/run_all.py
 
 # docs/reproduction.md: the bench size over seeds 0, 1, 2 sharing one world (~1.5-2 h on 2 cores;
@@ -45,7 +52,7 @@ bench: $(STAMP)
 reproduction: $(STAMP)
 	$(PY) -m dsdtool.reproduction --out repro_out --seeds 0,1,2 --size bench
 
-lint: $(STAMP)
+lint: $(DEV)
 	$(VENV)/bin/ruff check dsdtool tests bench
 
 clean:
