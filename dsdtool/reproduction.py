@@ -83,8 +83,12 @@ def run_seeds(out: Path, seeds: list[int], size: str, world: str = "driving", qu
     return runs
 
 
-def _grid(labels: list[str], cells: list[list[float | None]], stds: list[list[float]] | None = None) -> str:
-    """Markdown table of METRICS columns with best/second marks per column (on the means)."""
+def _grid(labels: list[str], cells: list[list[float | None]], stds: list[list[float]] | None = None,
+          bounds: list[list[tuple[float, float]]] | None = None) -> str:
+    """Markdown table of METRICS columns with best/second marks per column (on the means).
+
+    ``stds`` adds ``± std`` and ``bounds`` ``[lo, hi]`` (the run interval) to each cell.
+    """
     vals = np.array([[np.nan if v is None else v for v in row] for row in cells], dtype=float)
     marks = [best_marks(vals[:, j], m in LOWER_IS_BETTER) for j, m in enumerate(METRICS)]
     rows = []
@@ -95,7 +99,10 @@ def _grid(labels: list[str], cells: list[list[float | None]], stds: list[list[fl
                 row.append("n/a")
                 continue
             text = f"{vals[i, j]:.2f}" if stds is None else f"{vals[i, j]:.1f} ± {stds[i][j]:.1f}"
-            row.append(wrap_mark(text, marks[j][i]))
+            text = wrap_mark(text, marks[j][i])
+            if bounds is not None:
+                text += f" [{bounds[i][j][0]:.1f}, {bounds[i][j][1]:.1f}]"
+            row.append(text)
         rows.append(row)
     header = ["", *(f"{m}{'↓' if m in LOWER_IS_BETTER else '↑'}" for m in METRICS)]
     return markdown_grid(header, rows, ["l"] + ["r"] * len(METRICS))
@@ -121,6 +128,14 @@ def _measured(tables: Path, kind: str, id_ref: str, ood_ref: str) -> pd.DataFram
     return pd.read_csv(path)
 
 
+def _bounds(rows) -> list[list[tuple[float, float]]] | None:
+    """Each row's (lo, hi) per metric, or None when the tables carry no interval."""
+    rows = [r for _, r in rows]
+    if not rows or f"{METRICS[0]}_lo" not in rows[0]:
+        return None
+    return [[(float(r[f"{m}_lo"]), float(r[f"{m}_hi"])) for m in METRICS] for r in rows]
+
+
 def measured_tables(tables: Path, id_ref: str, ood_refs: list[str]) -> tuple[str, dict]:
     """Markdown of the measured mean ± std tables and the facts the reading refers to."""
     parts, facts = [], {}
@@ -129,9 +144,10 @@ def measured_tables(tables: Path, id_ref: str, ood_refs: list[str]) -> tuple[str
         mt = _measured(tables, "methods", id_ref, ood)
         n_runs = int(mt["n_runs"].iloc[0]) if "n_runs" in mt else 1
         stds = [[float(r.get(f"{m}_std", 0.0)) for m in METRICS] for _, r in lt.iterrows()]
-        parts.append(f"**Per layer (i2i, mean aggregate): ID {id_ref}, OOD {ood}** — mean ± std over {n_runs} seeds, "
-                     f"n_id = {int(lt['n_id'].iloc[0])}, n_ood = {int(lt['n_ood'].iloc[0])} per seed\n\n"
-                     + _grid(list(lt["row"]), [[float(r[m]) for m in METRICS] for _, r in lt.iterrows()], stds))
+        parts.append(f"**Per layer (i2i, mean aggregate): ID {id_ref}, OOD {ood}** — mean ± std [95 % run interval] "
+                     f"over {n_runs} seeds, n_id = {int(lt['n_id'].iloc[0])}, n_ood = {int(lt['n_ood'].iloc[0])} per seed\n\n"
+                     + _grid(list(lt["row"]), [[float(r[m]) for m in METRICS] for _, r in lt.iterrows()], stds,
+                             _bounds(lt.iterrows())))
         rows = []
         for det in METHOD_ORDER:
             sel = mt[(mt["detector"] == det) & ~mt["variant"].isin(["nll"])] if det == "lr" else mt[mt["detector"] == det]
@@ -143,9 +159,10 @@ def measured_tables(tables: Path, id_ref: str, ood_refs: list[str]) -> tuple[str
         if len(nll):
             rows.append(("lr (nll, no regret)", nll.iloc[0]))
         labels = [METHOD_LABEL.get(k, k) for k, _ in rows]
-        parts.append(f"**Per method: ID {id_ref}, OOD {ood}** — mean ± std over {n_runs} seeds\n\n"
+        parts.append(f"**Per method: ID {id_ref}, OOD {ood}** — mean ± std [95 % run interval] over {n_runs} seeds\n\n"
                      + _grid(labels, [[float(r[m]) for m in METRICS] for _, r in rows],
-                             [[float(r.get(f"{m}_std", 0.0)) for m in METRICS] for _, r in rows]))
+                             [[float(r.get(f"{m}_std", 0.0)) for m in METRICS] for _, r in rows],
+                             _bounds(rows)))
         seed_rows = {k: r for k, r in rows if k in METHOD_ORDER}
         base = {k: r for k, r in seed_rows.items() if k != "i2i"}
         best_base = min(base, key=lambda k: base[k]["FPR"]) if base else None
@@ -169,36 +186,78 @@ def _seed_table(run: Path, kind: str, id_ref: str, ood_ref: str) -> pd.DataFrame
     return pd.read_csv(path) if path.is_file() else None
 
 
-def interval_check(runs: list[Path], id_ref: str, ood_refs: list[str]) -> tuple[str, dict]:
-    """Does the seed-to-seed spread of each Table S2 AUROC stay within its reported interval?
+def _method_row(table: pd.DataFrame, det: str):
+    sel = table[(table["detector"] == det) & (table["variant"] != "nll")]
+    return sel.iloc[0] if len(sel) else None
 
-    Per (OOD split, method): each seed's AUROC and its own 95 % bootstrap interval (over the
-    test images); the spread is consistent when every seed's AUROC lies inside every other
-    seed's interval. Returns the Markdown table and the counts.
+
+def _run_tables(out: Path, runs: list[Path], id_ref: str, ood_refs: list[str], quiet: bool = True) -> None:
+    """``report tables --runs`` over ``runs`` into ``out`` (mean ± std and the run interval)."""
+    from dsdtool.report.tables import ReportTablesConfig, write_tables
+
+    ds = id_ref.split(":")[0]
+    write_tables(ReportTablesConfig(
+        out=out, runs=tuple(r / "scores.csv" for r in runs), id_ref=(ds, id_ref.split(":")[1]),
+        ood_refs=tuple((ds, o.split(":")[1]) for o in ood_refs), layer=3), quiet=quiet)
+
+
+def interval_check(out: Path, runs: list[Path], id_ref: str, ood_refs: list[str]) -> tuple[str, dict]:
+    """Does another seed's Table S2 AUROC fall inside the run interval of the other seeds?
+
+    Per (OOD split, method) and per seed S: the run interval of every seed but S (the prediction
+    interval for another run, ``report tables --runs``) and S's own AUROC. Held out, because the
+    interval is a claim about a run it was not computed from. Also counted: every seed inside
+    the interval of all seeds, and inside every other seed's own image-bootstrap interval (what
+    one run's table claims). Returns the Markdown table and the counts.
     """
-    lines = ["| OOD | method | AUROC per seed [95 % interval] | spread (max - min) | within every interval |",
-             "| --- | --- | --- | ---: | :---: |"]
-    n_ok = n_all = 0
+    held = {}
+    for run in runs:
+        others = [r for r in runs if r != run]
+        folder = out / "tables_heldout" / f"without_{run.name}"
+        if len(others) >= 2:
+            _run_tables(folder, others, id_ref, ood_refs)
+            held[run.name] = lambda ood, folder=folder: _measured(folder, "methods", id_ref, ood)
+        elif others:  # two seeds: the other one's own bootstrap interval
+            held[run.name] = lambda ood, other=others[0]: _seed_table(other, "methods", id_ref, ood)
+    lines = ["| OOD | method | AUROC per seed | run interval, all seeds | each seed held out: interval of the others | held-out seeds inside |",
+             "| --- | --- | --- | --- | --- | :---: |"]
+    counts = {"cells": 0, "heldout_checks": 0, "heldout_inside": 0, "cells_all_seeds_inside_all_seeds_interval": 0,
+              "cells_all_seeds_inside_every_single_run_interval": 0}
+    widths: dict[str, list[float]] = {"all_seeds": [], "heldout": [], "single_run": []}
     for ood in ood_refs:
+        pooled = _measured(out / "tables", "methods", id_ref, ood)
         tables = [_seed_table(r, "methods", id_ref, ood) for r in runs]
-        if any(t is None or "AUROC_lo" not in t for t in tables):
+        if any(t is None for t in tables) or "AUROC_lo" not in pooled:
             continue
         for det in METHOD_ORDER:
-            rows = []
-            for t in tables:
-                sel = t[(t["detector"] == det) & (t["variant"] != "nll")]
-                if len(sel):
-                    rows.append(sel.iloc[0])
-            if len(rows) != len(runs):
+            rows = [_method_row(t, det) for t in tables]
+            prow = _method_row(pooled, det)
+            if any(r is None for r in rows) or prow is None:
                 continue
             vals = [float(r["AUROC"]) for r in rows]
-            ok = all(float(r["AUROC_lo"]) <= v <= float(r["AUROC_hi"]) for r in rows for v in vals)
-            n_ok, n_all = n_ok + ok, n_all + 1
-            cells = ", ".join(f"{float(r['AUROC']):.1f} [{float(r['AUROC_lo']):.1f}, {float(r['AUROC_hi']):.1f}]"
-                              for r in rows)
-            lines.append(f"| {ood.split(':')[1]} | {METHOD_LABEL.get(det, det)} | {cells} | "
-                         f"{max(vals) - min(vals):.1f} | {'yes' if ok else 'no'} |")
-    return "\n".join(lines), {"cells": n_all, "spread_within_intervals": n_ok}
+            counts["cells"] += 1
+            counts["cells_all_seeds_inside_all_seeds_interval"] += all(prow["AUROC_lo"] <= v <= prow["AUROC_hi"] for v in vals)
+            counts["cells_all_seeds_inside_every_single_run_interval"] += all(
+                "AUROC_lo" in r and float(r["AUROC_lo"]) <= v <= float(r["AUROC_hi"]) for r in rows for v in vals)
+            widths["all_seeds"].append(float(prow["AUROC_hi"] - prow["AUROC_lo"]))
+            widths["single_run"] += [float(r["AUROC_hi"] - r["AUROC_lo"]) for r in rows if "AUROC_lo" in r]
+            held_cells, inside = [], 0
+            for run, v in zip(runs, vals, strict=True):
+                if run.name not in held:
+                    continue
+                h = _method_row(held[run.name](ood), det)
+                ok = bool(h["AUROC_lo"] <= v <= h["AUROC_hi"])
+                inside += ok
+                counts["heldout_checks"] += 1
+                counts["heldout_inside"] += ok
+                widths["heldout"].append(float(h["AUROC_hi"] - h["AUROC_lo"]))
+                held_cells.append(f"{run.name}: {v:.1f} {'in' if ok else '**out**'} [{h['AUROC_lo']:.1f}, {h['AUROC_hi']:.1f}]")
+            lines.append(f"| {ood.split(':')[1]} | {METHOD_LABEL.get(det, det)} | {', '.join(f'{v:.1f}' for v in vals)} | "
+                         f"[{prow['AUROC_lo']:.1f}, {prow['AUROC_hi']:.1f}] | {'; '.join(held_cells)} | "
+                         f"{inside}/{len(held_cells)} |")
+    for name, w in widths.items():  # AUROC points, hi - lo
+        counts[f"median_width_{name}"] = round(float(np.median(w)), 1) if w else None
+    return "\n".join(lines), counts
 
 
 def depth_table(runs: list[Path]) -> str:
@@ -243,32 +302,38 @@ def stage_table(runs: list[Path]) -> str:
 
 def generate(out: Path, seeds: list[int], size: str, doc: Path, *, run: bool = True, quiet: bool = True) -> dict:
     """Run (or reuse) the seeds, write the runs tables and the generated block of ``doc``."""
-    from dsdtool.report.tables import ReportTablesConfig, write_tables
-
     runs = run_seeds(out, seeds, size, quiet=quiet) if run else [out / f"seed{s}" for s in seeds]
     world = [out / "world"] if (out / "world" / "stages").is_dir() else []  # bench: the shared world
     summary = json.loads((runs[0] / "summary.json").read_text())
     id_ref, ood_refs = summary["id"], summary["ood"]
-    ds = id_ref.split(":")[0]
-    write_tables(ReportTablesConfig(
-        out=out / "tables", runs=tuple(r / "scores.csv" for r in runs), id_ref=(ds, id_ref.split(":")[1]),
-        ood_refs=tuple((ds, o.split(":")[1]) for o in ood_refs), layer=3), quiet=quiet)
+    _run_tables(out / "tables", runs, id_ref, ood_refs, quiet=quiet)
     measured, facts = measured_tables(out / "tables", id_ref, ood_refs)
-    spread, facts["intervals"] = interval_check(runs, id_ref, ood_refs)
+    spread, facts["intervals"] = interval_check(out, runs, id_ref, ood_refs)
     cfg = json.loads((runs[0] / "config.json").read_text())
     seeds_txt = ",".join(str(s) for s in seeds)
+    prov = cfg.get("provenance", {})
+    refs = []
+    for r in runs:
+        ref = json.loads((r / "summary.json").read_text()).get("reference_images_per_s") if (r / "summary.json").is_file() else None
+        refs.append(f"{r.name} {' / '.join(map(str, ref))}" if ref else f"{r.name} not recorded")
+    machine = (f"Machine: {prov.get('cpu', '?')} CPU, device {prov.get('device', cfg.get('device', '?'))}, torch "
+               f"{prov.get('torch', '?')}, dsdtool {prov.get('dsdtool_version', '?')} (commit "
+               f"{str(prov.get('git_commit', '?'))[:7]} for {runs[0].name}); bare ResNet-18 at 320x96 before / after "
+               f"each run's stages, images/s: {'; '.join(refs)}. Another machine rounds differently: compare "
+               "its numbers with the run intervals, not digit by digit.")
     block = "\n\n".join([
         BEGIN,
         f"Generated from `{out}` by `python -m dsdtool.reproduction --out {out} --seeds {seeds_txt} "
         f"--size {size}` (`make reproduction`); demo config of seed {seeds[0]}: detectors "
         f"{', '.join(cfg['detectors'])}, layers {', '.join(cfg['layers'])}.",
+        machine,
         "### Published (seed 000)",
         published_tables(),
         f"### Measured on the synthetic driving benchmark (`dsdtool demo --size {size}`, seeds {seeds_txt})",
         measured,
         "### The demo MDE's depth per split (no scaling; mean ± std over seeds)",
         depth_table(runs),
-        "### Seed-to-seed spread against the intervals (Table S2 AUROC)",
+        "### Seed-to-seed spread against the run intervals (Table S2 AUROC, each seed held out)",
         spread,
         "### Stage seconds per seed" + (" (the world's stages ran once, in `world`, for every seed)" if world else ""),
         stage_table(world + runs),

@@ -228,27 +228,35 @@ def test_reproduction_report_from_finished_runs(demo_run, tmp_path):
 
     out, _, _, _ = demo_run
     runs = tmp_path / "runs"
-    for s in (0, 1):
+    for s in (0, 1, 2):
         dst = runs / f"seed{s}"
         dst.mkdir(parents=True)
         for name in ("summary.json", "config.json", "scores.csv"):
             shutil.copy(out / name, dst / name)
         shutil.copytree(out / "stages", dst / "stages")
         shutil.copytree(out / "tables", dst / "tables")
-    # a second "seed": the same run with its scores jittered, so the std is not zero
-    df = pd.read_csv(runs / "seed1" / "scores.csv")
-    df["score"] = df["score"] + np.random.default_rng(1).normal(0, df["score"].std(), len(df))
-    df.to_csv(runs / "seed1" / "scores.csv", index=False)
+    # other "seeds": the same run with its scores jittered, so the std is not zero
+    for s in (1, 2):
+        df = pd.read_csv(runs / f"seed{s}" / "scores.csv")
+        df["score"] = df["score"] + np.random.default_rng(s).normal(0, df["score"].std(), len(df))
+        df.to_csv(runs / f"seed{s}" / "scores.csv", index=False)
     doc = tmp_path / "reproduction.md"
     doc.write_text(f"# Reproduction\n\nreading before\n\n{BEGIN}\nold\n{END}\n\nreading after\n")
-    facts = generate(runs, [0, 1], "tiny", doc, run=False)
+    facts = generate(runs, [0, 1, 2], "tiny", doc, run=False)
     text = doc.read_text()
     assert "reading before" in text and "reading after" in text and "\nold\n" not in text
     assert "| X3 | **36.01** | **13.34** | **93.90** | **94.65** | **92.13** |" in text  # seed 000, DDAD
     assert "Per layer (i2i, mean aggregate): ID kitti:test_clear, OOD kitti:test_domain" in text
     assert " ± " in text and "n/a" in text  # mean ± std cells; the illegible published row
+    assert "[95 % run interval]" in text and "] |" in text  # every measured cell carries its run interval
     assert set(facts) == {f"kitti:test_{c}" for c in ("fog", "night", "rain", "domain")} | {"intervals"}
-    assert facts["intervals"]["cells"] >= 0 and "Seed-to-seed spread against the intervals" in text
+    iv = facts["intervals"]
+    assert iv["cells"] > 0 and iv["heldout_checks"] == 3 * iv["cells"]  # each seed held out once per cell
+    assert 0 <= iv["heldout_inside"] <= iv["heldout_checks"]
+    assert iv["cells_all_seeds_inside_all_seeds_interval"] <= iv["cells"]
+    assert all(iv[f"median_width_{k}"] >= 0 for k in ("all_seeds", "heldout", "single_run"))  # AUROC points
+    assert "Seed-to-seed spread against the run intervals" in text
+    assert (runs / "tables_heldout" / "without_seed1" / "config.json").is_file()
     assert facts["kitti:test_fog"]["best_layer_auroc"] in {f"X{i}" for i in range(5)}
     # a doc without the markers is refused with a one-line error, and left as it was
     bad = tmp_path / "bad.md"
@@ -285,3 +293,19 @@ def test_every_preset_builds_valid_configs(size, world):
     dataclasses.replace(I2IConfig(), **detector_preset("i2i", size))
     for name in ("vae", "lr", "ssd", "ts", "imgdec", "post", "drop", "log"):
         _detector_config(name, detector_preset(name, size))
+
+
+def test_a_stale_fit_left_by_a_failed_run_is_refit(tmp_path):
+    """A run that failed after a fit finished leaves no stage marker but a fit with its options;
+    the next run (other options) refits it instead of refusing (measured: the bench seed 2)."""
+    import json
+
+    out = tmp_path / "run"
+    stale = out / "models" / "vae"
+    stale.mkdir(parents=True)
+    (stale / "detector.json").write_text(json.dumps({"format": 1, "detector": "vae", "fit": {"fit_fingerprint": "old"}}))
+    r = runner.invoke(app, ["--quiet", "demo", "--out", str(out), "--size", "tiny", "--detectors", "vae",
+                            "--workers", "1"])
+    assert r.exit_code == 0, r.output
+    meta = json.loads((stale / "detector.json").read_text())
+    assert meta["fit"]["fit_fingerprint"] != "old" and (stale / "train_log.csv").is_file()
