@@ -1,8 +1,6 @@
-"""The scale step on exact correspondences: exactness, attitudes, robustness, statuses, speed."""
+"""The scale step on exact correspondences: exactness, attitudes, robustness, statuses (its speed: bench/bench_uav.py)."""
 
 from __future__ import annotations
-
-import time
 
 import numpy as np
 import pytest
@@ -156,15 +154,3 @@ def test_bad_inputs_raise():
         estimate_scale(a, b, d0, d1, K, p0, p1[:3])
     with pytest.raises(ValueError, match="same shape"):
         estimate_scale(a, b[:-1], d0, d1, K, p0, p1)
-
-
-def test_scale_step_is_fast():
-    p0, p1 = rotating_pair()
-    a, b, d0, d1 = correspondences(p0, p1, n=1000)
-    estimate_scale(a, b, d0, d1, K, p0, p1)
-    t = time.perf_counter()
-    for _ in range(20):
-        estimate_scale(a, b, d0, d1, K, p0, p1)
-    ms = (time.perf_counter() - t) / 20 * 1e3
-    # Goal 2 ms/frame (bench/bench_uav.py measures it); a loose bound here for a shared machine.
-    assert ms < 10.0
