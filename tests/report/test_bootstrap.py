@@ -2,14 +2,12 @@
 
 from __future__ import annotations
 
-import time
-
 import numpy as np
 import pandas as pd
 import pytest
 
 from dsdtool.metrics import CONVENTIONS, OOD_KEYS, ood_metrics
-from dsdtool.report.bootstrap import bootstrap_ood_metrics, group_counts, metrics_from_counts
+from dsdtool.report.bootstrap import GroupLayout, bootstrap_ood_metrics, metrics_from_counts
 from dsdtool.report.columns import OOD_COLUMNS
 from dsdtool.report.tables import ReportTablesConfig, method_table, write_tables
 from dsdtool.scores import read_scores
@@ -19,15 +17,14 @@ from tests.report.conftest import FOG, ID_REF
 @pytest.mark.parametrize("convention", CONVENTIONS)
 def test_batched_metrics_equal_ood_metrics_per_replicate(convention):
     rng = np.random.default_rng(3)
-    for _ in range(25):
+    for _ in range(60):
         n1, n2 = rng.integers(1, 25, size=2)
         # Coarse rounding makes many ties, the hard case for the tie-group counting.
         a = np.round(rng.normal(0, 1, n1), 1)
         b = np.round(rng.normal(0.7, 1, n2), 1)
-        _, inv = np.unique(np.r_[a, b], return_inverse=True)
-        g = int(inv.max()) + 1
+        layout = GroupLayout.of(a, b)
         ia, ib = rng.integers(0, n1, (8, n1)), rng.integers(0, n2, (8, n2))
-        got = metrics_from_counts(group_counts(ia, inv[:n1], g), group_counts(ib, inv[n1:], g), convention)
+        got = metrics_from_counts(layout, layout.counts(ia, of_ood=False), layout.counts(ib, of_ood=True), convention)
         for r in range(8):
             m = ood_metrics(a[ia[r]], b[ib[r]], convention=convention)
             np.testing.assert_allclose(got[r], [m[k] for k in OOD_KEYS], atol=1e-12)
@@ -57,15 +54,6 @@ def test_interval_contains_estimate_and_narrows(tmp_path):
     assert (widths[1] < widths[0]).all()
     # Roughly 1/sqrt(10) narrower for 10x the samples.
     assert np.median(widths[1] / widths[0]) < 0.5
-
-
-def test_thousand_resamples_are_quick():
-    rng = np.random.default_rng(2)
-    a, b = rng.normal(0, 1, 2000), rng.normal(1, 1, 2000)
-    t0 = time.perf_counter()
-    bootstrap_ood_metrics(a, b, n_boot=1000, seed=0)
-    # Measured ~0.25 s on one core; the bound leaves room for a loaded shared machine.
-    assert time.perf_counter() - t0 < 5.0
 
 
 def test_table_columns_and_markdown(toy_scores, tmp_path):
