@@ -10,8 +10,8 @@ and times them; a rerun with the same options reuses what is finished):
 - ``depth``     depth metrics of every test split (the MDE degrades under the shifts);
 - ``i2i``       one pix2pix I2I per layer (the seed method), if asked for;
 - ``baseline_<name>`` one stage per other detector asked for (vae, lr, ssd, ts, ...);
-- ``score``     score every test split with every detector into ``scores.csv`` (the detectors
-                 with per-pixel maps write them for every test split under ``maps/``);
+- ``score_<name>`` one stage per detector: score ``val`` and every test split into ``scores.csv``
+                (the detectors with per-pixel maps write them under ``maps/<split>/<map>/``);
 - ``uncertainty`` pixel level: sparsification (AUSE / AURG) of every map against the depth error;
 - ``report``    tables (Table S1 per layer, Table S2 per method, depth, pixel level) and plots.
 
@@ -368,23 +368,27 @@ def _fit_baseline(d: _Demo, name: str, det_cfg, done: dict) -> dict:
     return _fit_owned(fit_baseline, cfg, d.quiet)
 
 
-def _score(d: _Demo, done: dict) -> dict:
+def _score(d: _Demo, det: str, done: dict) -> dict:
+    """Score ``val`` and every test split with ``det`` into ``scores.csv`` (its rows only: a rerun
+    first drops the rows and maps it wrote before, so the other detectors' stay)."""
     from dsdtool.detectors.base import get_detector
-    from dsdtool.scoring import ScoreConfig, run_score
+    from dsdtool.scores import drop_scores
+    from dsdtool.scoring import ScoreConfig, drop_maps, run_score
 
     caches, timing = _caches(done), {}
     id_ref, _, main_ood = _refs(d, done)
+    drop_scores(d.scores, detector=det)
+    drop_maps(d.out / "maps", det)
+    with_maps = get_detector(det).has_maps
     # the pixel-level evaluation reads maps: of every test split, or at the bench size of the
     # tables' splits (clear and each family's middle severity)
     map_splits = set(_test_splits(done)) if d.graded is None else {id_ref[1], *(r[1] for r in main_ood)}
-    for det in d.cfg.detectors:
-        with_maps = get_detector(det).has_maps
-        for name in ("val", *_test_splits(done)):
-            maps = d.out / "maps" / name if with_maps and name in map_splits else None
-            res = run_score(ScoreConfig(
-                cache=caches[name], detector=det, model=d.out / "models" / det, out=d.scores, maps=maps,
-                device=d.cfg.device, seed=d.cfg.seed), quiet=d.quiet)
-            timing[f"{det}/{name}"] = res.get("images_per_s")
+    for name in ("val", *_test_splits(done)):
+        maps = d.out / "maps" / name if with_maps and name in map_splits else None
+        res = run_score(ScoreConfig(
+            cache=caches[name], detector=det, model=d.out / "models" / det, out=d.scores, maps=maps,
+            device=d.cfg.device, seed=d.cfg.seed), quiet=d.quiet)
+        timing[name] = res.get("images_per_s")
     return timing
 
 
@@ -477,23 +481,34 @@ def demo_stages(cfg: DemoConfig, *, quiet: bool = False) -> list[Stage]:
     return [
         *_world_stages(d),
         *_fit_stages(d),
-        Stage("score", partial(_score, d), reads=tuple(map(_fit_stage_name, cfg.detectors)),
-              outputs=(d.scores, d.scores.with_name(d.scores.name + ".runs.jsonl"), out / "maps"),
-              options={"detectors": list(cfg.detectors), "seed": cfg.seed,
-                       "maps": "every test split" if d.graded is None else "clear and the middle severities"}),
-        Stage("uncertainty", partial(_uncertainty, d), reads="score", outputs=(out / "uncertainty",)),
-        Stage("report", partial(_report, d), reads=("score", "depth", "uncertainty"), outputs=(out / "tables", out / "plots"),
-              options={"layer": cfg.table_layer}),
+        *_score_stages(d),
+        Stage("uncertainty", partial(_uncertainty, d), reads=_score_names(cfg), outputs=(out / "uncertainty",)),
+        Stage("report", partial(_report, d), reads=(*_score_names(cfg), "depth", "uncertainty"),
+              outputs=(out / "tables", out / "plots"), options={"layer": cfg.table_layer}),
     ]
 
 
+def _score_names(cfg: DemoConfig) -> tuple[str, ...]:
+    return tuple(f"score_{det}" for det in cfg.detectors)
+
+
+def _score_stages(d: _Demo) -> list[Stage]:
+    """One scoring stage per detector, reading its fit: a changed preset rescores that detector only."""
+    maps = "every test split" if d.graded is None else "clear and the middle severities"
+    return [Stage(f"score_{det}", partial(_score, d, det), reads=_fit_stage_name(det),
+                  options={"detector": det, "seed": d.cfg.seed, "maps": maps})
+            for det in d.cfg.detectors]
+
+
 def _with_baselines(seconds: dict[str, float], cfg: DemoConfig) -> dict[str, float]:
-    """``seconds`` rounded, with the baselines' sum as ``baselines`` (just before ``score``)."""
-    total = sum(seconds[f"baseline_{n}"] for n in cfg.detectors if n != "i2i")
+    """``seconds`` rounded, with the baselines' sum as ``baselines`` and the scoring stages' as
+    ``score`` (both just before the first ``score_<detector>``)."""
+    fits = sum(seconds[f"baseline_{n}"] for n in cfg.detectors if n != "i2i")
+    scores = sum(seconds[name] for name in _score_names(cfg))
     out = {}
     for name, s in seconds.items():
-        if name == "score":
-            out["baselines"] = round(total, 1)
+        if name == _score_names(cfg)[0]:
+            out["baselines"], out["score"] = round(fits, 1), round(scores, 1)
         out[name] = round(s, 1)
     return out
 
@@ -504,6 +519,21 @@ def _preset_record(size: str) -> dict:
     return {"size": size, **PRESETS[size], **{n: p[size] for n, p in presets.items() if size in p}}
 
 
+def _drop_unlisted(d: _Demo) -> None:
+    """Before a rerun with fewer detectors: the scores, maps and scoring markers of the detectors
+    no longer asked for go, so the tables hold only those asked for (their fitted models stay)."""
+    from dsdtool.scores import drop_scores, scored_detectors
+    from dsdtool.scoring import drop_maps
+
+    stages = d.out / "stages"
+    (stages / "score.json").unlink(missing_ok=True)  # an older run's one scoring stage for all detectors
+    marked = {p.stem.removeprefix("score_") for p in stages.glob("score_*.json")} if stages.is_dir() else set()
+    for det in sorted((marked | scored_detectors(d.scores)) - set(d.cfg.detectors)):
+        drop_scores(d.scores, detector=det)
+        drop_maps(d.out / "maps", det)
+        (stages / f"score_{det}.json").unlink(missing_ok=True)
+
+
 def run_demo(cfg: DemoConfig, *, quiet: bool = False) -> dict:
     """Run the demo into ``cfg.out``; returns a summary with the table paths and Markdown."""
     stages = demo_stages(cfg, quiet=quiet)
@@ -511,6 +541,7 @@ def run_demo(cfg: DemoConfig, *, quiet: bool = False) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     write_config(cfg, out)
     (out / "preset.json").write_text(json.dumps(_preset_record(cfg.size), indent=2, default=list) + "\n")
+    _drop_unlisted(_Demo(cfg, quiet))
     from dsdtool.provenance import reference_speed
 
     ref_before = reference_speed()

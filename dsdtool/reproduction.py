@@ -288,7 +288,9 @@ def stage_table(runs: list[Path]) -> str:
         for stage, seconds in recorded_seconds(run).items():
             rows.setdefault(stage, [np.nan] * len(runs))[i] = seconds
     head = [s for s in ("data", "mde", "calibrate", "tests", "corrupt", "extract", "depth", "i2i") if s in rows]
-    tail = [s for s in ("score", "report") if s in rows]
+    # the scoring stages (score_<detector>; older runs: one "score"), then the pixel level and the tables
+    tail = sorted(s for s in rows if s == "score" or s.startswith("score_"))
+    tail += [s for s in ("uncertainty", "report") if s in rows]
     order = head + sorted(s for s in rows if s not in head and s not in tail) + tail
     lines = ["| stage | " + " | ".join(r.name for r in runs) + " |", "| --- |" + " ---: |" * len(runs)]
     totals = np.zeros(len(runs))

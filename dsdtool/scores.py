@@ -225,6 +225,38 @@ def append_scores(path: Path, rows: pd.DataFrame, *, runs: Sequence[dict] = (), 
                 fh.write(text)
 
 
+def scored_detectors(path: Path) -> set[str]:
+    """The detectors with rows in the scores file ``path`` (its index when current); {} if none."""
+    path = Path(path)
+    if not path.is_file() or path.stat().st_size == 0:
+        return set()
+    known = _read_index(path)
+    if known is None:
+        known = _groups(read_scores(path))
+    return {g[2] for g in known}
+
+
+def drop_scores(path: Path, *, detector: str, wait_s: float = APPEND_WAIT_S) -> int:
+    """Remove every row of ``detector`` from the scores file ``path`` (under its lock); returns
+    how many rows went. A missing file, or one whose index shows none of its runs, is not touched.
+    The run log keeps its records: it is the history of what ran."""
+    path = Path(path)
+    with locked(path, wait_s=wait_s, what="scores file"):
+        _roll_back_torn_append(path)
+        if not path.exists() or path.stat().st_size == 0:
+            return 0
+        known = _read_index(path)
+        if known is not None and not any(g[2] == detector for g in known):
+            return 0
+        old = read_scores(path)
+        keep = old[old["detector"] != detector]
+        if len(keep) == len(old):
+            return 0
+        _write_new(path, keep)
+        _write_index(path, _groups(keep))
+        return len(old) - len(keep)
+
+
 def select(df: pd.DataFrame, dataset: str, split: str, path: Path | None = None) -> pd.DataFrame:
     """Rows of one (dataset, split); ScoresError listing what the file holds if none."""
     sub = df[(df["dataset"] == dataset) & (df["split"] == split)]

@@ -141,6 +141,23 @@ def map_folders(root: Path) -> list[Path]:
     return sorted({p.parent for p in root.rglob(MAP_INDEX)})
 
 
+def drop_maps(root: Path, detector: str) -> int:
+    """Remove the map folders at or below ``root`` that ``detector`` wrote (their ``maps.json``
+    says so); returns how many went."""
+    import shutil
+
+    gone = 0
+    for folder in map_folders(root):
+        try:
+            meta = json.loads((folder / MAP_META).read_text())
+        except (OSError, ValueError):
+            continue  # not written by MapWriter: leave it
+        if meta.get("detector") == detector:
+            shutil.rmtree(folder)
+            gone += 1
+    return gone
+
+
 class MapWriter:
     """Writes per-sample uncertainty maps (float16 .npy) and colour PNGs of the first few."""
 

@@ -84,6 +84,34 @@ def test_demo_rerun_reuses_every_stage(demo_run):
     assert (out / "scores.csv").read_bytes() == scores_before
 
 
+def test_a_changed_preset_refits_and_rescores_that_detector_only(demo_run, tmp_path, monkeypatch):
+    import shutil
+
+    out = tmp_path / "out"
+    shutil.copytree(demo_run[0], out)
+    args = ["--quiet", "demo", "--out", str(out), "--size", "tiny", "--detectors", "i2i,vae,lr", "--workers", "1"]
+    before = pd.read_csv(out / "scores.csv")
+    monkeypatch.setitem(get_detector("vae").presets, "tiny", {**get_detector("vae").presets["tiny"], "epochs": 2})
+    r = runner.invoke(app, args)
+    assert r.exit_code == 0, r.output
+    sec = json.loads((out / "summary.json").read_text())["stage_seconds"]
+    assert sec["baseline_vae"] > 0 and sec["score_vae"] > 0 and sec["report"] > 0
+    assert sec["i2i"] == sec["baseline_lr"] == sec["score_i2i"] == sec["score_lr"] == 0.0
+    after = pd.read_csv(out / "scores.csv")
+    assert len(after) == len(before) and set(after.detector) == {"i2i", "vae", "lr"}
+    rows = ["dataset", "split", "key", "detector", "variant"]
+    others = [b[b.detector != "vae"].sort_values(rows).reset_index(drop=True) for b in (before, after)]
+    pd.testing.assert_frame_equal(*others)  # the other detectors' rows are the ones scored before
+    # asked for fewer detectors: the dropped one's rows, maps and scoring marker go
+    i2i_maps = sorted(p.relative_to(out) for p in (out / "maps").rglob("index.csv"))
+    r = runner.invoke(app, args[:-4] + ["--detectors", "i2i,vae", "--workers", "1"])
+    assert r.exit_code == 0, r.output
+    assert set(pd.read_csv(out / "scores.csv").detector) == {"i2i", "vae"}
+    assert not (out / "stages" / "score_lr.json").exists() and (out / "models" / "lr").is_dir()
+    assert sorted(p.relative_to(out) for p in (out / "maps").rglob("index.csv")) == i2i_maps  # lr writes none
+    assert "| lr" not in (out / "tables" / "tables.md").read_text()
+
+
 @pytest.mark.parametrize("args, field", [
     (["--size", "huge"], "--size"),
     (["--detectors", "i2i,nope"], "--detectors"),
@@ -175,9 +203,11 @@ def test_demo_stage_list():
 
     stages = demo_stages(DemoConfig(size="tiny", detectors=("vae", "i2i", "lr")))
     assert [s.name for s in stages] == ["data", "mde", "extract", "depth", "i2i", "baseline_vae", "baseline_lr",
-                                        "score", "uncertainty", "report"]
+                                        "score_vae", "score_i2i", "score_lr", "uncertainty", "report"]
     by_name = {s.name: s for s in stages}
-    assert by_name["score"].reads == ("baseline_vae", "i2i", "baseline_lr")  # in the order asked
+    # each detector's scoring reads its own fit, so a changed preset rescores that detector only
+    assert [by_name[f"score_{d}"].reads for d in ("vae", "i2i", "lr")] == ["baseline_vae", "i2i", "baseline_lr"]
+    assert by_name["report"].reads[:3] == ("score_vae", "score_i2i", "score_lr")  # in the order asked
     assert by_name["baseline_lr"].options == {"detector": "lr", "preset": get_detector("lr").presets["tiny"], "seed": 0}
 
 
@@ -205,7 +235,7 @@ def test_a_registered_detector_brings_its_own_preset(tmp_path, monkeypatch):
     toy = stages["baseline_toy"]
     assert toy.options == {"detector": "toy", "preset": {"epochs": 1, "width": 4}, "seed": 0}
     assert toy.reads == "extract" and toy.outputs == (tmp_path / "models" / "toy",)
-    assert stages["score"].reads == ("i2i", "baseline_toy")
+    assert stages["score_toy"].reads == "baseline_toy"
     # its stage fits it with those options
     fitted = []
     monkeypatch.setattr(fitting, "fit_baseline", lambda c, quiet: fitted.append(c) or {})

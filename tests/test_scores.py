@@ -10,7 +10,14 @@ import pandas as pd
 import pytest
 
 from dsdtool.errors import ScoresError
-from dsdtool.scores import SCORE_COLUMNS, append_scores, read_scores, runs_log_path
+from dsdtool.scores import (
+    SCORE_COLUMNS,
+    append_scores,
+    drop_scores,
+    read_scores,
+    runs_log_path,
+    scored_detectors,
+)
 
 
 def rows(split, det, values):
@@ -125,3 +132,39 @@ def test_appending_a_new_run_reads_nothing_and_a_hand_edit_is_noticed(tmp_path, 
         fh.write("d,c,k0,vae,v,1.0\nd,c,k0,vae,v,2.0\n")
     with pytest.raises(ScoresError, match="duplicate rows"):
         append_scores(p, rows("e", "i2i", [1.0]))
+
+
+def test_drop_scores_removes_one_detector_and_touches_nothing_else(tmp_path, monkeypatch):
+    import dsdtool.scores as scores
+
+    p = tmp_path / "scores.csv"
+    assert drop_scores(p, detector="vae") == 0 and not p.exists() and scored_detectors(p) == set()
+    append_scores(p, rows("a", "i2i", [1.0, 2.0]))
+    append_scores(p, rows("a", "vae", [3.0]))
+    append_scores(p, rows("b", "vae", [4.0, 5.0]))
+    assert scored_detectors(p) == {"i2i", "vae"}
+    assert drop_scores(p, detector="vae") == 3
+    df = read_scores(p)
+    assert set(df.detector) == {"i2i"} and sorted(df.score) == [1.0, 2.0]
+    # the index stays current: a detector the file lacks is not even read for, and appends go on
+    monkeypatch.setattr(scores, "read_scores", lambda *a, **k: pytest.fail("read the file"))
+    mtime = p.stat().st_mtime_ns
+    assert drop_scores(p, detector="vae") == 0 and p.stat().st_mtime_ns == mtime
+    assert scored_detectors(p) == {"i2i"}
+    append_scores(p, rows("a", "ssd", [7.0]))
+    monkeypatch.undo()
+    assert len(read_scores(p)) == 3 and scored_detectors(p) == {"i2i", "ssd"}
+
+
+def test_drop_maps_removes_that_detectors_map_folders(tmp_path):
+    from dsdtool.scoring import MAP_INDEX, MAP_META, drop_maps, map_folders
+
+    for split, name, det in (("a", "X0", "i2i"), ("a", "sigma", "ts"), ("b", "sigma", "ts"), ("b", "X0", "i2i")):
+        folder = tmp_path / split / name
+        folder.mkdir(parents=True)
+        (folder / MAP_INDEX).write_text("row,key,file\n")
+        (folder / MAP_META).write_text(json.dumps({"detector": det, "map": name}))
+    assert drop_maps(tmp_path, "ts") == 2
+    assert [f.relative_to(tmp_path).as_posix() for f in map_folders(tmp_path)] == ["a/X0", "b/X0"]
+    assert drop_maps(tmp_path / "missing", "ts") == 0
+
