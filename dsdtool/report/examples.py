@@ -188,6 +188,23 @@ def _strip_data(ms: MapSet, df: pd.DataFrame | None, id_ref, ood_refs, aggregate
             "detector": ms.detector or "?"}
 
 
+def _colour(v: np.ndarray, cmap: str, vmax: float) -> np.ndarray:
+    """(h, w) values -> (h, w, 3) RGB in 0..1 through ``cmap`` on [0, vmax]."""
+    from matplotlib import colormaps
+
+    return colormaps[cmap](np.clip(np.asarray(v, dtype=np.float64) / vmax, 0.0, 1.0))[..., :3].astype(np.float32)
+
+
+def _fit(rgb: np.ndarray, h: int, w: int) -> np.ndarray:
+    """``rgb`` resized to h x w (area-averaged down, bilinear up) when its size differs."""
+    if rgb.shape[:2] == (h, w):
+        return rgb
+    import cv2
+
+    shrink = rgb.shape[0] > h or rgb.shape[1] > w
+    return cv2.resize(rgb, (w, h), interpolation=cv2.INTER_AREA if shrink else cv2.INTER_LINEAR)
+
+
 def draw_strip(path: Path, data: dict, *, dpi: int) -> Path:
     """Rows of samples; columns image | MDE disparity | I2I disparity | uncertainty map."""
     samples = data["samples"]
@@ -199,32 +216,55 @@ def draw_strip(path: Path, data: dict, *, dpi: int) -> Path:
         cols.append(("I2I disparity", "pred"))
     cols.append((f"uncertainty |X_N - I2I| ({data['group']})", "unc"))
     h, w = samples[0]["unc"].shape
-    panel_w = 2.8
-    panel_h = panel_w * h / w + 0.35
-    fig = new_figure(panel_w * len(cols) + 0.6, panel_h * len(samples) + 0.4, dpi)
-    axes = np.atleast_2d(fig.subplots(len(samples), len(cols), squeeze=False))
     dmax = max(float(np.max(s["disp"])) for s in samples) or 1.0
-    im = None
+    # The panels are composed into one image (each resized to the map's h x w) and drawn on one
+    # axes placed in inches: per-panel axes and the constrained layout took most of the drawing
+    # time. Rows: the sample's panels, then its label line; the colour bar at the right.
+    panel_w, head, col_title, bar = 2.8, 0.32, 0.22, 0.95
+    px = panel_w / w  # inches per map pixel
+    gap, label = max(1, round(0.08 / px)), max(1, round(0.2 / px))
+    grid = np.ones((len(samples) * (h + label) - label, len(cols) * (w + gap) - gap, 3), dtype=np.float32)
     for i, s in enumerate(samples):
-        for j, (title, name) in enumerate(cols):
-            ax = axes[i, j]
-            ax.set_axis_off()
+        for j, (_, name) in enumerate(cols):
             v = s[name]
             if v is None:
                 continue
             if name == "image":
-                ax.imshow(v, interpolation="nearest")
+                rgb = np.asarray(v, dtype=np.float32)[..., :3]
             elif name == "unc":
-                im = ax.imshow(v, cmap="inferno", vmin=0.0, vmax=data["vmax"], interpolation="nearest")
+                rgb = _colour(v, "inferno", data["vmax"])
             else:
-                ax.imshow(v, cmap="magma", vmin=0.0, vmax=dmax, interpolation="nearest")
-            if i == 0:
-                ax.set_title(title, fontsize=8)
-        label = s["key"] if data["scores"] is None else f"{s['key']}  score {data['scores'][i]:.4g}"
-        axes[i, 0].text(0.0, -0.04, label, transform=axes[i, 0].transAxes, fontsize=6, va="top")
-    if im is not None:
-        fig.colorbar(im, ax=axes[:, -1].tolist(), shrink=0.8, label="|X_N - I2I(X_i)|")
-    fig.suptitle(f"{ref_text(data['ref'])}: {data['detector']} {data['group']}", fontsize=9)
+                rgb = _colour(v, "magma", dmax)
+            y, x = i * (h + label), j * (w + gap)
+            grid[y : y + h, x : x + w] = _fit(rgb, h, w)
+    grid_w, grid_h = grid.shape[1] * px, grid.shape[0] * px
+    margin = 0.08
+    fig_w, fig_h = grid_w + 2 * margin + bar, head + col_title + grid_h + 0.2
+    fig = new_figure(fig_w, fig_h, dpi, layout=None)
+
+    def rect(x: float, top: float, width: float, height: float) -> list[float]:
+        return [x / fig_w, 1.0 - (top + height) / fig_h, width / fig_w, height / fig_h]
+
+    top = head + col_title
+    ax = fig.add_axes(rect(margin, top, grid_w, grid_h))
+    ax.set_axis_off()
+    ax.imshow(grid, interpolation="nearest", aspect="auto")
+    for j, (title, _) in enumerate(cols):
+        fig.text((margin + (j * (w + gap) + w / 2) * px) / fig_w, 1.0 - (top - 0.05) / fig_h, title,
+                 fontsize=8, ha="center", va="bottom")
+    for i, s in enumerate(samples):
+        text = s["key"] if data["scores"] is None else f"{s['key']}  score {data['scores'][i]:.4g}"
+        fig.text(margin / fig_w, 1.0 - (top + (i * (h + label) + h) * px + 0.03) / fig_h, text, fontsize=6, va="top")
+    if any(name == "unc" for _, name in cols):
+        from matplotlib.cm import ScalarMappable
+        from matplotlib.colors import Normalize
+
+        cax = fig.add_axes(rect(margin + grid_w + 0.12, top + 0.1 * grid_h, 0.14, 0.8 * grid_h))
+        cb = fig.colorbar(ScalarMappable(Normalize(0.0, data["vmax"]), "inferno"), cax=cax)
+        cb.ax.tick_params(labelsize=7)
+        cb.set_label("|X_N - I2I(X_i)|", fontsize=7)
+    fig.suptitle(f"{ref_text(data['ref'])}: {data['detector']} {data['group']}", fontsize=9,
+                 y=1.0 - 0.06 / fig_h, va="top")
     return save_png(fig, path)
 
 

@@ -5,12 +5,15 @@ from __future__ import annotations
 from pathlib import Path
 
 
-def new_figure(width_in: float, height_in: float, dpi: int):
-    """A matplotlib Figure on its own Agg canvas (no pyplot, no global backend state)."""
+def new_figure(width_in: float, height_in: float, dpi: int, *, layout: str | None = "constrained"):
+    """A matplotlib Figure on its own Agg canvas (no pyplot, no global backend state).
+
+    ``layout=None``: the caller places every axes itself (fig.add_axes), e.g. a grid of images
+    whose sizes are known, where the constrained layout's search costs most of the drawing."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
-    fig = Figure(figsize=(width_in, height_in), dpi=dpi, layout="constrained")
+    fig = Figure(figsize=(width_in, height_in), dpi=dpi, layout=layout)
     FigureCanvasAgg(fig)
     return fig
 
