@@ -24,7 +24,7 @@ runner = CliRunner()
 @pytest.fixture(scope="module")
 def demo_run(tmp_path_factory):
     out = tmp_path_factory.mktemp("demo") / "out"
-    args = ["--quiet", "demo", "--out", str(out), "--size", "tiny", "--detectors", "i2i,vae,lr", "--workers", "1"]
+    args = ["--quiet", "demo", "--out", str(out), "--size", "tiny", "--workers", "1"]  # the default detectors
     first = runner.invoke(app, args)
     assert first.exit_code == 0, first.output
     scores_before = (out / "scores.csv").read_bytes()
@@ -40,12 +40,12 @@ def test_demo_writes_every_output(demo_run):
     pngs = list((out / "plots").rglob("*.png"))
     assert pngs and all(p.stat().st_size > 1000 for p in pngs)
     cfg = json.loads((out / "config.json").read_text())
-    assert cfg["size"] == "tiny" and cfg["detectors"] == ["i2i", "vae", "lr"]
+    assert cfg["size"] == "tiny" and cfg["detectors"] == ["i2i", "vae", "lr", "ssd", "ts"]
     # split names say what they hold; every detector scored every test split
     scores = pd.read_csv(out / "scores.csv")
     want = {f"test_{c}" for c in CONDITIONS["driving"]} | {f"test_fog_b{b:g}" for b in PRESETS["tiny"]["fog_betas"]}
     assert want <= set(scores["split"])
-    assert set(scores["detector"]) == {"i2i", "vae", "lr"}
+    assert set(scores["detector"]) == {"i2i", "vae", "lr", "ssd", "ts"}
     per = scores.groupby(["detector", "variant", "split"]).size()
     assert (per == PRESETS["tiny"]["test_frames"]).loc[:, :, "test_clear"].all()
 
@@ -53,8 +53,9 @@ def test_demo_writes_every_output(demo_run):
 def test_demo_evaluates_the_maps_at_pixel_level(demo_run):
     out, _, _, _ = demo_run
     pixel = pd.read_csv(out / "tables" / "pixel_level.csv")
-    # the i2i (one map per layer) is the only detector of this run with maps; every test split
-    assert set(pixel["detector"]) == {"i2i"} and set(pixel["variant"]) == {f"X{i}" for i in range(5)}
+    # the detectors of this run with maps: i2i (one per layer) and ts (sigma); every test split
+    maps = pixel.groupby("detector")["variant"].agg(set).to_dict()
+    assert maps == {"i2i": {f"X{i}" for i in range(5)}, "ts": {"sigma"}}
     assert {"test_clear", "test_fog", "test_domain"} <= set(pixel["split"])
     assert pixel[["AUSE_abs_rel", "AURG_abs_rel", "AUSE_rmse", "AUSE_a1"]].notna().all().all()
     assert "Pixel level: kitti:test_fog" in (out / "tables" / "tables.md").read_text()
@@ -84,32 +85,47 @@ def test_demo_rerun_reuses_every_stage(demo_run):
     assert (out / "scores.csv").read_bytes() == scores_before
 
 
-def test_a_changed_preset_refits_and_rescores_that_detector_only(demo_run, tmp_path, monkeypatch):
+def test_demo_tiny_repeats_byte_for_byte(demo_run, tmp_path):
+    """A second from-scratch run (one machine, one thread count) gives the same bytes."""
+    a = demo_run[0]
+    b = tmp_path / "b"
+    res = runner.invoke(app, ["--quiet", "demo", "--out", str(b), "--size", "tiny", "--workers", "1"])
+    assert res.exit_code == 0, res.output
+    assert (a / "scores.csv").read_bytes() == (b / "scores.csv").read_bytes()
+    tables = sorted(p.relative_to(a) for p in (a / "tables").rglob("*") if p.suffix in (".csv", ".md"))
+    assert tables
+    for rel in tables:
+        ta, tb = (a / rel).read_text(), (b / rel).read_text()
+        # model folders are named in the criterion footnotes: the runs differ only there
+        assert ta.replace(str(a), "OUT") == tb.replace(str(b), "OUT"), rel
+
+
+def test_a_changed_preset_rescores_that_detector_only_and_a_dropped_one_goes(demo_run, tmp_path, monkeypatch):
     import shutil
 
     out = tmp_path / "out"
     shutil.copytree(demo_run[0], out)
-    args = ["--quiet", "demo", "--out", str(out), "--size", "tiny", "--detectors", "i2i,vae,lr", "--workers", "1"]
     before = pd.read_csv(out / "scores.csv")
+    sigma = sorted((out / "maps").glob("*/sigma"))
+    assert sigma and (out / "maps" / "test_fog" / "X3").is_dir()
+    # one rerun: vae with another preset, ts no longer asked for
     monkeypatch.setitem(get_detector("vae").presets, "tiny", {**get_detector("vae").presets["tiny"], "epochs": 2})
-    r = runner.invoke(app, args)
+    r = runner.invoke(app, ["--quiet", "demo", "--out", str(out), "--size", "tiny", "--workers", "1",
+                            "--detectors", "i2i,vae,lr,ssd"])
     assert r.exit_code == 0, r.output
     sec = json.loads((out / "summary.json").read_text())["stage_seconds"]
     assert sec["baseline_vae"] > 0 and sec["score_vae"] > 0 and sec["report"] > 0
-    assert sec["i2i"] == sec["baseline_lr"] == sec["score_i2i"] == sec["score_lr"] == 0.0
+    assert all(sec[s] == 0.0 for s in ("i2i", "baseline_lr", "baseline_ssd", "score_i2i", "score_lr", "score_ssd"))
     after = pd.read_csv(out / "scores.csv")
-    assert len(after) == len(before) and set(after.detector) == {"i2i", "vae", "lr"}
+    assert set(after.detector) == {"i2i", "vae", "lr", "ssd"}
     rows = ["dataset", "split", "key", "detector", "variant"]
-    others = [b[b.detector != "vae"].sort_values(rows).reset_index(drop=True) for b in (before, after)]
-    pd.testing.assert_frame_equal(*others)  # the other detectors' rows are the ones scored before
-    # asked for fewer detectors: the dropped one's rows, maps and scoring marker go
-    i2i_maps = sorted(p.relative_to(out) for p in (out / "maps").rglob("index.csv"))
-    r = runner.invoke(app, args[:-4] + ["--detectors", "i2i,vae", "--workers", "1"])
-    assert r.exit_code == 0, r.output
-    assert set(pd.read_csv(out / "scores.csv").detector) == {"i2i", "vae"}
-    assert not (out / "stages" / "score_lr.json").exists() and (out / "models" / "lr").is_dir()
-    assert sorted(p.relative_to(out) for p in (out / "maps").rglob("index.csv")) == i2i_maps  # lr writes none
-    assert "| lr" not in (out / "tables" / "tables.md").read_text()
+    kept = [b[b.detector.isin(["i2i", "lr", "ssd"])].sort_values(rows).reset_index(drop=True) for b in (before, after)]
+    pd.testing.assert_frame_equal(*kept)  # the other detectors' rows are the ones scored before
+    assert len(after[after.detector == "vae"]) == len(before[before.detector == "vae"])
+    # the dropped detector's rows, maps and scoring marker went; its fitted model stays
+    assert not (out / "stages" / "score_ts.json").exists() and (out / "models" / "ts").is_dir()
+    assert not any(p.exists() for p in sigma) and (out / "maps" / "test_fog" / "X3").is_dir()
+    assert "| ts" not in (out / "tables" / "tables.md").read_text()
 
 
 @pytest.mark.parametrize("args, field", [
