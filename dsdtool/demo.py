@@ -43,7 +43,7 @@ DEMO_SIZES = ("tiny", "small", "bench", "paper")
 class DemoConfig:
     """`dsdtool demo`: the whole DSD evaluation on the built-in synthetic data.
 
-    size: ``small`` (default: the quick look, a smoke run of every stage in ~5 min of 2 CPU
+    size: ``small`` (default: the quick look, a smoke run of every stage in 6-8 min of 2 CPU
     cores; its numbers do not rank detectors), ``bench`` (the size that ranks them: >= 300 ID
     and 300 images per OOD split, six shift families at three calibrated severities, ~30-40
     min per seed on 2 cores; driving world), ``paper`` (640x192 and the seed's epochs, for a
@@ -113,7 +113,7 @@ PRESETS: dict[str, dict] = {
         "fog_betas": (0.02, 0.08),
     },
     "small": {
-        # the quick look: ~5 minutes of stages on a quiet 2-core CPU (docs/demo.md)
+        # the quick look: 6-8 minutes of stages on a quiet 2-core CPU (docs/demo.md)
         "frames": 320, "val_frames": 32, "test_frames": 40, "seq_frames": 40,
         "driving_hw": (96, 320), "drone_hw": (128, 128),
         "mde_epochs": 2, "mde_batch": 8, "mde_lr": 1e-3, "mde_crop_width": 160,
