@@ -16,16 +16,11 @@ import logging
 from pathlib import Path
 
 from dsdtool.detectors.base import criterion_status
+from dsdtool.scores import runs_log_path
 
 log = logging.getLogger(__name__)
 
 UNMET_MARK = "†"
-
-
-def runs_log_path(scores: Path) -> Path:
-    """The runs log ``dsdtool score`` writes beside a scores file."""
-    scores = Path(scores)
-    return scores.with_name(scores.name + ".runs.jsonl")
 
 
 def _model_dir(model: str, scores: Path) -> Path | None:

@@ -47,7 +47,9 @@ class MapSet:
 def _run_records(scores: Path | None) -> list[dict]:
     if scores is None:
         return []
-    log_path = Path(scores).with_name(Path(scores).name + ".runs.jsonl")
+    from dsdtool.scores import runs_log_path
+
+    log_path = runs_log_path(scores)
     if not log_path.is_file():
         return []
     out = []
