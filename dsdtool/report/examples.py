@@ -26,6 +26,7 @@ import pandas as pd
 from dsdtool.errors import DsdError
 from dsdtool.report.figures import new_figure, save_png
 from dsdtool.report.tables import i2i_variant, ref_text, slug
+from dsdtool.scores import runs_log_path
 from dsdtool.scoring import MAP_INDEX, MAP_META, map_folders
 
 log = logging.getLogger(__name__)
@@ -47,8 +48,6 @@ class MapSet:
 def _run_records(scores: Path | None) -> list[dict]:
     if scores is None:
         return []
-    from dsdtool.scores import runs_log_path
-
     log_path = runs_log_path(scores)
     if not log_path.is_file():
         return []
@@ -257,14 +256,13 @@ def draw_strip(path: Path, data: dict, *, dpi: int) -> Path:
     for i, s in enumerate(samples):
         text = s["key"] if data["scores"] is None else f"{s['key']}  score {data['scores'][i]:.4g}"
         fig.text(margin / fig_w, 1.0 - (top + (i * (h + label) + h) * px + 0.03) / fig_h, text, fontsize=6, va="top")
-    if any(name == "unc" for _, name in cols):
-        from matplotlib.cm import ScalarMappable
-        from matplotlib.colors import Normalize
+    from matplotlib.cm import ScalarMappable
+    from matplotlib.colors import Normalize
 
-        cax = fig.add_axes(rect(margin + grid_w + 0.12, top + 0.1 * grid_h, 0.14, 0.8 * grid_h))
-        cb = fig.colorbar(ScalarMappable(Normalize(0.0, data["vmax"]), "inferno"), cax=cax)
-        cb.ax.tick_params(labelsize=7)
-        cb.set_label("|X_N - I2I(X_i)|", fontsize=7)
+    cax = fig.add_axes(rect(margin + grid_w + 0.12, top + 0.1 * grid_h, 0.14, 0.8 * grid_h))  # the map's scale
+    cb = fig.colorbar(ScalarMappable(Normalize(0.0, data["vmax"]), "inferno"), cax=cax)
+    cb.ax.tick_params(labelsize=7)
+    cb.set_label("|X_N - I2I(X_i)|", fontsize=7)
     fig.suptitle(f"{ref_text(data['ref'])}: {data['detector']} {data['group']}", fontsize=9,
                  y=1.0 - 0.06 / fig_h, va="top")
     return save_png(fig, path)
