@@ -23,6 +23,11 @@ PACKAGES = {
 }
 _OPENCV_DISTS = ("opencv-python-headless", "opencv-python", "opencv-contrib-python-headless", "opencv-contrib-python")
 THREAD_ENV_VARS = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS", "NUMEXPR_NUM_THREADS")
+# variables that cap the instruction set the libraries' kernels use, and so change their rounding
+# (docs/reproduction.md runs a second arithmetic with them: an AVX-only CPU's)
+ARITHMETIC_ENV_VARS = ("ATEN_CPU_CAPABILITY", "ONEDNN_MAX_CPU_ISA", "DNNL_MAX_CPU_ISA", "MKL_CBWR",
+                       "MKL_ENABLE_INSTRUCTIONS", "NPY_DISABLE_CPU_FEATURES", "OPENBLAS_CORETYPE")
+_SIMD_FLAGS = ("sse4_2", "avx", "avx2", "fma", "avx512f", "avx512_vnni", "avx512_bf16", "amx_tile", "asimd", "sve")
 
 
 def _dist_version(name: str) -> str | None:
@@ -69,11 +74,27 @@ def cpu_model() -> str:
     return platform.processor() or platform.machine()
 
 
+def cpu_simd() -> list[str]:
+    """The vector instruction sets this CPU reports (a subset of /proc/cpuinfo's flags; [] elsewhere)."""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.lower().startswith(("flags", "features")):
+                have = set(line.split(":", 1)[1].split())
+                return [f for f in _SIMD_FLAGS if f in have]
+    except OSError:
+        pass
+    return []
+
+
 def _torch_facts(device: str | None) -> dict:
     torch = sys.modules.get("torch")  # only when the caller already imported it
     if torch is None:
-        return {"torch_threads": None, "gpu": None}
-    facts = {"torch_threads": int(torch.get_num_threads()), "gpu": None}
+        return {"torch_threads": None, "torch_cpu_capability": None, "gpu": None}
+    facts = {"torch_threads": int(torch.get_num_threads()), "torch_cpu_capability": None, "gpu": None}
+    try:
+        facts["torch_cpu_capability"] = str(torch.backends.cpu.get_cpu_capability())
+    except (AttributeError, RuntimeError):  # older torch
+        pass
     try:
         if torch.cuda.is_available():
             index = 0
@@ -89,9 +110,10 @@ def provenance(device: str | None = None) -> dict:
     """Versions, commit, platform, CPU/GPU model and thread settings of this run (JSON-ready).
 
     Keys: dsdtool_version, git_commit (None outside a checkout), python, torch, numpy, opencv,
-    h5py (None when not installed), platform, cpu, gpu (None unless torch is imported and CUDA
-    is available), device, torch_threads (None unless torch is imported), env (the thread
-    variables that are set: recorded, never acted on).
+    h5py (None when not installed), platform, cpu, cpu_simd (its vector instruction sets), gpu
+    (None unless torch is imported and CUDA is available), device, torch_threads and
+    torch_cpu_capability (the kernels ATen dispatches to; None unless torch is imported), env
+    (the thread and instruction-set variables that are set: recorded, never acted on).
     """
     from dsdtool import __version__
 
@@ -102,10 +124,11 @@ def provenance(device: str | None = None) -> dict:
         **{key: _package_version(key) for key in PACKAGES},
         "platform": platform.platform(),
         "cpu": cpu_model(),
+        "cpu_simd": cpu_simd(),
         "device": device,
     }
     out.update(_torch_facts(device))
-    out["env"] = {k: os.environ[k] for k in THREAD_ENV_VARS if k in os.environ}
+    out["env"] = {k: os.environ[k] for k in THREAD_ENV_VARS + ARITHMETIC_ENV_VARS if k in os.environ}
     return out
 
 

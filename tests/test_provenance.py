@@ -16,7 +16,7 @@ from dsdtool.provenance import git_commit, provenance
 REPO = Path(__file__).parents[1]
 ENV = {**os.environ, "PYTHONPATH": str(REPO)}
 KEYS = {"dsdtool_version", "git_commit", "python", "torch", "numpy", "opencv", "h5py", "platform", "cpu",
-        "gpu", "device", "torch_threads", "env"}
+        "cpu_simd", "gpu", "device", "torch_threads", "torch_cpu_capability", "env"}
 
 
 def test_keys_versions_and_json(monkeypatch):
@@ -29,18 +29,33 @@ def test_keys_versions_and_json(monkeypatch):
 
     assert p["numpy"] == numpy.__version__ and p["torch"] and p["opencv"] and p["h5py"]
     assert p["env"]["OMP_NUM_THREADS"] == "3" and isinstance(p["cpu"], str) and p["cpu"]
+    assert isinstance(p["cpu_simd"], list)
     json.dumps(p)
+
+
+def test_instruction_set_caps_are_recorded(monkeypatch):
+    monkeypatch.setenv("ONEDNN_MAX_CPU_ISA", "AVX")
+    monkeypatch.setenv("MKL_CBWR", "AVX")
+    monkeypatch.delenv("ATEN_CPU_CAPABILITY", raising=False)
+    env = provenance()["env"]
+    assert env["ONEDNN_MAX_CPU_ISA"] == "AVX" and env["MKL_CBWR"] == "AVX" and "ATEN_CPU_CAPABILITY" not in env
+
+
+def torch_capability() -> str:
+    import torch
+
+    return str(torch.backends.cpu.get_cpu_capability())
 
 
 def test_does_not_import_torch_and_reads_threads_only_when_imported():
     code = ("import sys, json; from dsdtool.provenance import provenance; p = provenance(); "
             "assert 'torch' not in sys.modules and 'cv2' not in sys.modules and 'h5py' not in sys.modules; "
-            "assert p['torch_threads'] is None and p['gpu'] is None; "
+            "assert p['torch_threads'] is None and p['gpu'] is None and p['torch_cpu_capability'] is None; "
             "import torch; torch.set_num_threads(2); q = provenance(); print(json.dumps(q))")
     out = subprocess.run([sys.executable, "-c", code], env=ENV, capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr
     q = json.loads(out.stdout)
-    assert q["torch_threads"] == 2
+    assert q["torch_threads"] == 2 and q["torch_cpu_capability"] == torch_capability()
     import torch
 
     assert (q["gpu"] is not None) == torch.cuda.is_available()
