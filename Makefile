@@ -7,7 +7,7 @@ STAMP  := $(VENV)/.installed
 DEV    := $(VENV)/.installed-dev
 OUT    ?= demo_out
 
-.PHONY: install demo test test-quick golden bench lint clean reproduction
+.PHONY: install demo test test-quick golden bench lint clean reproduction reproduction-avx
 
 # constraints.txt pins the exact tested versions; pyproject.toml keeps loose ranges.
 # The demo needs the package only; the tests add the dev tools (pytest, pytest-xdist, ...).
@@ -48,12 +48,20 @@ bench: $(DEV)
 	$(PY) bench/run_all.py
 
 # docs/reproduction.md: the bench size over seeds 0, 1, 2 sharing one world (~1.5-2 h on 2 cores;
-# it resumes where it stopped), then the tables
+# it resumes where it stopped), then the tables; with the machine-to-machine section when
+# reproduction-avx has run
 reproduction: $(STAMP)
-	$(PY) -m dsdtool.reproduction --out repro_out --seeds 0,1,2 --size bench
+	$(PY) -m dsdtool.reproduction --out repro_out --seeds 0,1,2 --size bench \
+		$(if $(wildcard repro_out_avx/seed0/summary.json),--compare repro_out_avx)
+
+# the machine-to-machine check on one machine: seed 0 with its own world and MDE under an AVX-only
+# CPU's kernels (~1 h more on 2 cores), set against reproduction's intervals
+reproduction-avx: $(STAMP)
+	$(PY) -m dsdtool.reproduction --out repro_out_avx --seeds 0 --size bench --run-only --arithmetic avx
+	$(MAKE) reproduction
 
 lint: $(DEV)
 	$(VENV)/bin/ruff check dsdtool tests bench
 
 clean:
-	rm -rf $(VENV) $(OUT) repro_out bench/out .pytest_cache
+	rm -rf $(VENV) $(OUT) repro_out repro_out_avx bench/out .pytest_cache

@@ -14,12 +14,15 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import os
+import sys
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
 
 from dsdtool.errors import DsdError
+from dsdtool.provenance import ARITHMETIC_ENV_VARS, ARITHMETICS
 from dsdtool.report.columns import LOWER_IS_BETTER, METHOD_ORDER, OOD_COLUMNS
 from dsdtool.report.markdown import best_marks, markdown_grid, wrap_mark
 from dsdtool.report.tables import pair_name
@@ -260,6 +263,79 @@ def interval_check(out: Path, runs: list[Path], id_ref: str, ood_refs: list[str]
     return "\n".join(lines), counts
 
 
+def _abs_rel(run: Path, split: str) -> float | None:
+    path = run / "tables" / "depth.csv"
+    if not path.is_file():
+        return None
+    df = pd.read_csv(path)
+    sel = df[df["split"] == split]
+    return float(sel["abs_rel"].iloc[0]) if len(sel) else None
+
+
+def _arithmetic(run: Path) -> str:
+    """The CPU, the kernels torch ran and the instruction-set caps of a run (its config.json)."""
+    path = run / "config.json"
+    prov = json.loads(path.read_text()).get("provenance", {}) if path.is_file() else {}
+    caps = {k: v for k, v in prov.get("env", {}).items() if k in ARITHMETIC_ENV_VARS}
+    simd = ", ".join(prov.get("cpu_simd") or []) or "not recorded"
+    return (f"{prov.get('cpu', '?')} (vector sets {simd}), torch kernels {prov.get('torch_cpu_capability') or 'not recorded'}, "
+            f"{prov.get('torch_threads', '?')} torch threads, caps "
+            + (", ".join(f"`{k}={v}`" for k, v in caps.items()) if caps else "none"))
+
+
+def machine_check(out: Path, runs: list[Path], other: Path, id_ref: str, ood_refs: list[str]) -> tuple[str, dict]:
+    """Does a seed run on another machine (or arithmetic) land inside this run's intervals?
+
+    For each seed run under ``other`` (``seed<S>``, same size) that this run also has: per OOD
+    split and method, the Table S2 AUROC here and there, and whether the other machine's value
+    lies inside the run interval of all seeds here and inside this seed's own image-bootstrap
+    interval. The other run has its own world and MDE if it made them (the bench size does), so
+    the difference covers the whole pipeline's rounding, not the detectors' alone.
+    """
+    pairs = [(r, other / r.name) for r in runs if (other / r.name / "tables").is_dir()]
+    if not pairs:
+        raise DsdError(f"{other}: no finished seed run of {', '.join(r.name for r in runs)} with tables; run "
+                       f"`python -m dsdtool.reproduction --out {other} --seeds ... --run-only` on the other machine first")
+    lines = ["| OOD | method | " + " | ".join(f"{r.name} here, there (difference)" for r, _ in pairs)
+             + " | run interval, all seeds | there inside it | there inside the seed's own interval |",
+             "| --- | --- |" + " ---: |" * len(pairs) + " --- | :---: | :---: |"]
+    counts = {"cells": 0, "inside_run_interval": 0, "inside_single_run_interval": 0}
+    diffs: list[float] = []
+    for ood in ood_refs:
+        pooled = _measured(out / "tables", "methods", id_ref, ood)
+        here = [_seed_table(r, "methods", id_ref, ood) for r, _ in pairs]
+        there = [_seed_table(o, "methods", id_ref, ood) for _, o in pairs]
+        if any(t is None for t in here + there) or "AUROC_lo" not in pooled:
+            continue
+        for det in METHOD_ORDER:
+            rh, rt, prow = [_method_row(t, det) for t in here], [_method_row(t, det) for t in there], _method_row(pooled, det)
+            if prow is None or any(r is None for r in rh + rt):
+                continue
+            cells, run_in, own_in = [], 0, 0
+            for a, b in zip(rh, rt, strict=True):
+                va, vb = float(a["AUROC"]), float(b["AUROC"])
+                diffs.append(abs(vb - va))
+                cells.append(f"{va:.1f}, {vb:.1f} ({vb - va:+.1f})")
+                run_in += bool(prow["AUROC_lo"] <= vb <= prow["AUROC_hi"])
+                own_in += bool("AUROC_lo" in a and float(a["AUROC_lo"]) <= vb <= float(a["AUROC_hi"]))
+            counts["cells"] += len(pairs)
+            counts["inside_run_interval"] += run_in
+            counts["inside_single_run_interval"] += own_in
+            lines.append(f"| {ood.split(':')[1]} | {METHOD_LABEL.get(det, det)} | {' | '.join(cells)} | "
+                         f"[{prow['AUROC_lo']:.1f}, {prow['AUROC_hi']:.1f}] | {run_in}/{len(pairs)} | {own_in}/{len(pairs)} |")
+    counts["median_abs_difference"] = round(float(np.median(diffs)), 1) if diffs else None
+    counts["max_abs_difference"] = round(float(np.max(diffs)), 1) if diffs else None
+    id_split = id_ref.split(":")[1]
+    depth = "; ".join(f"{r.name} {_fmt(_abs_rel(r, id_split))} here, {_fmt(_abs_rel(o, id_split))} there" for r, o in pairs)
+    head = (f"Here: {_arithmetic(pairs[0][0])}. There (`{other}`): {_arithmetic(pairs[0][1])}. "
+            f"The MDE's Abs Rel on `{id_split}`: {depth}.")
+    return head + "\n\n" + "\n".join(lines), counts
+
+
+def _fmt(v: float | None) -> str:
+    return "n/a" if v is None else f"{v:.3f}"
+
+
 def depth_table(runs: list[Path]) -> str:
     frames = []
     for run in runs:
@@ -302,15 +378,29 @@ def stage_table(runs: list[Path]) -> str:
     return "\n".join(lines)
 
 
-def generate(out: Path, seeds: list[int], size: str, doc: Path, *, run: bool = True, quiet: bool = True) -> dict:
-    """Run (or reuse) the seeds, write the runs tables and the generated block of ``doc``."""
+def generate(out: Path, seeds: list[int], size: str, doc: Path, *, run: bool = True, quiet: bool = True,
+             compare: Path | None = None) -> dict:
+    """Run (or reuse) the seeds, write the runs tables and the generated block of ``doc``.
+
+    ``compare``: a folder of the same seeds run on another machine or arithmetic
+    (:func:`machine_check`); its section is added after the seed-to-seed one.
+    """
     runs = run_seeds(out, seeds, size, quiet=quiet) if run else [out / f"seed{s}" for s in seeds]
+    unfinished = [r for r in runs if not (r / "summary.json").is_file()]
+    if unfinished:
+        raise DsdError(f"{unfinished[0]}: no finished demo run (no summary.json); run "
+                       f"`python -m dsdtool.reproduction --out {out} --seeds {','.join(map(str, seeds))} --size {size}` "
+                       "without --no-run (it resumes)")
     world = [out / "world"] if (out / "world" / "stages").is_dir() else []  # bench: the shared world
     summary = json.loads((runs[0] / "summary.json").read_text())
     id_ref, ood_refs = summary["id"], summary["ood"]
     _run_tables(out / "tables", runs, id_ref, ood_refs, quiet=quiet)
     measured, facts = measured_tables(out / "tables", id_ref, ood_refs)
     spread, facts["intervals"] = interval_check(out, runs, id_ref, ood_refs)
+    machines = []
+    if compare is not None:
+        text, facts["machines"] = machine_check(out, runs, compare, id_ref, ood_refs)
+        machines = ["### Machine-to-machine spread against the run intervals (Table S2 AUROC, the same seed elsewhere)", text]
     cfg = json.loads((runs[0] / "config.json").read_text())
     seeds_txt = ",".join(str(s) for s in seeds)
     prov = cfg.get("provenance", {})
@@ -337,6 +427,7 @@ def generate(out: Path, seeds: list[int], size: str, doc: Path, *, run: bool = T
         depth_table(runs),
         "### Seed-to-seed spread against the run intervals (Table S2 AUROC, each seed held out)",
         spread,
+        *machines,
         "### Stage seconds per seed" + (" (the world's stages ran once, in `world`, for every seed)" if world else ""),
         stage_table(world + runs),
         "### Facts the reading refers to (computed from the tables above)",
@@ -361,11 +452,29 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--size", default="bench", help="demo size (bench: one world shared by the seeds; tiny, small, paper)")
     p.add_argument("--doc", type=Path, default=Path("docs/reproduction.md"), help="Markdown file to update")
     p.add_argument("--no-run", action="store_true", help="only rebuild the tables and the doc from finished runs")
+    p.add_argument("--run-only", action="store_true",
+                   help="only run the seeds' demos (a second machine's runs for --compare; one seed is enough)")
+    p.add_argument("--compare", type=Path, default=None,
+                   help="folder of the same seeds run on another machine or arithmetic (its --out): its Table S2 "
+                        "AUROCs are set against this run's intervals in the doc")
+    p.add_argument("--arithmetic", choices=sorted(ARITHMETICS), default="native",
+                   help="run with another CPU's kernels: avx = those of a CPU without AVX2 and FMA (the command "
+                        "re-executes itself with the variables that cap them; each config.json records them)")
     a = p.parse_args(argv)
+    caps = ARITHMETICS[a.arithmetic]
+    if any(os.environ.get(k) != v for k, v in caps.items()):  # before torch and numpy load their kernels
+        args = sys.argv[1:] if argv is None else list(argv)
+        os.execvpe(sys.executable, [sys.executable, "-m", "dsdtool.reproduction", *args], {**os.environ, **caps})
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    if caps:
+        log.info("arithmetic %s: %s", a.arithmetic, " ".join(f"{k}={v}" for k, v in caps.items()))
     try:
         seeds = [int(s) for s in a.seeds.split(",") if s.strip()]
-        facts = generate(a.out, seeds, a.size, a.doc, run=not a.no_run)
+        if a.run_only:
+            runs = run_seeds(a.out, seeds, a.size, quiet=False)
+            log.info("ran %s; compare them with `--compare %s` on the first machine", ", ".join(map(str, runs)), a.out)
+            return 0
+        facts = generate(a.out, seeds, a.size, a.doc, run=not a.no_run, compare=a.compare)
     except (DsdError, ValueError) as exc:
         log.error("%s", exc)
         return 2

@@ -4,7 +4,11 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
 import re
+import subprocess
+import sys
+from pathlib import Path
 
 import pandas as pd
 import pytest
@@ -265,27 +269,34 @@ def test_a_registered_detector_brings_its_own_preset(tmp_path, monkeypatch):
         demo_stages(cfg)
 
 
-def test_reproduction_report_from_finished_runs(demo_run, tmp_path):
+def _copy_run(src, dst):
     import shutil
 
+    dst.mkdir(parents=True)
+    for name in ("summary.json", "config.json", "scores.csv"):
+        shutil.copy(src / name, dst / name)
+    shutil.copytree(src / "stages", dst / "stages")
+    shutil.copytree(src / "tables", dst / "tables")
+
+
+def _seed_runs(out, runs):
+    """Three "seeds" of one finished run: copies, two with their scores jittered so the std is not zero."""
     import numpy as np
 
-    from dsdtool.reproduction import BEGIN, END, generate, main
-
-    out, _, _, _ = demo_run
-    runs = tmp_path / "runs"
     for s in (0, 1, 2):
-        dst = runs / f"seed{s}"
-        dst.mkdir(parents=True)
-        for name in ("summary.json", "config.json", "scores.csv"):
-            shutil.copy(out / name, dst / name)
-        shutil.copytree(out / "stages", dst / "stages")
-        shutil.copytree(out / "tables", dst / "tables")
-    # other "seeds": the same run with its scores jittered, so the std is not zero
+        _copy_run(out, runs / f"seed{s}")
     for s in (1, 2):
         df = pd.read_csv(runs / f"seed{s}" / "scores.csv")
         df["score"] = df["score"] + np.random.default_rng(s).normal(0, df["score"].std(), len(df))
         df.to_csv(runs / f"seed{s}" / "scores.csv", index=False)
+
+
+def test_reproduction_report_from_finished_runs(demo_run, tmp_path):
+    from dsdtool.reproduction import BEGIN, END, generate, main
+
+    out, _, _, _ = demo_run
+    runs = tmp_path / "runs"
+    _seed_runs(out, runs)
     doc = tmp_path / "reproduction.md"
     doc.write_text(f"# Reproduction\n\nreading before\n\n{BEGIN}\nold\n{END}\n\nreading after\n")
     facts = generate(runs, [0, 1, 2], "tiny", doc, run=False)
@@ -309,6 +320,47 @@ def test_reproduction_report_from_finished_runs(demo_run, tmp_path):
     bad.write_text("# no markers\n")
     assert main(["--out", str(runs), "--seeds", "0,1", "--doc", str(bad), "--no-run"]) == 2
     assert bad.read_text() == "# no markers\n"
+
+
+def test_reproduction_sets_another_machines_seed_against_the_intervals(demo_run, tmp_path):
+    from dsdtool.reproduction import BEGIN, END, generate, main
+
+    out, _, _, _ = demo_run
+    runs, other = tmp_path / "runs", tmp_path / "other"
+    _seed_runs(out, runs)
+    doc = tmp_path / "reproduction.md"
+    doc.write_text(f"{BEGIN}\n{END}\n")
+    # "another machine" without a finished seed run: a one-line error naming the folder and the command
+    assert main(["--out", str(runs), "--seeds", "0,1,2", "--doc", str(doc), "--no-run", "--compare", str(other)]) == 2
+    _copy_run(out, other / "seed0")  # there = here digit for digit
+    cfg = json.loads((other / "seed0" / "config.json").read_text())
+    cfg["provenance"]["env"] = {"MKL_CBWR": "AVX", "OMP_NUM_THREADS": "2"}
+    (other / "seed0" / "config.json").write_text(json.dumps(cfg))
+    same = generate(runs, [0, 1, 2], "tiny", doc, run=False, compare=other)["machines"]
+    text = doc.read_text()
+    assert "Machine-to-machine spread against the run intervals" in text and "`MKL_CBWR=AVX`" in text
+    assert "OMP_NUM_THREADS" not in text.split("Machine-to-machine")[1].split("###")[0]  # caps only
+    assert same["cells"] > 0 and same["median_abs_difference"] == 0.0 and same["max_abs_difference"] == 0.0
+    # one cell moved out of every interval there: exactly one fewer inside each
+    name = next((other / "seed0" / "tables").glob("ood_methods__*test_fog*.csv"))
+    table = pd.read_csv(name)
+    table.loc[(table["detector"] == "i2i") & (table["variant"] != "nll"), "AUROC"] = 250.0
+    table.to_csv(name, index=False)
+    moved = generate(runs, [0, 1, 2], "tiny", doc, run=False, compare=other)["machines"]
+    assert moved["cells"] == same["cells"]
+    assert moved["inside_run_interval"] == same["inside_run_interval"] - 1
+    assert moved["inside_single_run_interval"] == same["inside_single_run_interval"] - 1
+    assert "(+" in doc.read_text() and moved["max_abs_difference"] > 100
+
+
+def test_reproduction_reexecutes_itself_under_another_arithmetic(tmp_path):
+    env = {k: v for k, v in os.environ.items() if k not in ("ATEN_CPU_CAPABILITY", "MKL_CBWR")}
+    r = subprocess.run([sys.executable, "-m", "dsdtool.reproduction", "--arithmetic", "avx", "--no-run",
+                        "--out", str(tmp_path / "none"), "--seeds", "0,1", "--doc", str(tmp_path / "r.md")],
+                       env={**env, "PYTHONPATH": str(Path(__file__).parents[1])}, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 2, r.stderr  # no runs there: a clear error, after the re-execution
+    assert "arithmetic avx: ATEN_CPU_CAPABILITY=default" in r.stderr and "MKL_CBWR=AVX" in r.stderr
+    assert "none" in r.stderr and "Traceback" not in r.stderr
 
 
 def test_demo_drone_world_end_to_end(tmp_path):
