@@ -27,12 +27,14 @@ THREAD_ENV_VARS = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS",
 # (docs/reproduction.md runs a second arithmetic with them: an AVX-only CPU's)
 ARITHMETIC_ENV_VARS = ("ATEN_CPU_CAPABILITY", "ONEDNN_MAX_CPU_ISA", "DNNL_MAX_CPU_ISA", "MKL_CBWR",
                        "MKL_ENABLE_INSTRUCTIONS", "NPY_DISABLE_CPU_FEATURES", "OPENBLAS_CORETYPE")
-# named instruction-set caps: "avx" runs the kernels an AVX-only CPU (no AVX2, no FMA; e.g. Sandy
-# Bridge) gets from ATen, oneDNN, MKL, numpy and OpenBLAS, so one machine gives a second rounding
+# named instruction-set caps, so that one machine gives a second rounding: "avx" runs the kernels
+# an AVX-only CPU (no AVX2, no FMA; e.g. Sandy Bridge) gets from oneDNN (the convolutions), MKL,
+# numpy and OpenBLAS. ATen's own loops keep their dispatch: ATEN_CPU_CAPABILITY=default as well
+# trains the demo MDE 4x slower (measured), for no further kind of difference
 ARITHMETICS = {
     "native": {},
-    "avx": {"ATEN_CPU_CAPABILITY": "default", "ONEDNN_MAX_CPU_ISA": "AVX", "MKL_CBWR": "AVX",
-            "NPY_DISABLE_CPU_FEATURES": "X86_V3", "OPENBLAS_CORETYPE": "SandyBridge"},
+    "avx": {"ONEDNN_MAX_CPU_ISA": "AVX", "MKL_CBWR": "AVX", "NPY_DISABLE_CPU_FEATURES": "X86_V3",
+            "OPENBLAS_CORETYPE": "SandyBridge"},
 }
 _SIMD_FLAGS = ("sse4_2", "avx", "avx2", "fma", "avx512f", "avx512_vnni", "avx512_bf16", "amx_tile", "asimd", "sve")
 

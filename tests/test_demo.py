@@ -354,12 +354,12 @@ def test_reproduction_sets_another_machines_seed_against_the_intervals(demo_run,
 
 
 def test_reproduction_reexecutes_itself_under_another_arithmetic(tmp_path):
-    env = {k: v for k, v in os.environ.items() if k not in ("ATEN_CPU_CAPABILITY", "MKL_CBWR")}
+    env = {k: v for k, v in os.environ.items() if k not in ("ONEDNN_MAX_CPU_ISA", "MKL_CBWR")}
     r = subprocess.run([sys.executable, "-m", "dsdtool.reproduction", "--arithmetic", "avx", "--no-run",
                         "--out", str(tmp_path / "none"), "--seeds", "0,1", "--doc", str(tmp_path / "r.md")],
                        env={**env, "PYTHONPATH": str(Path(__file__).parents[1])}, capture_output=True, text=True, timeout=300)
     assert r.returncode == 2, r.stderr  # no runs there: a clear error, after the re-execution
-    assert "arithmetic avx: ATEN_CPU_CAPABILITY=default" in r.stderr and "MKL_CBWR=AVX" in r.stderr
+    assert "arithmetic avx: ONEDNN_MAX_CPU_ISA=AVX" in r.stderr and "MKL_CBWR=AVX" in r.stderr
     assert "none" in r.stderr and "Traceback" not in r.stderr
 
 
