@@ -30,7 +30,7 @@ ARITHMETIC_ENV_VARS = ("ATEN_CPU_CAPABILITY", "ONEDNN_MAX_CPU_ISA", "DNNL_MAX_CP
 # named instruction-set caps, so that one machine gives a second rounding: "avx" runs the kernels
 # an AVX-only CPU (no AVX2, no FMA; e.g. Sandy Bridge) gets from oneDNN (the convolutions), MKL,
 # numpy and OpenBLAS. ATen's own loops keep their dispatch: ATEN_CPU_CAPABILITY=default as well
-# trains the demo MDE 4x slower (measured), for no further kind of difference
+# doubled the bench MDE's epoch again (196 s against 98 s; 39 s uncapped), for no new kind of difference
 ARITHMETICS = {
     "native": {},
     "avx": {"ONEDNN_MAX_CPU_ISA": "AVX", "MKL_CBWR": "AVX", "NPY_DISABLE_CPU_FEATURES": "X86_V3",
