@@ -71,13 +71,17 @@ PUBLISHED_S2 = {
 METHOD_LABEL = {"ts": "ts ([29])", "lr": "lr ([35])", "ssd": "ssd ([32])", "vae": "vae ([33])", "i2i": "i2i X3 (Ours)"}
 
 
-def run_seeds(out: Path, seeds: list[int], size: str, world: str = "driving", quiet: bool = True) -> list[Path]:
-    """One demo per seed under ``out/seed<S>`` (each resumes); returns the run folders."""
+def run_seeds(out: Path, seeds: list[int], size: str, world: str = "driving", quiet: bool = True,
+              world_dir: Path | None = None) -> list[Path]:
+    """One demo per seed under ``out/seed<S>`` (each resumes); returns the run folders.
+
+    bench: one world and MDE (world seed 0) shared by the seeds, which vary the detectors only,
+    in ``world_dir`` (default ``out/world``).
+    """
     from dsdtool.demo import DemoConfig, run_demo
 
     runs = []
-    # bench: one world and MDE (world seed 0) shared by the seeds, which vary the detectors only
-    shared = {"world_dir": out / "world", "world_seed": 0} if size == "bench" else {}
+    shared = {"world_dir": world_dir or out / "world", "world_seed": 0} if size == "bench" else {}
     for s in seeds:
         run = out / f"seed{s}"
         log.info("reproduction: demo seed %d -> %s", s, run)
@@ -296,6 +300,12 @@ def machine_check(out: Path, runs: list[Path], other: Path, id_ref: str, ood_ref
     if not pairs:
         raise DsdError(f"{other}: no finished seed run of {', '.join(r.name for r in runs)} with tables; run "
                        f"`python -m dsdtool.reproduction --out {other} --seeds ... --run-only` on the other machine first")
+    for here, there in pairs:
+        sizes = [json.loads((r / "config.json").read_text()).get("size") if (r / "config.json").is_file() else None
+                 for r in (here, there)]
+        if sizes[0] != sizes[1]:
+            raise DsdError(f"{there / 'config.json'}: size {sizes[1]!r}, but {here} ran size {sizes[0]!r}; "
+                           f"compare runs of one size (rerun it there with --size {sizes[0]})")
     lines = ["| OOD | method | " + " | ".join(f"{r.name} here, there (difference)" for r, _ in pairs)
              + " | run interval, all seeds | there inside it | there inside the seed's own interval |",
              "| --- | --- |" + " ---: |" * len(pairs) + " --- | :---: | :---: |"]
@@ -327,9 +337,20 @@ def machine_check(out: Path, runs: list[Path], other: Path, id_ref: str, ood_ref
     counts["max_abs_difference"] = round(float(np.max(diffs)), 1) if diffs else None
     id_split = id_ref.split(":")[1]
     depth = "; ".join(f"{r.name} {_fmt(_abs_rel(r, id_split))} here, {_fmt(_abs_rel(o, id_split))} there" for r, o in pairs)
-    head = (f"Here: {_arithmetic(pairs[0][0])}. There (`{other}`): {_arithmetic(pairs[0][1])}. "
+    worlds = [_world_of(r) for r in pairs[0]]
+    shared = (f"There the detectors ran on this run's world and MDE (`{worlds[0]}`): the differences are those of "
+              "the detectors' training and scoring alone." if worlds[0] is not None and worlds[0] == worlds[1] else
+              "There the world, the MDE and the detectors were all made anew: the differences are the whole pipeline's.")
+    head = (f"Here: {_arithmetic(pairs[0][0])}. There (`{other}`): {_arithmetic(pairs[0][1])}. {shared} "
             f"The MDE's Abs Rel on `{id_split}`: {depth}.")
     return head + "\n\n" + "\n".join(lines), counts
+
+
+def _world_of(run: Path) -> str | None:
+    """The world folder a run's config names (resolved), or None (the world is in the run)."""
+    path = run / "config.json"
+    wd = json.loads(path.read_text()).get("world_dir") if path.is_file() else None
+    return str(Path(wd).resolve()) if wd else None
 
 
 def _fmt(v: float | None) -> str:
@@ -460,6 +481,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--arithmetic", choices=sorted(ARITHMETICS), default="native",
                    help="run with another CPU's kernels: avx = those of a CPU without AVX2 and FMA (the command "
                         "re-executes itself with the variables that cap them; each config.json records them)")
+    p.add_argument("--world-dir", type=Path, default=None,
+                   help="with --run-only at the bench size: run the seeds on this finished world (another run's "
+                        "OUT/world) instead of making one in OUT/world, so that only the detectors' arithmetic differs")
     a = p.parse_args(argv)
     caps = ARITHMETICS[a.arithmetic]
     if any(os.environ.get(k) != v for k, v in caps.items()):  # before torch and numpy load their kernels
@@ -470,8 +494,10 @@ def main(argv: list[str] | None = None) -> int:
         log.info("arithmetic %s: %s", a.arithmetic, " ".join(f"{k}={v}" for k, v in caps.items()))
     try:
         seeds = [int(s) for s in a.seeds.split(",") if s.strip()]
+        if a.world_dir is not None and not (a.world_dir / "stages").is_dir():
+            raise DsdError(f"--world-dir {a.world_dir}: no world there (no stages/); give the --out/world of a bench run")
         if a.run_only:
-            runs = run_seeds(a.out, seeds, a.size, quiet=False)
+            runs = run_seeds(a.out, seeds, a.size, quiet=False, world_dir=a.world_dir)
             log.info("ran %s; compare them with `--compare %s` on the first machine", ", ".join(map(str, runs)), a.out)
             return 0
         facts = generate(a.out, seeds, a.size, a.doc, run=not a.no_run, compare=a.compare)

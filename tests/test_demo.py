@@ -323,6 +323,7 @@ def test_reproduction_report_from_finished_runs(demo_run, tmp_path):
 
 
 def test_reproduction_sets_another_machines_seed_against_the_intervals(demo_run, tmp_path):
+    from dsdtool.errors import DsdError
     from dsdtool.reproduction import BEGIN, END, generate, main
 
     out, _, _, _ = demo_run
@@ -341,6 +342,13 @@ def test_reproduction_sets_another_machines_seed_against_the_intervals(demo_run,
     assert "Machine-to-machine spread against the run intervals" in text and "`MKL_CBWR=AVX`" in text
     assert "OMP_NUM_THREADS" not in text.split("Machine-to-machine")[1].split("###")[0]  # caps only
     assert same["cells"] > 0 and same["median_abs_difference"] == 0.0 and same["max_abs_difference"] == 0.0
+    assert "the world, the MDE and the detectors were all made anew" in text  # each run made its own world
+    for run in (runs / "seed0", other / "seed0"):  # both on one world: only the detectors differ
+        c = json.loads((run / "config.json").read_text())
+        (run / "config.json").write_text(json.dumps({**c, "world_dir": str(tmp_path / "world")}))
+    generate(runs, [0, 1, 2], "tiny", doc, run=False, compare=other)
+    assert "the detectors ran on this run's world and MDE" in doc.read_text()
+    cfg = json.loads((other / "seed0" / "config.json").read_text())
     # one cell moved out of every interval there: exactly one fewer inside each
     name = next((other / "seed0" / "tables").glob("ood_methods__*test_fog*.csv"))
     table = pd.read_csv(name)
@@ -351,6 +359,10 @@ def test_reproduction_sets_another_machines_seed_against_the_intervals(demo_run,
     assert moved["inside_run_interval"] == same["inside_run_interval"] - 1
     assert moved["inside_single_run_interval"] == same["inside_single_run_interval"] - 1
     assert "(+" in doc.read_text() and moved["max_abs_difference"] > 100
+    cfg["size"] = "bench"  # runs of another size are refused, naming the file
+    (other / "seed0" / "config.json").write_text(json.dumps(cfg))
+    with pytest.raises(DsdError, match=r"seed0/config.json: size 'bench'"):
+        generate(runs, [0, 1, 2], "tiny", doc, run=False, compare=other)
 
 
 def test_reproduction_reexecutes_itself_under_another_arithmetic(tmp_path):
