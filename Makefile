@@ -54,10 +54,11 @@ reproduction: $(STAMP)
 	$(PY) -m dsdtool.reproduction --out repro_out --seeds 0,1,2 --size bench \
 		$(if $(wildcard repro_out_avx/seed0/summary.json),--compare repro_out_avx)
 
-# the machine-to-machine check on one machine: seed 0 with its own world and MDE under an AVX-only
-# CPU's kernels (~1 h more on 2 cores), set against reproduction's intervals
+# the machine-to-machine check on one machine: seed 0's detectors retrained and rescored under an
+# AVX-only CPU's kernels on reproduction's world (~1 h more on 2 cores), set against its intervals
 reproduction-avx: $(STAMP)
-	$(PY) -m dsdtool.reproduction --out repro_out_avx --seeds 0 --size bench --run-only --arithmetic avx
+	$(PY) -m dsdtool.reproduction --out repro_out_avx --seeds 0 --size bench --run-only --arithmetic avx \
+		--world-dir repro_out/world
 	$(MAKE) reproduction
 
 lint: $(DEV)
