@@ -498,7 +498,7 @@ def main(argv: list[str] | None = None) -> int:
             raise DsdError(f"--world-dir {a.world_dir}: no world there (no stages/); give the --out/world of a bench run")
         if a.run_only:
             runs = run_seeds(a.out, seeds, a.size, quiet=False, world_dir=a.world_dir)
-            log.info("ran %s; compare them with `--compare %s` on the first machine", ", ".join(map(str, runs)), a.out)
+            log.info("ran %s; from another machine, pass this --out to the first one's reproduction as `--compare %s`", ", ".join(map(str, runs)), a.out)
             return 0
         facts = generate(a.out, seeds, a.size, a.doc, run=not a.no_run, compare=a.compare)
     except (DsdError, ValueError) as exc:
