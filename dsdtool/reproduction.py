@@ -4,7 +4,9 @@
 runs ``dsdtool demo`` once per seed (each run resumes), computes the per-layer and per-method
 tables as mean ± sample std over the runs (``report tables --runs``), and rewrites the block
 between the GENERATED markers of ``docs/reproduction.md``; the prose outside the markers (the
-reading of the numbers) is kept. Nothing here is typed in by hand except the published tables,
+reading of the numbers) is kept. ``--compare OTHER`` adds the machine-to-machine check: the same
+seeds run elsewhere (``--run-only`` on another machine, or here under ``--arithmetic avx``) set
+against this run's intervals. Nothing here is typed in by hand except the published tables,
 transcribed from ``seeds/000`` (its text extraction loses the Cityscapes X4 row of Table S1,
 marked "n/a").
 """
@@ -479,8 +481,9 @@ def main(argv: list[str] | None = None) -> int:
                    help="folder of the same seeds run on another machine or arithmetic (its --out): its Table S2 "
                         "AUROCs are set against this run's intervals in the doc")
     p.add_argument("--arithmetic", choices=sorted(ARITHMETICS), default="native",
-                   help="run with another CPU's kernels: avx = those of a CPU without AVX2 and FMA (the command "
-                        "re-executes itself with the variables that cap them; each config.json records them)")
+                   help="run with another CPU's kernels: avx = the oneDNN, MKL, numpy and OpenBLAS kernels of a CPU "
+                        "without AVX2 and FMA (the command re-executes itself with the variables that cap them; "
+                        "each config.json records them)")
     p.add_argument("--world-dir", type=Path, default=None,
                    help="with --run-only at the bench size: run the seeds on this finished world (another run's "
                         "OUT/world) instead of making one in OUT/world, so that only the detectors' arithmetic differs")
