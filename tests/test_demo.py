@@ -365,6 +365,14 @@ def test_reproduction_sets_another_machines_seed_against_the_intervals(demo_run,
         generate(runs, [0, 1, 2], "tiny", doc, run=False, compare=other)
 
 
+def test_reproduction_refuses_a_world_dir_without_a_world(tmp_path, caplog):
+    from dsdtool.reproduction import main
+
+    assert main(["--out", str(tmp_path / "o"), "--seeds", "0", "--run-only", "--world-dir", str(tmp_path / "w")]) == 2
+    assert "--world-dir" in caplog.text and "no world there" in caplog.text
+    assert not (tmp_path / "o").exists()  # refused before any work
+
+
 def test_reproduction_reexecutes_itself_under_another_arithmetic(tmp_path):
     env = {k: v for k, v in os.environ.items() if k not in ("ONEDNN_MAX_CPU_ISA", "MKL_CBWR")}
     r = subprocess.run([sys.executable, "-m", "dsdtool.reproduction", "--arithmetic", "avx", "--no-run",
