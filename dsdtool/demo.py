@@ -539,6 +539,8 @@ def run_demo(cfg: DemoConfig, *, quiet: bool = False) -> dict:
     stages = demo_stages(cfg, quiet=quiet)
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
+    import torch  # noqa: F401 - every stage needs it; loaded first, config.json's provenance names its threads and kernels
+
     write_config(cfg, out)
     (out / "preset.json").write_text(json.dumps(_preset_record(cfg.size), indent=2, default=list) + "\n")
     _drop_unlisted(_Demo(cfg, quiet))

@@ -283,9 +283,11 @@ def _arithmetic(run: Path) -> str:
     path = run / "config.json"
     prov = json.loads(path.read_text()).get("provenance", {}) if path.is_file() else {}
     caps = {k: v for k, v in prov.get("env", {}).items() if k in ARITHMETIC_ENV_VARS}
-    simd = ", ".join(prov.get("cpu_simd") or []) or "not recorded"
-    return (f"{prov.get('cpu', '?')} (vector sets {simd}), torch kernels {prov.get('torch_cpu_capability') or 'not recorded'}, "
-            f"{prov.get('torch_threads', '?')} torch threads, caps "
+    facts = [f"vector sets {', '.join(prov['cpu_simd'])}" if prov.get("cpu_simd") else None,
+             f"torch kernels {prov['torch_cpu_capability']}" if prov.get("torch_cpu_capability") else None,
+             f"{prov['torch_threads']} torch threads" if prov.get("torch_threads") else None]
+    known = ", ".join(f for f in facts if f) or "instruction sets not recorded (an older run)"
+    return (f"{prov.get('cpu', '?')}; {known}; instruction-set caps: "
             + (", ".join(f"`{k}={v}`" for k, v in caps.items()) if caps else "none"))
 
 
