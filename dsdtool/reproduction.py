@@ -297,8 +297,8 @@ def machine_check(out: Path, runs: list[Path], other: Path, id_ref: str, ood_ref
     For each seed run under ``other`` (``seed<S>``, same size) that this run also has: per OOD
     split and method, the Table S2 AUROC here and there, and whether the other machine's value
     lies inside the run interval of all seeds here and inside this seed's own image-bootstrap
-    interval. The other run has its own world and MDE if it made them (the bench size does), so
-    the difference covers the whole pipeline's rounding, not the detectors' alone.
+    interval. Run on this run's world (``--world-dir``), the other run differs in its detectors'
+    arithmetic only; run on a world of its own, in the whole pipeline's. The text says which.
     """
     pairs = [(r, other / r.name) for r in runs if (other / r.name / "tables").is_dir()]
     if not pairs:
