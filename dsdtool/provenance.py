@@ -72,27 +72,26 @@ def git_commit(path: Path | None = None) -> str | None:
         return None
 
 
-def cpu_model() -> str:
-    """The CPU model name (/proc/cpuinfo on Linux, else the platform's processor string)."""
+def _cpuinfo(*prefixes: str) -> str | None:
+    """The value of /proc/cpuinfo's first line starting with one of ``prefixes`` (None elsewhere)."""
     try:
         for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.lower().startswith(("model name", "hardware", "cpu model")):
+            if line.lower().startswith(prefixes):
                 return line.split(":", 1)[1].strip()
     except OSError:
         pass
-    return platform.processor() or platform.machine()
+    return None
+
+
+def cpu_model() -> str:
+    """The CPU model name (/proc/cpuinfo on Linux, else the platform's processor string)."""
+    return _cpuinfo("model name", "hardware", "cpu model") or platform.processor() or platform.machine()
 
 
 def cpu_simd() -> list[str]:
     """The vector instruction sets this CPU reports (a subset of /proc/cpuinfo's flags; [] elsewhere)."""
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.lower().startswith(("flags", "features")):
-                have = set(line.split(":", 1)[1].split())
-                return [f for f in _SIMD_FLAGS if f in have]
-    except OSError:
-        pass
-    return []
+    have = set((_cpuinfo("flags", "features") or "").split())
+    return [f for f in _SIMD_FLAGS if f in have]
 
 
 def _torch_facts(device: str | None) -> dict:

@@ -278,10 +278,15 @@ def _abs_rel(run: Path, split: str) -> float | None:
     return float(sel["abs_rel"].iloc[0]) if len(sel) else None
 
 
+def _run_config(run: Path) -> dict:
+    """A run's config.json ({} when it has none)."""
+    path = run / "config.json"
+    return json.loads(path.read_text()) if path.is_file() else {}
+
+
 def _arithmetic(run: Path) -> str:
     """The CPU, the kernels torch ran and the instruction-set caps of a run (its config.json)."""
-    path = run / "config.json"
-    prov = json.loads(path.read_text()).get("provenance", {}) if path.is_file() else {}
+    prov = _run_config(run).get("provenance", {})
     caps = {k: v for k, v in prov.get("env", {}).items() if k in ARITHMETIC_ENV_VARS}
     facts = [f"vector sets {', '.join(prov['cpu_simd'])}" if prov.get("cpu_simd") else None,
              f"torch kernels {prov['torch_cpu_capability']}" if prov.get("torch_cpu_capability") else None,
@@ -305,8 +310,7 @@ def machine_check(out: Path, runs: list[Path], other: Path, id_ref: str, ood_ref
         raise DsdError(f"{other}: no finished seed run of {', '.join(r.name for r in runs)} with tables; run "
                        f"`python -m dsdtool.reproduction --out {other} --seeds ... --run-only` on the other machine first")
     for here, there in pairs:
-        sizes = [json.loads((r / "config.json").read_text()).get("size") if (r / "config.json").is_file() else None
-                 for r in (here, there)]
+        sizes = [_run_config(r).get("size") for r in (here, there)]
         if sizes[0] != sizes[1]:
             raise DsdError(f"{there / 'config.json'}: size {sizes[1]!r}, but {here} ran size {sizes[0]!r}; "
                            f"compare runs of one size (rerun it there with --size {sizes[0]})")
@@ -352,8 +356,7 @@ def machine_check(out: Path, runs: list[Path], other: Path, id_ref: str, ood_ref
 
 def _world_of(run: Path) -> str | None:
     """The world folder a run's config names (resolved), or None (the world is in the run)."""
-    path = run / "config.json"
-    wd = json.loads(path.read_text()).get("world_dir") if path.is_file() else None
+    wd = _run_config(run).get("world_dir")
     return str(Path(wd).resolve()) if wd else None
 
 
