@@ -17,6 +17,7 @@ import argparse
 import json
 import logging
 import os
+import re
 import sys
 from pathlib import Path
 
@@ -74,16 +75,19 @@ METHOD_LABEL = {"ts": "ts ([29])", "lr": "lr ([35])", "ssd": "ssd ([32])", "vae"
 
 
 def run_seeds(out: Path, seeds: list[int], size: str, world: str = "driving", quiet: bool = True,
-              world_dir: Path | None = None) -> list[Path]:
+              world_dir: Path | None = None, detectors: tuple[str, ...] | None = None) -> list[Path]:
     """One demo per seed under ``out/seed<S>`` (each resumes); returns the run folders.
 
     bench: one world and MDE (world seed 0) shared by the seeds, which vary the detectors only,
-    in ``world_dir`` (default ``out/world``).
+    in ``world_dir`` (default ``out/world``). ``detectors``: a subset of the demo's (None: all);
+    each detector's fit and scores depend on its own seed only, not on which others ran.
     """
     from dsdtool.demo import DemoConfig, run_demo
 
     runs = []
     shared = {"world_dir": world_dir or out / "world", "world_seed": 0} if size == "bench" else {}
+    if detectors:
+        shared["detectors"] = tuple(detectors)
     for s in seeds:
         run = out / f"seed{s}"
         log.info("reproduction: demo seed %d -> %s", s, run)
@@ -296,6 +300,23 @@ def _arithmetic(run: Path) -> str:
             + (", ".join(f"`{k}={v}`" for k, v in caps.items()) if caps else "none"))
 
 
+def _family(ood_ref: str) -> str:
+    """An OOD split's shift family: its name without the calibrated grade (``test_fog_s0.32`` -> ``test_fog``)."""
+    return re.sub(r"_s[0-9.eE+-]+$", "", ood_ref)
+
+
+def _grades_there(there: Path, ood_refs: list[str]) -> dict[str, str]:
+    """Each OOD split here -> the split of the same shift family there.
+
+    A world of its own calibrates its own grades (fog 0.30 there where 0.32 here): the cell compared
+    is the family at the same grade (the +50 % Abs Rel one of Table S2), whatever its value.
+    """
+    summary = there / "summary.json"
+    refs = json.loads(summary.read_text()).get("ood", []) if summary.is_file() else []
+    by_family = {_family(r): r for r in refs}
+    return {o: by_family.get(_family(o), o) for o in ood_refs}
+
+
 def machine_check(out: Path, runs: list[Path], other: Path, id_ref: str, ood_refs: list[str]) -> tuple[str, dict]:
     """Does a seed run on another machine (or arithmetic) land inside this run's intervals?
 
@@ -303,7 +324,9 @@ def machine_check(out: Path, runs: list[Path], other: Path, id_ref: str, ood_ref
     split and method, the Table S2 AUROC here and there, and whether the other machine's value
     lies inside the run interval of all seeds here and inside this seed's own image-bootstrap
     interval. Run on this run's world (``--world-dir``), the other run differs in its detectors'
-    arithmetic only; run on a world of its own, in the whole pipeline's. The text says which.
+    arithmetic only; run on a world of its own, in the whole pipeline's, its grades calibrated
+    anew (each family is compared at the same grade; the row names both splits when they differ).
+    The text says which.
     """
     pairs = [(r, other / r.name) for r in runs if (other / r.name / "tables").is_dir()]
     if not pairs:
@@ -314,6 +337,7 @@ def machine_check(out: Path, runs: list[Path], other: Path, id_ref: str, ood_ref
         if sizes[0] != sizes[1]:
             raise DsdError(f"{there / 'config.json'}: size {sizes[1]!r}, but {here} ran size {sizes[0]!r}; "
                            f"compare runs of one size (rerun it there with --size {sizes[0]})")
+    grades = _grades_there(pairs[0][1], ood_refs)
     lines = ["| OOD | method | " + " | ".join(f"{r.name} here, there (difference)" for r, _ in pairs)
              + " | run interval, all seeds | there inside it | there inside the seed's own interval |",
              "| --- | --- |" + " ---: |" * len(pairs) + " --- | :---: | :---: |"]
@@ -322,9 +346,10 @@ def machine_check(out: Path, runs: list[Path], other: Path, id_ref: str, ood_ref
     for ood in ood_refs:
         pooled = _measured(out / "tables", "methods", id_ref, ood)
         here = [_seed_table(r, "methods", id_ref, ood) for r, _ in pairs]
-        there = [_seed_table(o, "methods", id_ref, ood) for _, o in pairs]
+        there = [_seed_table(o, "methods", id_ref, grades[ood]) for _, o in pairs]
         if any(t is None for t in here + there) or "AUROC_lo" not in pooled:
             continue
+        label = ood.split(":")[1] + ("" if grades[ood] == ood else f" (there {grades[ood].split(':')[1]})")
         for det in METHOD_ORDER:
             rh, rt, prow = [_method_row(t, det) for t in here], [_method_row(t, det) for t in there], _method_row(pooled, det)
             if prow is None or any(r is None for r in rh + rt):
@@ -339,19 +364,28 @@ def machine_check(out: Path, runs: list[Path], other: Path, id_ref: str, ood_ref
             counts["cells"] += len(pairs)
             counts["inside_run_interval"] += run_in
             counts["inside_single_run_interval"] += own_in
-            lines.append(f"| {ood.split(':')[1]} | {METHOD_LABEL.get(det, det)} | {' | '.join(cells)} | "
+            lines.append(f"| {label} | {METHOD_LABEL.get(det, det)} | {' | '.join(cells)} | "
                          f"[{prow['AUROC_lo']:.1f}, {prow['AUROC_hi']:.1f}] | {run_in}/{len(pairs)} | {own_in}/{len(pairs)} |")
     counts["median_abs_difference"] = round(float(np.median(diffs)), 1) if diffs else None
     counts["max_abs_difference"] = round(float(np.max(diffs)), 1) if diffs else None
+    counts["regraded"] = sorted(grades[o].split(":")[1] for o in ood_refs if grades[o] != o)
+    return _machine_head(pairs, other, id_ref, counts["regraded"]) + "\n\n" + "\n".join(lines), counts
+
+
+def _machine_head(pairs: list[tuple[Path, Path]], other: Path, id_ref: str, regraded: list[str]) -> str:
+    """The comparison's first paragraph: both machines, what the runs shared, the MDE's depth."""
     id_split = id_ref.split(":")[1]
     depth = "; ".join(f"{r.name} {_fmt(_abs_rel(r, id_split))} here, {_fmt(_abs_rel(o, id_split))} there" for r, o in pairs)
     worlds = [_world_of(r) for r in pairs[0]]
-    shared = (f"There the detectors ran on this run's world and MDE (`{worlds[0]}`): the differences are those of "
-              "the detectors' training and scoring alone." if worlds[0] is not None and worlds[0] == worlds[1] else
-              "There the world, the MDE and the detectors were all made anew: the differences are the whole pipeline's.")
-    head = (f"Here: {_arithmetic(pairs[0][0])}. There (`{other}`): {_arithmetic(pairs[0][1])}. {shared} "
+    if worlds[0] is not None and worlds[0] == worlds[1]:
+        shared = (f"There the detectors ran on this run's world and MDE (`{worlds[0]}`): the differences are those of "
+                  "the detectors' training and scoring alone.")
+    else:
+        shared = ("There the world, the MDE and the detectors were all made anew: the differences are the whole "
+                  "pipeline's" + (f", and its calibration chose other grades ({', '.join(f'`{g}`' for g in regraded)}"
+                                  "; each family is compared at the same grade)." if regraded else "."))
+    return (f"Here: {_arithmetic(pairs[0][0])}. There (`{other}`): {_arithmetic(pairs[0][1])}. {shared} "
             f"The MDE's Abs Rel on `{id_split}`: {depth}.")
-    return head + "\n\n" + "\n".join(lines), counts
 
 
 def _world_of(run: Path) -> str | None:
@@ -407,11 +441,12 @@ def stage_table(runs: list[Path]) -> str:
 
 
 def generate(out: Path, seeds: list[int], size: str, doc: Path, *, run: bool = True, quiet: bool = True,
-             compare: Path | None = None) -> dict:
+             compare: tuple[Path, ...] = ()) -> dict:
     """Run (or reuse) the seeds, write the runs tables and the generated block of ``doc``.
 
-    ``compare``: a folder of the same seeds run on another machine or arithmetic
-    (:func:`machine_check`); its section is added after the seed-to-seed one.
+    ``compare``: folders of the same seeds run on other machines or arithmetics
+    (:func:`machine_check`); a section each is added after the seed-to-seed one, and
+    ``facts["machines"]`` maps each folder's name to its counts.
     """
     runs = run_seeds(out, seeds, size, quiet=quiet) if run else [out / f"seed{s}" for s in seeds]
     unfinished = [r for r in runs if not (r / "summary.json").is_file()]
@@ -426,9 +461,9 @@ def generate(out: Path, seeds: list[int], size: str, doc: Path, *, run: bool = T
     measured, facts = measured_tables(out / "tables", id_ref, ood_refs)
     spread, facts["intervals"] = interval_check(out, runs, id_ref, ood_refs)
     machines = []
-    if compare is not None:
-        text, facts["machines"] = machine_check(out, runs, compare, id_ref, ood_refs)
-        machines = ["### Machine-to-machine spread against the run intervals (Table S2 AUROC, the same seed elsewhere)", text]
+    for other in compare:
+        text, facts.setdefault("machines", {})[other.name] = machine_check(out, runs, other, id_ref, ood_refs)
+        machines += [f"### Machine-to-machine spread against the run intervals (Table S2 AUROC, the same seed in `{other.name}`)", text]
     cfg = json.loads((runs[0] / "config.json").read_text())
     seeds_txt = ",".join(str(s) for s in seeds)
     prov = cfg.get("provenance", {})
@@ -482,13 +517,17 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--no-run", action="store_true", help="only rebuild the tables and the doc from finished runs")
     p.add_argument("--run-only", action="store_true",
                    help="only run the seeds' demos (a second machine's runs for --compare; one seed is enough)")
-    p.add_argument("--compare", type=Path, default=None,
+    p.add_argument("--compare", type=Path, action="append", default=[],
                    help="folder of the same seeds run on another machine or arithmetic (its --out): its Table S2 "
-                        "AUROCs are set against this run's intervals in the doc")
+                        "AUROCs are set against this run's intervals in the doc (repeat it for several)")
     p.add_argument("--arithmetic", choices=sorted(ARITHMETICS), default="native",
                    help="run with another CPU's kernels: avx = the oneDNN, MKL, numpy and OpenBLAS kernels of a CPU "
-                        "without AVX2 and FMA (the command re-executes itself with the variables that cap them; "
-                        "each config.json records them)")
+                        "without AVX2 and FMA; avx-aten = those and ATen's default loops too, as on such a CPU (about "
+                        "2x slower again). The command re-executes itself with the variables that cap them; each "
+                        "config.json records them")
+    p.add_argument("--detectors", default=None,
+                   help="with --run-only: a comma list of the demo's detectors to run (default: all); e.g. the one "
+                        "detector a second arithmetic is for")
     p.add_argument("--world-dir", type=Path, default=None,
                    help="with --run-only at the bench size: run the seeds on this finished world (another run's "
                         "OUT/world) instead of making one in OUT/world, so that only the detectors' arithmetic differs")
@@ -504,11 +543,14 @@ def main(argv: list[str] | None = None) -> int:
         seeds = [int(s) for s in a.seeds.split(",") if s.strip()]
         if a.world_dir is not None and not (a.world_dir / "stages").is_dir():
             raise DsdError(f"--world-dir {a.world_dir}: no world there (no stages/); give the --out/world of a bench run")
+        if a.detectors and not a.run_only:
+            raise DsdError("--detectors: only with --run-only (the report compares the demo's whole set)")
         if a.run_only:
-            runs = run_seeds(a.out, seeds, a.size, quiet=False, world_dir=a.world_dir)
+            detectors = tuple(d.strip() for d in a.detectors.split(",") if d.strip()) if a.detectors else None
+            runs = run_seeds(a.out, seeds, a.size, quiet=False, world_dir=a.world_dir, detectors=detectors)
             log.info("ran %s; from another machine, pass this --out to the first one's reproduction as `--compare %s`", ", ".join(map(str, runs)), a.out)
             return 0
-        facts = generate(a.out, seeds, a.size, a.doc, run=not a.no_run, compare=a.compare)
+        facts = generate(a.out, seeds, a.size, a.doc, run=not a.no_run, compare=tuple(a.compare))
     except (DsdError, ValueError) as exc:
         log.error("%s", exc)
         return 2

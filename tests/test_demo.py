@@ -337,24 +337,35 @@ def test_reproduction_sets_another_machines_seed_against_the_intervals(demo_run,
     cfg = json.loads((other / "seed0" / "config.json").read_text())
     cfg["provenance"]["env"] = {"MKL_CBWR": "AVX", "OMP_NUM_THREADS": "2"}
     (other / "seed0" / "config.json").write_text(json.dumps(cfg))
-    same = generate(runs, [0, 1, 2], "tiny", doc, run=False, compare=other)["machines"]
+    same = generate(runs, [0, 1, 2], "tiny", doc, run=False, compare=(other,))["machines"]["other"]
     text = doc.read_text()
     assert "Machine-to-machine spread against the run intervals" in text and "`MKL_CBWR=AVX`" in text
     assert "OMP_NUM_THREADS" not in text.split("Machine-to-machine")[1].split("###")[0]  # caps only
     assert same["cells"] > 0 and same["median_abs_difference"] == 0.0 and same["max_abs_difference"] == 0.0
     assert "the world, the MDE and the detectors were all made anew" in text  # each run made its own world
+    assert same["regraded"] == [] and "other grades" not in text
+    # a world of its own calibrated fog to another grade there: the family is compared at its grade
+    summary = json.loads((other / "seed0" / "summary.json").read_text())
+    summary["ood"] = [o.replace("test_fog", "test_fog_s0.3") for o in summary["ood"]]
+    (other / "seed0" / "summary.json").write_text(json.dumps(summary))
+    for path in (other / "seed0" / "tables").glob("ood_*test_fog*"):
+        path.rename(path.with_name(path.name.replace("test_fog", "test_fog_s0.3")))
+    regraded = generate(runs, [0, 1, 2], "tiny", doc, run=False, compare=(other,))["machines"]["other"]
+    assert regraded["cells"] == same["cells"] and regraded["regraded"] == ["test_fog_s0.3"]
+    assert "| test_fog (there test_fog_s0.3) |" in doc.read_text() and "chose other grades" in doc.read_text()
     for run in (runs / "seed0", other / "seed0"):  # both on one world: only the detectors differ
         c = json.loads((run / "config.json").read_text())
         (run / "config.json").write_text(json.dumps({**c, "world_dir": str(tmp_path / "world")}))
-    generate(runs, [0, 1, 2], "tiny", doc, run=False, compare=other)
-    assert "the detectors ran on this run's world and MDE" in doc.read_text()
+    twice = generate(runs, [0, 1, 2], "tiny", doc, run=False, compare=(other, other))["machines"]
+    assert "the detectors ran on this run's world and MDE" in doc.read_text() and list(twice) == ["other"]
+    assert doc.read_text().count("### Machine-to-machine spread") == 2  # a section per --compare
     cfg = json.loads((other / "seed0" / "config.json").read_text())
     # one cell moved out of every interval there: exactly one fewer inside each
-    name = next((other / "seed0" / "tables").glob("ood_methods__*test_fog*.csv"))
+    name = next((other / "seed0" / "tables").glob("ood_methods__*test_fog*.csv"))  # (regraded above)
     table = pd.read_csv(name)
     table.loc[(table["detector"] == "i2i") & (table["variant"] != "nll"), "AUROC"] = 250.0
     table.to_csv(name, index=False)
-    moved = generate(runs, [0, 1, 2], "tiny", doc, run=False, compare=other)["machines"]
+    moved = generate(runs, [0, 1, 2], "tiny", doc, run=False, compare=(other,))["machines"]["other"]
     assert moved["cells"] == same["cells"]
     assert moved["inside_run_interval"] == same["inside_run_interval"] - 1
     assert moved["inside_single_run_interval"] == same["inside_single_run_interval"] - 1
@@ -362,7 +373,7 @@ def test_reproduction_sets_another_machines_seed_against_the_intervals(demo_run,
     cfg["size"] = "bench"  # runs of another size are refused, naming the file
     (other / "seed0" / "config.json").write_text(json.dumps(cfg))
     with pytest.raises(DsdError, match=r"seed0/config.json: size 'bench'"):
-        generate(runs, [0, 1, 2], "tiny", doc, run=False, compare=other)
+        generate(runs, [0, 1, 2], "tiny", doc, run=False, compare=(other,))
 
 
 def test_reproduction_refuses_a_world_dir_without_a_world(tmp_path, caplog):
@@ -371,6 +382,9 @@ def test_reproduction_refuses_a_world_dir_without_a_world(tmp_path, caplog):
     assert main(["--out", str(tmp_path / "o"), "--seeds", "0", "--run-only", "--world-dir", str(tmp_path / "w")]) == 2
     assert "--world-dir" in caplog.text and "no world there" in caplog.text
     assert not (tmp_path / "o").exists()  # refused before any work
+    caplog.clear()  # a subset of detectors is for a second machine's runs, not for the report
+    assert main(["--out", str(tmp_path / "o"), "--seeds", "0", "--no-run", "--detectors", "vae"]) == 2
+    assert "--detectors: only with --run-only" in caplog.text and not (tmp_path / "o").exists()
 
 
 def test_reproduction_reexecutes_itself_under_another_arithmetic(tmp_path):
