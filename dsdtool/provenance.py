@@ -29,13 +29,13 @@ ARITHMETIC_ENV_VARS = ("ATEN_CPU_CAPABILITY", "ONEDNN_MAX_CPU_ISA", "DNNL_MAX_CP
                        "MKL_ENABLE_INSTRUCTIONS", "NPY_DISABLE_CPU_FEATURES", "OPENBLAS_CORETYPE")
 # named instruction-set caps, so that one machine gives a second rounding: "avx" runs the kernels
 # an AVX-only CPU (no AVX2, no FMA; e.g. Sandy Bridge) gets from oneDNN (the convolutions), MKL,
-# numpy and OpenBLAS. ATen's own loops keep their dispatch: ATEN_CPU_CAPABILITY=default as well
-# doubled the bench MDE's epoch again (196 s against 98 s; 39 s uncapped), for no new kind of difference
-ARITHMETICS = {
-    "native": {},
-    "avx": {"ONEDNN_MAX_CPU_ISA": "AVX", "MKL_CBWR": "AVX", "NPY_DISABLE_CPU_FEATURES": "X86_V3",
-            "OPENBLAS_CORETYPE": "SandyBridge"},
-}
+# numpy and OpenBLAS. ATen's own loops keep their dispatch there: ATEN_CPU_CAPABILITY=default as
+# well doubled the bench MDE's epoch again (196 s against 98 s; 39 s uncapped). "avx-aten" adds
+# it: ATen has no AVX-only kernels, so such a CPU runs its default ones (for the models whose
+# training "avx" leaves bit for bit unchanged: those that run on ATen's loops alone)
+_AVX = {"ONEDNN_MAX_CPU_ISA": "AVX", "MKL_CBWR": "AVX", "NPY_DISABLE_CPU_FEATURES": "X86_V3",
+        "OPENBLAS_CORETYPE": "SandyBridge"}
+ARITHMETICS = {"native": {}, "avx": _AVX, "avx-aten": {**_AVX, "ATEN_CPU_CAPABILITY": "default"}}
 _SIMD_FLAGS = ("sse4_2", "avx", "avx2", "fma", "avx512f", "avx512_vnni", "avx512_bf16", "amx_tile", "asimd", "sve")
 
 

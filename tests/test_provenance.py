@@ -41,6 +41,20 @@ def test_instruction_set_caps_are_recorded(monkeypatch):
     assert env["ONEDNN_MAX_CPU_ISA"] == "AVX" and env["MKL_CBWR"] == "AVX" and "ATEN_CPU_CAPABILITY" not in env
 
 
+def test_named_arithmetics_are_recorded_and_aten_s_cap_takes_effect():
+    from dsdtool.provenance import ARITHMETIC_ENV_VARS, ARITHMETICS
+
+    for name, caps in ARITHMETICS.items():
+        assert set(caps) <= set(ARITHMETIC_ENV_VARS), name  # every cap lands in config.json
+    assert ARITHMETICS["avx-aten"] == {**ARITHMETICS["avx"], "ATEN_CPU_CAPABILITY": "default"}
+    code = "import json; import torch; from dsdtool.provenance import provenance; print(json.dumps(provenance()))"
+    out = subprocess.run([sys.executable, "-c", code], env={**ENV, **ARITHMETICS["avx-aten"]},
+                         capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    p = json.loads(out.stdout)
+    assert p["torch_cpu_capability"] == "DEFAULT" and p["env"]["ATEN_CPU_CAPABILITY"] == "default"
+
+
 def torch_capability() -> str:
     import torch
 
