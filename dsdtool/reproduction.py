@@ -305,16 +305,23 @@ def _family(ood_ref: str) -> str:
     return re.sub(r"_s[0-9.eE+-]+$", "", ood_ref)
 
 
-def _grades_there(there: Path, ood_refs: list[str]) -> dict[str, str]:
-    """Each OOD split here -> the split of the same shift family there.
+def _grades_there(there: Path, ood_refs: list[str]) -> tuple[dict[str, str], list[str]]:
+    """Each OOD split here -> the split of the same shift family there, and the splits there of
+    families this run does not have.
 
     A world of its own calibrates its own grades (fog 0.30 there where 0.32 here): the cell compared
-    is the family at the same grade (the +50 % Abs Rel one of Table S2), whatever its value.
+    is the family at the same grade (the +50 % Abs Rel one of Table S2), whatever its value. Its
+    calibration may also pick other ``datasets corrupt`` families; those are compared with nothing.
+    A run without the list (an older one) is taken to have this run's splits.
     """
     summary = there / "summary.json"
-    refs = json.loads(summary.read_text()).get("ood", []) if summary.is_file() else []
+    refs = json.loads(summary.read_text()).get("ood") if summary.is_file() else None
+    if refs is None:
+        return {o: o for o in ood_refs}, []
     by_family = {_family(r): r for r in refs}
-    return {o: by_family.get(_family(o), o) for o in ood_refs}
+    ours = {_family(o) for o in ood_refs}
+    return ({o: by_family[_family(o)] for o in ood_refs if _family(o) in by_family},
+            [r for r in refs if _family(r) not in ours])
 
 
 def machine_check(out: Path, runs: list[Path], other: Path, id_ref: str, ood_refs: list[str]) -> tuple[str, dict]:
@@ -337,13 +344,13 @@ def machine_check(out: Path, runs: list[Path], other: Path, id_ref: str, ood_ref
         if sizes[0] != sizes[1]:
             raise DsdError(f"{there / 'config.json'}: size {sizes[1]!r}, but {here} ran size {sizes[0]!r}; "
                            f"compare runs of one size (rerun it there with --size {sizes[0]})")
-    grades = _grades_there(pairs[0][1], ood_refs)
+    grades, only_there = _grades_there(pairs[0][1], ood_refs)
     lines = ["| OOD | method | " + " | ".join(f"{r.name} here, there (difference)" for r, _ in pairs)
              + " | run interval, all seeds | there inside it | there inside the seed's own interval |",
              "| --- | --- |" + " ---: |" * len(pairs) + " --- | :---: | :---: |"]
     counts = {"cells": 0, "inside_run_interval": 0, "inside_single_run_interval": 0}
     diffs: list[float] = []
-    for ood in ood_refs:
+    for ood in (o for o in ood_refs if o in grades):
         pooled = _measured(out / "tables", "methods", id_ref, ood)
         here = [_seed_table(r, "methods", id_ref, ood) for r, _ in pairs]
         there = [_seed_table(o, "methods", id_ref, grades[ood]) for _, o in pairs]
@@ -368,12 +375,14 @@ def machine_check(out: Path, runs: list[Path], other: Path, id_ref: str, ood_ref
                          f"[{prow['AUROC_lo']:.1f}, {prow['AUROC_hi']:.1f}] | {run_in}/{len(pairs)} | {own_in}/{len(pairs)} |")
     counts["median_abs_difference"] = round(float(np.median(diffs)), 1) if diffs else None
     counts["max_abs_difference"] = round(float(np.max(diffs)), 1) if diffs else None
-    counts["regraded"] = sorted(grades[o].split(":")[1] for o in ood_refs if grades[o] != o)
-    return _machine_head(pairs, other, id_ref, counts["regraded"]) + "\n\n" + "\n".join(lines), counts
+    counts["regraded"] = sorted(g.split(":")[1] for o, g in grades.items() if g != o)
+    counts["only_here"] = [o.split(":")[1] for o in ood_refs if o not in grades]
+    counts["only_there"] = [o.split(":")[1] for o in only_there]
+    return _machine_head(pairs, other, id_ref, counts) + "\n\n" + "\n".join(lines), counts
 
 
-def _machine_head(pairs: list[tuple[Path, Path]], other: Path, id_ref: str, regraded: list[str]) -> str:
-    """The comparison's first paragraph: both machines, what the runs shared, the MDE's depth."""
+def _machine_head(pairs: list[tuple[Path, Path]], other: Path, id_ref: str, counts: dict) -> str:
+    """The comparison's first paragraph: both machines, what the runs shared, which splits pair, the MDE's depth."""
     id_split = id_ref.split(":")[1]
     depth = "; ".join(f"{r.name} {_fmt(_abs_rel(r, id_split))} here, {_fmt(_abs_rel(o, id_split))} there" for r, o in pairs)
     worlds = [_world_of(r) for r in pairs[0]]
@@ -381,9 +390,13 @@ def _machine_head(pairs: list[tuple[Path, Path]], other: Path, id_ref: str, regr
         shared = (f"There the detectors ran on this run's world and MDE (`{worlds[0]}`): the differences are those of "
                   "the detectors' training and scoring alone.")
     else:
+        regraded, here_only, there_only = (", ".join(f"`{s}`" for s in counts[k]) for k in ("regraded", "only_here", "only_there"))
         shared = ("There the world, the MDE and the detectors were all made anew: the differences are the whole "
-                  "pipeline's" + (f", and its calibration chose other grades ({', '.join(f'`{g}`' for g in regraded)}"
-                                  "; each family is compared at the same grade)." if regraded else "."))
+                  "pipeline's" + (f", and its calibration chose other grades ({regraded}; each family is compared "
+                                  "at the same grade)." if regraded else "."))
+        if here_only or there_only:
+            shared += (f" Its calibration picked other families: {there_only or 'none'} there, compared with "
+                       f"nothing, where this run has {here_only or 'none'}.")
     return (f"Here: {_arithmetic(pairs[0][0])}. There (`{other}`): {_arithmetic(pairs[0][1])}. {shared} "
             f"The MDE's Abs Rel on `{id_split}`: {depth}.")
 

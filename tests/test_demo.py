@@ -353,6 +353,17 @@ def test_reproduction_sets_another_machines_seed_against_the_intervals(demo_run,
     regraded = generate(runs, [0, 1, 2], "tiny", doc, run=False, compare=(other,))["machines"]["other"]
     assert regraded["cells"] == same["cells"] and regraded["regraded"] == ["test_fog_s0.3"]
     assert "| test_fog (there test_fog_s0.3) |" in doc.read_text() and "chose other grades" in doc.read_text()
+    # ... and picked another corruption family: rain here is compared with nothing, shot noise there too
+    refs = summary["ood"]
+    summary["ood"] = [o for o in refs if "test_rain" not in o] + ["kitti:test_clear_shot_noise_s3"]
+    (other / "seed0" / "summary.json").write_text(json.dumps(summary))
+    picked = generate(runs, [0, 1, 2], "tiny", doc, run=False, compare=(other,))["machines"]["other"]
+    section = doc.read_text().split("### Machine-to-machine")[1]
+    assert picked["only_here"] == ["test_rain"] and picked["only_there"] == ["test_clear_shot_noise_s3"]
+    assert 0 < picked["cells"] < same["cells"] and "| test_rain |" not in section
+    assert "picked other families: `test_clear_shot_noise_s3` there, compared with nothing, where this run has `test_rain`" in section
+    summary["ood"] = refs
+    (other / "seed0" / "summary.json").write_text(json.dumps(summary))
     for run in (runs / "seed0", other / "seed0"):  # both on one world: only the detectors differ
         c = json.loads((run / "config.json").read_text())
         (run / "config.json").write_text(json.dumps({**c, "world_dir": str(tmp_path / "world")}))
