@@ -492,7 +492,7 @@ def generate(out: Path, seeds: list[int], size: str, doc: Path, *, run: bool = T
     block = "\n\n".join([
         BEGIN,
         f"Generated from `{out}` by `python -m dsdtool.reproduction --out {out} --seeds {seeds_txt} "
-        f"--size {size}` (`make reproduction`); demo config of seed {seeds[0]}: detectors "
+        f"--size {size}{''.join(f' --compare {c}' for c in compare)}` (`make reproduction`); demo config of seed {seeds[0]}: detectors "
         f"{', '.join(cfg['detectors'])}, layers {', '.join(cfg['layers'])}.",
         machine,
         "### Published (seed 000)",
