@@ -63,7 +63,7 @@ reproduction-avx: $(STAMP)
 	$(MAKE) reproduction
 
 # the same with a world of its own (calibration, splits, MDE) under those kernels: the whole
-# pipeline's machine-to-machine spread (~1.5 h more on 2 cores)
+# pipeline's machine-to-machine spread (~1.3 h more on 2 cores: the world 23 min, the seed 54)
 reproduction-avx-world: $(STAMP)
 	$(PY) -m dsdtool.reproduction --out repro_out_avx_world --seeds 0 --size bench --run-only --arithmetic avx
 	$(MAKE) reproduction
