@@ -7,7 +7,7 @@ STAMP  := $(VENV)/.installed
 DEV    := $(VENV)/.installed-dev
 OUT    ?= demo_out
 
-.PHONY: install demo test test-quick golden bench lint clean reproduction reproduction-avx reproduction-avx-world
+.PHONY: install demo test test-quick golden bench lint clean reproduction reproduction-avx reproduction-avx-world reproduction-avx-aten
 
 # constraints.txt pins the exact tested versions; pyproject.toml keeps loose ranges.
 # The demo needs the package only; the tests add the dev tools (pytest, pytest-xdist, ...).
@@ -53,7 +53,8 @@ bench: $(DEV)
 reproduction: $(STAMP)
 	$(PY) -m dsdtool.reproduction --out repro_out --seeds 0,1,2 --size bench \
 		$(if $(wildcard repro_out_avx/seed0/summary.json),--compare repro_out_avx) \
-		$(if $(wildcard repro_out_avx_world/seed0/summary.json),--compare repro_out_avx_world)
+		$(if $(wildcard repro_out_avx_world/seed0/summary.json),--compare repro_out_avx_world) \
+		$(if $(wildcard repro_out_avx_aten/seed0/summary.json),--compare repro_out_avx_aten)
 
 # the machine-to-machine check on one machine: seed 0's detectors retrained and rescored under an
 # AVX-only CPU's kernels on reproduction's world (~1 h more on 2 cores), set against its intervals
@@ -68,8 +69,14 @@ reproduction-avx-world: $(STAMP)
 	$(PY) -m dsdtool.reproduction --out repro_out_avx_world --seeds 0 --size bench --run-only --arithmetic avx
 	$(MAKE) reproduction
 
+# vae again under ATen's default loops too (avx leaves its training bit for bit unchanged; ~2 min)
+reproduction-avx-aten: $(STAMP)
+	$(PY) -m dsdtool.reproduction --out repro_out_avx_aten --seeds 0 --size bench --run-only --arithmetic avx-aten \
+		--detectors vae --world-dir repro_out/world
+	$(MAKE) reproduction
+
 lint: $(DEV)
 	$(VENV)/bin/ruff check dsdtool tests bench
 
 clean:
-	rm -rf $(VENV) $(OUT) repro_out repro_out_avx repro_out_avx_world bench/out .pytest_cache
+	rm -rf $(VENV) $(OUT) repro_out repro_out_avx repro_out_avx_world repro_out_avx_aten bench/out .pytest_cache
