@@ -309,7 +309,7 @@ def _grades_there(there: Path, ood_refs: list[str]) -> tuple[dict[str, str], lis
     """Each OOD split here -> the split of the same shift family there, and the splits there of
     families this run does not have.
 
-    A world of its own calibrates its own grades (fog 0.30 there where 0.32 here): the cell compared
+    A world of its own calibrates its own grades (fog 0.26 there where 0.32 here): the cell compared
     is the family at the same grade (the +50 % Abs Rel one of Table S2), whatever its value. Its
     calibration may also pick other ``datasets corrupt`` families; those are compared with nothing.
     A run without the list (an older one) is taken to have this run's splits.
