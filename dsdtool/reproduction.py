@@ -85,13 +85,13 @@ def run_seeds(out: Path, seeds: list[int], size: str, world: str = "driving", qu
     from dsdtool.demo import DemoConfig, run_demo
 
     runs = []
-    shared = {"world_dir": world_dir or out / "world", "world_seed": 0} if size == "bench" else {}
+    opts = {"world_dir": world_dir or out / "world", "world_seed": 0} if size == "bench" else {}
     if detectors:
-        shared["detectors"] = tuple(detectors)
+        opts["detectors"] = tuple(detectors)
     for s in seeds:
         run = out / f"seed{s}"
         log.info("reproduction: demo seed %d -> %s", s, run)
-        run_demo(DemoConfig(out=run, size=size, world=world, seed=s, **shared), quiet=quiet)
+        run_demo(DemoConfig(out=run, size=size, world=world, seed=s, **opts), quiet=quiet)
         runs.append(run)
     return runs
 
