@@ -47,6 +47,7 @@ def tables(
     runs: Annotated[list[str] | None, opt(ReportTablesConfig, "runs", "--runs", help="Scores files of runs with different seeds: mean ± std, and the run interval (where another run is expected to print); repeat or comma-separate.")] = None,
     id_: Annotated[str | None, opt(ReportTablesConfig, "id_ref", "--id", help=ID_HELP)] = None,
     ood: Annotated[list[str] | None, opt(ReportTablesConfig, "ood_refs", "--ood", help=OOD_HELP)] = None,
+    run_ood: Annotated[list[str] | None, opt(ReportTablesConfig, "run_ood", "--run-ood", help="With --runs on worlds of their own: one run's OOD splits as a comma list in --ood's order (each family at the grade that run's calibration chose); once per --runs file, in its order. Rows pool family by family and name every run's split.")] = None,
     out: Annotated[Path | None, opt(ReportTablesConfig, "out", "--out", help="Tables folder.")] = None,
     layer: Annotated[int | None, opt(ReportTablesConfig, "layer", "--layer", help=LAYER_HELP)] = None,
     aggregate: Annotated[str | None, opt(ReportTablesConfig, "aggregate", "--aggregate", help=AGGREGATE_HELP)] = None,
@@ -63,8 +64,8 @@ def tables(
 ):
     """Per-layer (Table S1) and per-method (Table S2) tables, plus depth, stereo, scale and pixel level."""
     cfg = build(ReportTablesConfig, out=out, scores=scores, runs=paths_or_none(runs), id_ref=parse_split_ref(id_, "--id"),
-                ood_refs=_refs(ood), layer=layer, aggregate=aggregate, convention=convention, variants=_variants(variant),
-                bootstrap=bootstrap, ci=ci, seed=seed, depth=paths_or_none(depth), stereo=paths_or_none(stereo),
+                ood_refs=_refs(ood), run_ood=None if run_ood is None else tuple(parse_split_refs([r], "--run-ood") for r in run_ood),
+                layer=layer, aggregate=aggregate, convention=convention, variants=_variants(variant), bootstrap=bootstrap, ci=ci, seed=seed, depth=paths_or_none(depth), stereo=paths_or_none(stereo),
                 scale=paths_or_none(scale), uncertainty=paths_or_none(uncertainty))
     written = write_tables(cfg, quiet=quiet(quiet_))
     typer.echo(written["tables.md"].read_text())

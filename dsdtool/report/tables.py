@@ -88,6 +88,9 @@ class ReportTablesConfig:
     runs: tuple[Path, ...] = ()
     id_ref: tuple[str, str] | None = None
     ood_refs: tuple[tuple[str, str], ...] = ()
+    # With runs on worlds of their own: each run's OOD splits, in ood_refs' order (a shift family
+    # at the grade its world's calibration chose); () = ood_refs in every run.
+    run_ood: tuple[tuple[tuple[str, str], ...], ...] = ()
     layer: int = 3
     aggregate: str = "mean"
     convention: str = "dsdtool"
@@ -110,6 +113,13 @@ class ReportTablesConfig:
             raise ConfigError("--runs: mean ± std needs at least two scores files; use --scores for one")
         if len(set(self.runs)) != len(self.runs):
             raise ConfigError("--runs: the same file is listed twice; each run must be its own scores file")
+        if self.run_ood and len(self.run_ood) != len(self.runs):
+            raise ConfigError(f"--run-ood: given {len(self.run_ood)} times for {len(self.runs)} --runs files; "
+                              "give each run's OOD splits once, in the order of --runs")
+        for refs in self.run_ood:
+            if len(refs) != len(self.ood_refs):
+                raise ConfigError(f"--run-ood {','.join(map(ref_text, refs))}: {len(refs)} splits where --ood has "
+                                  f"{len(self.ood_refs)}; name each run's split of every --ood family, in --ood's order")
         if self.bootstrap < 0:
             raise ConfigError(f"--bootstrap: expected a number of resamples >= 0, got {self.bootstrap}")
         if not 0.0 < self.ci < 1.0:
@@ -467,18 +477,24 @@ def to_percent(table: pd.DataFrame, kind: str = "ood") -> pd.DataFrame:
 def _ood_tables(cfg: ReportTablesConfig, quiet: bool) -> list[tuple[str, pd.DataFrame | None, pd.DataFrame]]:
     """[(pair name, layer table or None, method table)] per OOD split, fractions."""
     sources = [cfg.scores] if cfg.scores is not None else list(cfg.runs)
+    run_ood = cfg.run_ood or (cfg.ood_refs,) * len(sources)
+    # a family at each world's grade: its rows say every run's split (test_fog_s0.32 / test_fog_s0.26)
+    labels = [" / ".join(dict.fromkeys(ref_text(refs[j]) for refs in run_ood)) for j in range(len(cfg.ood_refs))]
     variants = dict(cfg.variants)
     per_run, reps = [], []
-    for src in sources:
+    for src, ood_refs in zip(sources, run_ood, strict=True):
         df = read_scores(src)
         pairs, run_reps = [], []
-        for ood_ref in track(cfg.ood_refs, description=f"tables {Path(src).name}", quiet=quiet):
+        for ood_ref in track(ood_refs, description=f"tables {Path(src).name}", quiet=quiet):
             kw = dict(convention=cfg.convention, bootstrap=cfg.bootstrap, ci=cfg.ci, seed=cfg.seed, source=src)
             lrep, mrep = {}, {}
             lt = layer_table(df, cfg.id_ref, ood_ref, aggregate=cfg.aggregate, replicates=lrep, **kw)
             mt = method_table(df, cfg.id_ref, ood_ref, layer=cfg.layer, aggregate=cfg.aggregate,
                               variants=variants, replicates=mrep, **kw)
-            pairs.append((pair_name(cfg.id_ref, ood_ref), lt, mt))
+            j = len(pairs)
+            if cfg.run_ood:
+                lt, mt = (None if lt is None else lt.assign(ood=labels[j])), mt.assign(ood=labels[j])
+            pairs.append((pair_name(cfg.id_ref, cfg.ood_refs[j]), lt, mt))
             run_reps.append((lrep, mrep))
         per_run.append(pairs)
         reps.append(run_reps)

@@ -61,3 +61,23 @@ def test_plots_success_and_error(hand_scores, tmp_path):
     r = runner.invoke(app, ["report", "plots", "--scores", str(tmp_path / "none.csv"), "--id", "toy:test_clear",
                             "--ood", "toy:test_fog", "--out", str(tmp_path / "p2")])
     assert r.exit_code == 2 and "scores file not found" in r.stderr
+
+
+def test_tables_run_ood_pools_each_runs_grade(tmp_path):
+    import pandas as pd
+
+    from tests.report.conftest import scores_frame, toy_spec
+
+    a, b = tmp_path / "a.csv", tmp_path / "b.csv"
+    scores_frame(toy_spec(seed=1)).to_csv(a, index=False)
+    there = scores_frame(toy_spec(seed=2))
+    there["split"] = there["split"].replace({"test_fog": "test_fog_s0.26"})
+    there.to_csv(b, index=False)
+    base = ["report", "tables", "--runs", f"{a},{b}", "--id", "toy:test_clear", "--ood", "toy:test_fog,toy:test_night",
+            "--out", str(tmp_path / "t"), "--bootstrap", "20"]
+    r = runner.invoke(app, [*base, "--run-ood", "toy:test_fog,toy:test_night", "--run-ood", "toy:test_fog_s0.26,toy:test_night"])
+    assert r.exit_code == 0, r.output
+    t = pd.read_csv(tmp_path / "t" / f"ood_methods__{PAIR}.csv")
+    assert (t["ood"] == "toy:test_fog / toy:test_fog_s0.26").all() and (t["n_runs"] == 2).all()
+    r = runner.invoke(app, [*base, "--run-ood", "toy:test_fog,toy:test_night"])  # one run's list for two runs
+    assert r.exit_code == 2 and "--run-ood: given 1 times for 2 --runs files" in r.stderr

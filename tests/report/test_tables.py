@@ -183,6 +183,31 @@ def test_runs_with_a_missing_detector_fail(tmp_path):
     assert not (tmp_path / "o").exists()
 
 
+def test_runs_on_worlds_of_their_own_pool_each_family_at_its_grade(tmp_path):
+    """Each world calibrated fog to its own grade: --run-ood pools test_fog_s0.32 with test_fog_s0.26."""
+    a, b, c = (tmp_path / f"{n}.csv" for n in "abc")
+    scores_frame(toy_spec(seed=1)).to_csv(a, index=False)
+    scores_frame(toy_spec(seed=2)).to_csv(b, index=False)
+    there = scores_frame(toy_spec(seed=2))
+    there["split"] = there["split"].replace({"test_fog": "test_fog_s0.26"})
+    there.to_csv(c, index=False)
+    same = write_tables(ReportTablesConfig(out=tmp_path / "same", runs=(a, b), id_ref=ID_REF, ood_refs=(FOG,), bootstrap=20))
+    regraded = ("toy", "test_fog_s0.26")
+    got = write_tables(ReportTablesConfig(out=tmp_path / "o", runs=(a, c), id_ref=ID_REF, ood_refs=(FOG,),
+                                          run_ood=((FOG,), (regraded,)), bootstrap=20))
+    t, t_same = (pd.read_csv(x[f"ood_methods__{PAIR}.csv"]) for x in (got, same))  # named by --ood's split
+    assert (t["ood"] == "toy:test_fog / toy:test_fog_s0.26").all()  # the row says both runs' splits
+    cols = [*OOD_COLUMNS, *(f"{m}_std" for m in OOD_COLUMNS)]
+    np.testing.assert_allclose(t[cols].to_numpy(float), t_same[cols].to_numpy(float), atol=2e-4)  # same scores
+    assert ((t["AUROC_lo"] <= t["AUROC"]) & (t["AUROC"] <= t["AUROC_hi"])).all()  # (resampled per split name)
+    with pytest.raises(ScoresError, match="no rows for toy:test_fog"):  # without it, the split is missing there
+        write_tables(ReportTablesConfig(out=tmp_path / "x", runs=(a, c), id_ref=ID_REF, ood_refs=(FOG,)))
+    with pytest.raises(ConfigError, match="--run-ood: given 1 times for 2 --runs files"):
+        ReportTablesConfig(runs=(a, c), id_ref=ID_REF, ood_refs=(FOG,), run_ood=((FOG,),))
+    with pytest.raises(ConfigError, match="2 splits where --ood has 1"):
+        ReportTablesConfig(runs=(a, c), id_ref=ID_REF, ood_refs=(FOG,), run_ood=((FOG,), (regraded, NIGHT)))
+
+
 def test_missing_split_is_one_line_and_writes_nothing(hand_scores, tmp_path):
     out = tmp_path / "o"
     with pytest.raises(ScoresError, match="no rows for toy:test_rain; the file holds") as e:
