@@ -7,7 +7,7 @@ STAMP  := $(VENV)/.installed
 DEV    := $(VENV)/.installed-dev
 OUT    ?= demo_out
 
-.PHONY: install demo test test-quick golden bench lint clean reproduction reproduction-avx reproduction-avx-world reproduction-avx-aten
+.PHONY: install demo test test-quick golden bench lint clean reproduction reproduction-avx reproduction-avx-world reproduction-avx-aten reproduction-worlds
 
 # constraints.txt pins the exact tested versions; pyproject.toml keeps loose ranges.
 # The demo needs the package only; the tests add the dev tools (pytest, pytest-xdist, ...).
@@ -74,6 +74,15 @@ reproduction-avx-aten: $(STAMP)
 	$(PY) -m dsdtool.reproduction --out repro_out_avx_aten --seeds 0 --size bench --run-only --arithmetic avx-aten \
 		--detectors vae --world-dir repro_out/world
 	$(MAKE) reproduction
+
+# docs/reproduction-worlds.md: seeds 0, 1, 2 each on a world of its own (data, MDE, calibration;
+# world seed = the seed), so the run intervals cover another world too (~2.5 h on 2 cores: 13 min
+# a world and 26-42 min a seed; it resumes); with the whole pipeline's machine-to-machine section
+# when reproduction-avx-world has run (a world of seed 0 under other kernels)
+reproduction-worlds: $(STAMP)
+	$(PY) -m dsdtool.reproduction --out repro_out_worlds --seeds 0,1,2 --size bench --own-worlds \
+		--doc docs/reproduction-worlds.md \
+		$(if $(wildcard repro_out_avx_world/seed0/summary.json),--compare repro_out_avx_world)
 
 lint: $(DEV)
 	$(VENV)/bin/ruff check dsdtool tests bench

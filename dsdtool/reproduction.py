@@ -17,7 +17,6 @@ import argparse
 import json
 import logging
 import os
-import re
 import sys
 from pathlib import Path
 
@@ -25,10 +24,19 @@ import numpy as np
 import pandas as pd
 
 from dsdtool.errors import DsdError
-from dsdtool.provenance import ARITHMETIC_ENV_VARS, ARITHMETICS
+from dsdtool.provenance import ARITHMETICS
 from dsdtool.report.columns import LOWER_IS_BETTER, METHOD_ORDER, OOD_COLUMNS
 from dsdtool.report.markdown import best_marks, markdown_grid, wrap_mark
-from dsdtool.report.tables import pair_name
+from dsdtool.spreads import (
+    METHOD_LABEL,
+    family,
+    interval_check,
+    machine_check,
+    measured_table,
+    pooled_splits,
+    run_tables,
+    world_of,
+)
 
 log = logging.getLogger(__name__)
 
@@ -71,24 +79,32 @@ PUBLISHED_S2 = {
         "i2i": (46.34, 18.29, 89.84, 90.21, 88.77),
     },
 }
-METHOD_LABEL = {"ts": "ts ([29])", "lr": "lr ([35])", "ssd": "ssd ([32])", "vae": "vae ([33])", "i2i": "i2i X3 (Ours)"}
 
 
 def run_seeds(out: Path, seeds: list[int], size: str, world: str = "driving", quiet: bool = True,
-              world_dir: Path | None = None, detectors: tuple[str, ...] | None = None) -> list[Path]:
+              world_dir: Path | None = None, detectors: tuple[str, ...] | None = None,
+              own_worlds: bool = False) -> list[Path]:
     """One demo per seed under ``out/seed<S>`` (each resumes); returns the run folders.
 
     bench: one world and MDE (world seed 0) shared by the seeds, which vary the detectors only,
-    in ``world_dir`` (default ``out/world``). ``detectors``: a subset of the demo's (None: all);
-    each detector's fit and scores depend on its own seed only, not on which others ran.
+    in ``world_dir`` (default ``out/world``); with ``own_worlds``, each seed makes its own world,
+    MDE and calibration (world seed = the seed) in ``out/world<S>``, so the seeds vary all of it.
+    ``detectors``: a subset of the demo's (None: all); each detector's fit and scores depend on
+    its own seed only, not on which others ran.
     """
     from dsdtool.demo import DemoConfig, run_demo
 
+    if own_worlds and (size != "bench" or world_dir is not None):
+        raise DsdError("--own-worlds: only at the bench size and without --world-dir (each seed makes its own world)")
     runs = []
-    opts = {"world_dir": world_dir or out / "world", "world_seed": 0} if size == "bench" else {}
-    if detectors:
-        opts["detectors"] = tuple(detectors)
     for s in seeds:
+        opts: dict = {}
+        if own_worlds:
+            opts = {"world_dir": out / f"world{s}", "world_seed": s}
+        elif size == "bench":
+            opts = {"world_dir": world_dir or out / "world", "world_seed": 0}
+        if detectors:
+            opts["detectors"] = tuple(detectors)
         run = out / f"seed{s}"
         log.info("reproduction: demo seed %d -> %s", s, run)
         run_demo(DemoConfig(out=run, size=size, world=world, seed=s, **opts), quiet=quiet)
@@ -133,14 +149,6 @@ def published_tables() -> str:
     return "\n\n".join(parts)
 
 
-def _measured(tables: Path, kind: str, id_ref: str, ood_ref: str) -> pd.DataFrame:
-    name = f"ood_{kind}__{pair_name(tuple(id_ref.split(':')), tuple(ood_ref.split(':')))}.csv"
-    path = tables / name
-    if not path.is_file():
-        raise DsdError(f"{path}: missing; run `report tables --runs ...` first (the reproduction does)")
-    return pd.read_csv(path)
-
-
 def _bounds(rows) -> list[list[tuple[float, float]]] | None:
     """Each row's (lo, hi) per metric, or None when the tables carry no interval."""
     rows = [r for _, r in rows]
@@ -153,11 +161,12 @@ def measured_tables(tables: Path, id_ref: str, ood_refs: list[str]) -> tuple[str
     """Markdown of the measured mean ± std tables and the facts the reading refers to."""
     parts, facts = [], {}
     for ood in ood_refs:
-        lt = _measured(tables, "layers", id_ref, ood)
-        mt = _measured(tables, "methods", id_ref, ood)
+        lt = measured_table(tables, "layers", id_ref, ood)
+        mt = measured_table(tables, "methods", id_ref, ood)
         n_runs = int(mt["n_runs"].iloc[0]) if "n_runs" in mt else 1
+        shown = str(mt["ood"].iloc[0]) if "ood" in mt else ood  # each world's grade of the family, when they differ
         stds = [[float(r.get(f"{m}_std", 0.0)) for m in METRICS] for _, r in lt.iterrows()]
-        parts.append(f"**Per layer (i2i, mean aggregate): ID {id_ref}, OOD {ood}** — mean ± std [95 % run interval] "
+        parts.append(f"**Per layer (i2i, mean aggregate): ID {id_ref}, OOD {shown}** — mean ± std [95 % run interval] "
                      f"over {n_runs} seeds, n_id = {int(lt['n_id'].iloc[0])}, n_ood = {int(lt['n_ood'].iloc[0])} per seed\n\n"
                      + _grid(list(lt["row"]), [[float(r[m]) for m in METRICS] for _, r in lt.iterrows()], stds,
                              _bounds(lt.iterrows())))
@@ -172,7 +181,7 @@ def measured_tables(tables: Path, id_ref: str, ood_refs: list[str]) -> tuple[str
         if len(nll):
             rows.append(("lr (nll, no regret)", nll.iloc[0]))
         labels = [METHOD_LABEL.get(k, k) for k, _ in rows]
-        parts.append(f"**Per method: ID {id_ref}, OOD {ood}** — mean ± std [95 % run interval] over {n_runs} seeds\n\n"
+        parts.append(f"**Per method: ID {id_ref}, OOD {shown}** — mean ± std [95 % run interval] over {n_runs} seeds\n\n"
                      + _grid(labels, [[float(r[m]) for m in METRICS] for _, r in rows],
                              [[float(r.get(f"{m}_std", 0.0)) for m in METRICS] for _, r in rows],
                              _bounds(rows)))
@@ -194,224 +203,29 @@ def measured_tables(tables: Path, id_ref: str, ood_refs: list[str]) -> tuple[str
     return "\n\n".join(parts), facts
 
 
-def _seed_table(run: Path, kind: str, id_ref: str, ood_ref: str) -> pd.DataFrame | None:
-    path = run / "tables" / f"ood_{kind}__{pair_name(tuple(id_ref.split(':')), tuple(ood_ref.split(':')))}.csv"
-    return pd.read_csv(path) if path.is_file() else None
-
-
-def _method_row(table: pd.DataFrame, det: str):
-    sel = table[(table["detector"] == det) & (table["variant"] != "nll")]
-    return sel.iloc[0] if len(sel) else None
-
-
-def _run_tables(out: Path, runs: list[Path], id_ref: str, ood_refs: list[str], quiet: bool = True) -> None:
-    """``report tables --runs`` over ``runs`` into ``out`` (mean ± std and the run interval)."""
-    from dsdtool.report.tables import ReportTablesConfig, write_tables
-
-    ds = id_ref.split(":")[0]
-    write_tables(ReportTablesConfig(
-        out=out, runs=tuple(r / "scores.csv" for r in runs), id_ref=(ds, id_ref.split(":")[1]),
-        ood_refs=tuple((ds, o.split(":")[1]) for o in ood_refs), layer=3), quiet=quiet)
-
-
-def interval_check(out: Path, runs: list[Path], id_ref: str, ood_refs: list[str]) -> tuple[str, dict]:
-    """Does another seed's Table S2 AUROC fall inside the run interval of the other seeds?
-
-    Per (OOD split, method) and per seed S: the run interval of every seed but S (the prediction
-    interval for another run, ``report tables --runs``) and S's own AUROC. Held out, because the
-    interval is a claim about a run it was not computed from. Also counted: every seed inside
-    the interval of all seeds, and inside every other seed's own image-bootstrap interval (what
-    one run's table claims). Returns the Markdown table and the counts.
-    """
-    held = {}
-    for run in runs:
-        others = [r for r in runs if r != run]
-        folder = out / "tables_heldout" / f"without_{run.name}"
-        if len(others) >= 2:
-            _run_tables(folder, others, id_ref, ood_refs)
-            held[run.name] = lambda ood, folder=folder: _measured(folder, "methods", id_ref, ood)
-        elif others:  # two seeds: the other one's own bootstrap interval
-            held[run.name] = lambda ood, other=others[0]: _seed_table(other, "methods", id_ref, ood)
-    lines = ["| OOD | method | AUROC per seed | run interval, all seeds | each seed held out: interval of the others | held-out seeds inside |",
-             "| --- | --- | --- | --- | --- | :---: |"]
-    counts = {"cells": 0, "heldout_checks": 0, "heldout_inside": 0, "cells_all_seeds_inside_all_seeds_interval": 0,
-              "cells_all_seeds_inside_every_single_run_interval": 0}
-    widths: dict[str, list[float]] = {"all_seeds": [], "heldout": [], "single_run": []}
-    for ood in ood_refs:
-        pooled = _measured(out / "tables", "methods", id_ref, ood)
-        tables = [_seed_table(r, "methods", id_ref, ood) for r in runs]
-        if any(t is None for t in tables) or "AUROC_lo" not in pooled:
-            continue
-        for det in METHOD_ORDER:
-            rows = [_method_row(t, det) for t in tables]
-            prow = _method_row(pooled, det)
-            if any(r is None for r in rows) or prow is None:
-                continue
-            vals = [float(r["AUROC"]) for r in rows]
-            counts["cells"] += 1
-            counts["cells_all_seeds_inside_all_seeds_interval"] += all(prow["AUROC_lo"] <= v <= prow["AUROC_hi"] for v in vals)
-            counts["cells_all_seeds_inside_every_single_run_interval"] += all(
-                "AUROC_lo" in r and float(r["AUROC_lo"]) <= v <= float(r["AUROC_hi"]) for r in rows for v in vals)
-            widths["all_seeds"].append(float(prow["AUROC_hi"] - prow["AUROC_lo"]))
-            widths["single_run"] += [float(r["AUROC_hi"] - r["AUROC_lo"]) for r in rows if "AUROC_lo" in r]
-            held_cells, inside = [], 0
-            for run, v in zip(runs, vals, strict=True):
-                if run.name not in held:
-                    continue
-                h = _method_row(held[run.name](ood), det)
-                ok = bool(h["AUROC_lo"] <= v <= h["AUROC_hi"])
-                inside += ok
-                counts["heldout_checks"] += 1
-                counts["heldout_inside"] += ok
-                widths["heldout"].append(float(h["AUROC_hi"] - h["AUROC_lo"]))
-                held_cells.append(f"{run.name}: {v:.1f} {'in' if ok else '**out**'} [{h['AUROC_lo']:.1f}, {h['AUROC_hi']:.1f}]")
-            lines.append(f"| {ood.split(':')[1]} | {METHOD_LABEL.get(det, det)} | {', '.join(f'{v:.1f}' for v in vals)} | "
-                         f"[{prow['AUROC_lo']:.1f}, {prow['AUROC_hi']:.1f}] | {'; '.join(held_cells)} | "
-                         f"{inside}/{len(held_cells)} |")
-    for name, w in widths.items():  # AUROC points, hi - lo
-        counts[f"median_width_{name}"] = round(float(np.median(w)), 1) if w else None
-    return "\n".join(lines), counts
-
-
-def _abs_rel(run: Path, split: str) -> float | None:
-    path = run / "tables" / "depth.csv"
-    if not path.is_file():
-        return None
-    df = pd.read_csv(path)
-    sel = df[df["split"] == split]
-    return float(sel["abs_rel"].iloc[0]) if len(sel) else None
-
-
-def _run_config(run: Path) -> dict:
-    """A run's config.json ({} when it has none)."""
-    path = run / "config.json"
-    return json.loads(path.read_text()) if path.is_file() else {}
-
-
-def _arithmetic(run: Path) -> str:
-    """The CPU, the kernels torch ran and the instruction-set caps of a run (its config.json)."""
-    prov = _run_config(run).get("provenance", {})
-    caps = {k: v for k, v in prov.get("env", {}).items() if k in ARITHMETIC_ENV_VARS}
-    facts = [f"vector sets {', '.join(prov['cpu_simd'])}" if prov.get("cpu_simd") else None,
-             f"torch kernels {prov['torch_cpu_capability']}" if prov.get("torch_cpu_capability") else None,
-             f"{prov['torch_threads']} torch threads" if prov.get("torch_threads") else None]
-    known = ", ".join(f for f in facts if f) or "instruction sets not recorded (an older run)"
-    return (f"{prov.get('cpu', '?')}; {known}; instruction-set caps: "
-            + (", ".join(f"`{k}={v}`" for k, v in caps.items()) if caps else "none"))
-
-
-def _family(ood_ref: str) -> str:
-    """An OOD split's shift family: its name without the calibrated grade (``test_fog_s0.32`` -> ``test_fog``)."""
-    return re.sub(r"_s[0-9.eE+-]+$", "", ood_ref)
-
-
-def _grades_there(there: Path, ood_refs: list[str]) -> tuple[dict[str, str], list[str]]:
-    """Each OOD split here -> the split of the same shift family there, and the splits there of
-    families this run does not have.
-
-    A world of its own calibrates its own grades (fog 0.26 there where 0.32 here): the cell compared
-    is the family at the same grade (the +50 % Abs Rel one of Table S2), whatever its value. Its
-    calibration may also pick other ``datasets corrupt`` families; those are compared with nothing.
-    A run without the list (an older one) is taken to have this run's splits.
-    """
-    summary = there / "summary.json"
-    refs = json.loads(summary.read_text()).get("ood") if summary.is_file() else None
-    if refs is None:
-        return {o: o for o in ood_refs}, []
-    by_family = {_family(r): r for r in refs}
-    ours = {_family(o) for o in ood_refs}
-    return ({o: by_family[_family(o)] for o in ood_refs if _family(o) in by_family},
-            [r for r in refs if _family(r) not in ours])
-
-
-def machine_check(out: Path, runs: list[Path], other: Path, id_ref: str, ood_refs: list[str]) -> tuple[str, dict]:
-    """Does a seed run on another machine (or arithmetic) land inside this run's intervals?
-
-    For each seed run under ``other`` (``seed<S>``, same size) that this run also has: per OOD
-    split and method, the Table S2 AUROC here and there, and whether the other machine's value
-    lies inside the run interval of all seeds here and inside this seed's own image-bootstrap
-    interval. Run on this run's world (``--world-dir``), the other run differs in its detectors'
-    arithmetic only; run on a world of its own, in the whole pipeline's, its grades calibrated
-    anew (each family is compared at the same grade; the row names both splits when they differ).
-    The text says which.
-    """
-    pairs = [(r, other / r.name) for r in runs if (other / r.name / "tables").is_dir()]
-    if not pairs:
-        raise DsdError(f"{other}: no finished seed run of {', '.join(r.name for r in runs)} with tables; run "
-                       f"`python -m dsdtool.reproduction --out {other} --seeds ... --run-only` on the other machine first")
-    for here, there in pairs:
-        sizes = [_run_config(r).get("size") for r in (here, there)]
-        if sizes[0] != sizes[1]:
-            raise DsdError(f"{there / 'config.json'}: size {sizes[1]!r}, but {here} ran size {sizes[0]!r}; "
-                           f"compare runs of one size (rerun it there with --size {sizes[0]})")
-    grades, only_there = _grades_there(pairs[0][1], ood_refs)
-    lines = ["| OOD | method | " + " | ".join(f"{r.name} here, there (difference)" for r, _ in pairs)
-             + " | run interval, all seeds | there inside it | there inside the seed's own interval |",
-             "| --- | --- |" + " ---: |" * len(pairs) + " --- | :---: | :---: |"]
-    counts = {"cells": 0, "inside_run_interval": 0, "inside_single_run_interval": 0}
-    diffs: list[float] = []
-    for ood in (o for o in ood_refs if o in grades):
-        pooled = _measured(out / "tables", "methods", id_ref, ood)
-        here = [_seed_table(r, "methods", id_ref, ood) for r, _ in pairs]
-        there = [_seed_table(o, "methods", id_ref, grades[ood]) for _, o in pairs]
-        if any(t is None for t in here + there) or "AUROC_lo" not in pooled:
-            continue
-        label = ood.split(":")[1] + ("" if grades[ood] == ood else f" (there {grades[ood].split(':')[1]})")
-        for det in METHOD_ORDER:
-            rh, rt, prow = [_method_row(t, det) for t in here], [_method_row(t, det) for t in there], _method_row(pooled, det)
-            if prow is None or any(r is None for r in rh + rt):
-                continue
-            cells, run_in, own_in = [], 0, 0
-            for a, b in zip(rh, rt, strict=True):
-                va, vb = float(a["AUROC"]), float(b["AUROC"])
-                diffs.append(abs(vb - va))
-                cells.append(f"{va:.1f}, {vb:.1f} ({vb - va:+.1f})")
-                run_in += bool(prow["AUROC_lo"] <= vb <= prow["AUROC_hi"])
-                own_in += bool("AUROC_lo" in a and float(a["AUROC_lo"]) <= vb <= float(a["AUROC_hi"]))
-            counts["cells"] += len(pairs)
-            counts["inside_run_interval"] += run_in
-            counts["inside_single_run_interval"] += own_in
-            lines.append(f"| {label} | {METHOD_LABEL.get(det, det)} | {' | '.join(cells)} | "
-                         f"[{prow['AUROC_lo']:.1f}, {prow['AUROC_hi']:.1f}] | {run_in}/{len(pairs)} | {own_in}/{len(pairs)} |")
-    counts["median_abs_difference"] = round(float(np.median(diffs)), 1) if diffs else None
-    counts["max_abs_difference"] = round(float(np.max(diffs)), 1) if diffs else None
-    counts["regraded"] = sorted(g.split(":")[1] for o, g in grades.items() if g != o)
-    counts["only_here"] = [o.split(":")[1] for o in ood_refs if o not in grades]
-    counts["only_there"] = [o.split(":")[1] for o in only_there]
-    return _machine_head(pairs, other, id_ref, counts) + "\n\n" + "\n".join(lines), counts
-
-
-def _machine_head(pairs: list[tuple[Path, Path]], other: Path, id_ref: str, counts: dict) -> str:
-    """The comparison's first paragraph: both machines, what the runs shared, which splits pair, the MDE's depth."""
-    id_split = id_ref.split(":")[1]
-    depth = "; ".join(f"{r.name} {_fmt(_abs_rel(r, id_split))} here, {_fmt(_abs_rel(o, id_split))} there" for r, o in pairs)
-    worlds = [_world_of(r) for r in pairs[0]]
-    if worlds[0] is not None and worlds[0] == worlds[1]:
-        shared = (f"There the detectors ran on this run's world and MDE (`{worlds[0]}`): the differences are those of "
-                  "the detectors' training and scoring alone.")
-    else:
-        regraded, here_only, there_only = (", ".join(f"`{s}`" for s in counts[k]) for k in ("regraded", "only_here", "only_there"))
-        shared = ("There the world, the MDE and the detectors were all made anew: the differences are the whole "
-                  "pipeline's" + (f", and its calibration chose other grades ({regraded}; each family is compared "
-                                  "at the same grade)." if regraded else "."))
-        if here_only or there_only:
-            shared += (f" Its calibration picked other families: {there_only or 'none'} there, compared with "
-                       f"nothing, where this run has {here_only or 'none'}.")
-    return (f"Here: {_arithmetic(pairs[0][0])}. There (`{other}`): {_arithmetic(pairs[0][1])}. {shared} "
-            f"The MDE's Abs Rel on `{id_split}`: {depth}.")
-
-
-def _world_of(run: Path) -> str | None:
-    """The world folder a run's config names (resolved), or None (the world is in the run)."""
-    wd = _run_config(run).get("world_dir")
-    return str(Path(wd).resolve()) if wd else None
-
-
-def _fmt(v: float | None) -> str:
-    return "n/a" if v is None else f"{v:.3f}"
+def _worlds(out: Path, runs: list[Path]) -> tuple[list[Path], list[str], str]:
+    """The world folders of the runs (one shared, one per seed, or none: in the runs), their
+    labels in the stage table, and a sentence on what the seeds vary."""
+    dirs = [world_of(r) for r in runs]
+    if None not in dirs and len(set(dirs)) == len(runs) > 1:
+        return ([Path(d) for d in dirs], [f"world of {r.name}" for r in runs],
+                "Each seed made its own world, MDE and calibration (world seed = the seed): the seeds vary all of "
+                "them, so the run intervals cover another world as well as other detector seeds.")
+    if None not in dirs and len(set(dirs)) == 1 and (Path(dirs[0]) / "stages").is_dir():
+        return ([Path(dirs[0])], ["world"], "One world and MDE (world seed 0) is shared by the seeds, which vary "
+                "the detectors only: the run intervals cover other detector seeds, not another world.")
+    legacy = out / "world"  # an older run's config without world_dir
+    if (legacy / "stages").is_dir():
+        return [legacy], ["world"], "One world and MDE is shared by the seeds, which vary the detectors only."
+    return [], [], "Each seed's run holds its own world (the world seed is the seed)."
 
 
 def depth_table(runs: list[Path]) -> str:
+    """The MDE's depth metrics per split, mean ± std over the runs.
+
+    Runs on worlds of their own graded each family anew: a row is then a family's k-th grade
+    (the +25 / +50 / +100 % targets, in each world's order), and names each world's split.
+    """
     frames = []
     for run in runs:
         path = run / "tables" / "depth.csv"
@@ -419,19 +233,26 @@ def depth_table(runs: list[Path]) -> str:
             frames.append(pd.read_csv(path))
     if not frames:
         return "(no depth tables)"
+    if any(list(f["split"]) != list(frames[0]["split"]) for f in frames):
+        for f in frames:  # the k-th split of each family, in the world's order
+            fam = f["split"].map(family)
+            grade = fam.groupby(fam).cumcount() + 1
+            f["split"] = [s if s == fm else f"{fm} grade {g}" for s, fm, g in zip(f["split"], fam, grade, strict=True)]
     df = pd.concat(frames)
     cols = ["abs_rel", "sq_rel", "rmse", "rmse_log", "a1"]
     g = df.groupby("split", sort=False)[cols]
-    mean, std = g.mean(), g.std(ddof=1).fillna(0.0)
+    mean, std, n = g.mean(), g.std(ddof=1).fillna(0.0), g.size()
     lines = ["| split | abs_rel | sq_rel | rmse (m) | rmse_log | a1 (%) |", "| --- |" + " ---: |" * len(cols)]
     for split in mean.index:
-        lines.append(f"| {split} | " + " | ".join(
+        label = split if n[split] == len(frames) else f"{split} ({n[split]} of {len(frames)} worlds)"
+        lines.append(f"| {label} | " + " | ".join(
             f"{mean.loc[split, c]:.3f} ± {std.loc[split, c]:.3f}" if c != "a1" else
             f"{mean.loc[split, c]:.1f} ± {std.loc[split, c]:.1f}" for c in cols) + " |")
     return "\n".join(lines)
 
 
-def stage_table(runs: list[Path]) -> str:
+def stage_table(runs: list[Path], labels: list[str] | None = None) -> str:
+    """Each stage's recorded seconds per folder (a world's or a seed's), and the totals."""
     from dsdtool.stages import recorded_seconds
 
     rows: dict[str, list[float]] = {}
@@ -443,7 +264,7 @@ def stage_table(runs: list[Path]) -> str:
     tail = sorted(s for s in rows if s == "score" or s.startswith("score_"))
     tail += [s for s in ("uncertainty", "report") if s in rows]
     order = head + sorted(s for s in rows if s not in head and s not in tail) + tail
-    lines = ["| stage | " + " | ".join(r.name for r in runs) + " |", "| --- |" + " ---: |" * len(runs)]
+    lines = ["| stage | " + " | ".join(labels or [r.name for r in runs]) + " |", "| --- |" + " ---: |" * len(runs)]
     totals = np.zeros(len(runs))
     for stage in order:
         vals = rows[stage]
@@ -454,28 +275,34 @@ def stage_table(runs: list[Path]) -> str:
 
 
 def generate(out: Path, seeds: list[int], size: str, doc: Path, *, run: bool = True, quiet: bool = True,
-             compare: tuple[Path, ...] = ()) -> dict:
+             compare: tuple[Path, ...] = (), own_worlds: bool = False) -> dict:
     """Run (or reuse) the seeds, write the runs tables and the generated block of ``doc``.
+
+    ``own_worlds``: each seed runs on a world of its own (:func:`run_seeds`); finished runs
+    are read as they are, whichever way they ran (their config.json says).
 
     ``compare``: folders of the same seeds run on other machines or arithmetics
     (:func:`machine_check`); a section each is added after the seed-to-seed one, and
     ``facts["machines"]`` maps each folder's name to its counts.
     """
-    runs = run_seeds(out, seeds, size, quiet=quiet) if run else [out / f"seed{s}" for s in seeds]
+    runs = run_seeds(out, seeds, size, quiet=quiet, own_worlds=own_worlds) if run else [out / f"seed{s}" for s in seeds]
     unfinished = [r for r in runs if not (r / "summary.json").is_file()]
     if unfinished:
         raise DsdError(f"{unfinished[0]}: no finished demo run (no summary.json); run "
-                       f"`python -m dsdtool.reproduction --out {out} --seeds {','.join(map(str, seeds))} --size {size}` "
-                       "without --no-run (it resumes)")
-    world = [out / "world"] if (out / "world" / "stages").is_dir() else []  # bench: the shared world
-    summary = json.loads((runs[0] / "summary.json").read_text())
-    id_ref, ood_refs = summary["id"], summary["ood"]
-    _run_tables(out / "tables", runs, id_ref, ood_refs, quiet=quiet)
+                       f"`python -m dsdtool.reproduction --out {out} --seeds {','.join(map(str, seeds))} --size {size}"
+                       f"{' --own-worlds' if own_worlds else ''}` without --no-run (it resumes)")
+    worlds, world_labels, varied = _worlds(out, runs)
+    id_ref, ood_refs, names, left_out = pooled_splits(runs)
+    run_tables(out / "tables", runs, id_ref, ood_refs, quiet=quiet, names=names)
     measured, facts = measured_tables(out / "tables", id_ref, ood_refs)
-    spread, facts["intervals"] = interval_check(out, runs, id_ref, ood_refs)
+    if left_out:
+        varied += (f" Families some world's calibration did not pick, left out of the pooled tables: "
+                   f"{', '.join(f'`{f}`' for f in left_out)}.")
+        facts["families_not_in_every_world"] = left_out
+    spread, facts["intervals"] = interval_check(out, runs, id_ref, ood_refs, names)
     machines = []
     for other in compare:
-        text, facts.setdefault("machines", {})[other.name] = machine_check(out, runs, other, id_ref, ood_refs)
+        text, facts.setdefault("machines", {})[other.name] = machine_check(out, runs, other, id_ref, ood_refs, names)
         machines += [f"### Machine-to-machine spread against the run intervals (Table S2 AUROC, the same seed in `{other.name}`)", text]
     cfg = json.loads((runs[0] / "config.json").read_text())
     seeds_txt = ",".join(str(s) for s in seeds)
@@ -492,8 +319,9 @@ def generate(out: Path, seeds: list[int], size: str, doc: Path, *, run: bool = T
     block = "\n\n".join([
         BEGIN,
         f"Generated from `{out}` by `python -m dsdtool.reproduction --out {out} --seeds {seeds_txt} "
-        f"--size {size}{''.join(f' --compare {c}' for c in compare)}` (`make reproduction`); demo config of seed {seeds[0]}: detectors "
-        f"{', '.join(cfg['detectors'])}, layers {', '.join(cfg['layers'])}.",
+        f"--size {size}{' --own-worlds' if own_worlds else ''}{''.join(f' --compare {c}' for c in compare)}` "
+        f"(`make reproduction{'-worlds' if own_worlds else ''}`); demo config of seed {seeds[0]}: detectors "
+        f"{', '.join(cfg['detectors'])}, layers {', '.join(cfg['layers'])}. {varied}",
         machine,
         "### Published (seed 000)",
         published_tables(),
@@ -504,8 +332,9 @@ def generate(out: Path, seeds: list[int], size: str, doc: Path, *, run: bool = T
         "### Seed-to-seed spread against the run intervals (Table S2 AUROC, each seed held out)",
         spread,
         *machines,
-        "### Stage seconds per seed" + (" (the world's stages ran once, in `world`, for every seed)" if world else ""),
-        stage_table(world + runs),
+        "### Stage seconds per seed" + (" (the world's stages ran once, in `world`, for every seed)"
+                                        if len(worlds) == 1 else " (each seed's world first)" if worlds else ""),
+        stage_table(worlds + runs, world_labels + [r.name for r in runs]),
         "### Facts the reading refers to (computed from the tables above)",
         "```json\n" + json.dumps(facts, indent=1) + "\n```",
         END,
@@ -541,6 +370,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--detectors", default=None,
                    help="with --run-only: a comma list of the demo's detectors to run (default: all); e.g. the one "
                         "detector a second arithmetic is for")
+    p.add_argument("--own-worlds", action="store_true",
+                   help="at the bench size: each seed makes its own world, MDE and calibration (world seed = the seed, "
+                        "in OUT/world<S>), so the run intervals cover another world too (about 13 more minutes per "
+                        "seed); each family is pooled at the grade its world chose")
     p.add_argument("--world-dir", type=Path, default=None,
                    help="with --run-only at the bench size: run the seeds on this finished world (another run's "
                         "OUT/world) instead of making one in OUT/world, so that only the detectors' arithmetic differs")
@@ -560,10 +393,11 @@ def main(argv: list[str] | None = None) -> int:
             raise DsdError("--detectors: only with --run-only (the report compares the demo's whole set)")
         if a.run_only:
             detectors = tuple(d.strip() for d in a.detectors.split(",") if d.strip()) if a.detectors else None
-            runs = run_seeds(a.out, seeds, a.size, quiet=False, world_dir=a.world_dir, detectors=detectors)
+            runs = run_seeds(a.out, seeds, a.size, quiet=False, world_dir=a.world_dir, detectors=detectors,
+                             own_worlds=a.own_worlds)
             log.info("ran %s; from another machine, pass this --out to the first one's reproduction as `--compare %s`", ", ".join(map(str, runs)), a.out)
             return 0
-        facts = generate(a.out, seeds, a.size, a.doc, run=not a.no_run, compare=tuple(a.compare))
+        facts = generate(a.out, seeds, a.size, a.doc, run=not a.no_run, compare=tuple(a.compare), own_worlds=a.own_worlds)
     except (DsdError, ValueError) as exc:
         log.error("%s", exc)
         return 2

@@ -388,6 +388,56 @@ def test_reproduction_sets_another_machines_seed_against_the_intervals(demo_run,
         generate(runs, [0, 1, 2], "tiny", doc, run=False, compare=(other,))
 
 
+def _regrade_fog(run, grade, world):
+    """Make ``run`` one of a world of its own (``world``) whose calibration graded fog to ``grade``."""
+    split = f"test_fog_s{grade}"
+    df = pd.read_csv(run / "scores.csv")
+    df.loc[df["split"] == "test_fog", "split"] = split
+    df.to_csv(run / "scores.csv", index=False)
+    depth = pd.read_csv(run / "tables" / "depth.csv")
+    depth.loc[depth["split"] == "test_fog", "split"] = split
+    depth.to_csv(run / "tables" / "depth.csv", index=False)
+    for path in (run / "tables").glob("ood_*__kitti-test_fog.*"):
+        path.rename(path.with_name(path.name.replace("test_fog.", f"{split}.")))
+    summary = json.loads((run / "summary.json").read_text())
+    summary["ood"] = [o.replace(":test_fog", f":{split}") if o.endswith(":test_fog") else o for o in summary["ood"]]
+    (run / "summary.json").write_text(json.dumps(summary))
+    cfg = json.loads((run / "config.json").read_text())
+    (run / "config.json").write_text(json.dumps({**cfg, "world_dir": str(world)}))
+
+
+def test_reproduction_pools_worlds_of_their_own_family_by_family(demo_run, tmp_path):
+    import numpy as np
+
+    from dsdtool.reproduction import BEGIN, END, generate
+
+    out, _, _, _ = demo_run
+    runs, plain = tmp_path / "runs", tmp_path / "plain"
+    _seed_runs(out, runs)
+    _seed_runs(out, plain)
+    doc = tmp_path / "reproduction.md"
+    doc.write_text(f"{BEGIN}\n{END}\n")
+    before = generate(plain, [0, 1, 2], "tiny", doc, run=False)
+    pooled_before = pd.read_csv(plain / "tables" / "ood_methods__kitti-test_clear__kitti-test_fog.csv")
+    for s, grade in ((0, 0.2), (1, 0.3), (2, 0.4)):  # each world graded fog its own way
+        _regrade_fog(runs / f"seed{s}", grade, tmp_path / f"world{s}")
+    summary = json.loads((runs / "seed2" / "summary.json").read_text())  # and one did not pick rain
+    (runs / "seed2" / "summary.json").write_text(json.dumps({**summary, "ood": [o for o in summary["ood"] if "rain" not in o]}))
+    facts = generate(runs, [0, 1, 2], "tiny", doc, run=False, own_worlds=True)
+    text = doc.read_text()
+    assert "Each seed made its own world, MDE and calibration" in text and "--own-worlds` (`make reproduction-worlds`)" in text
+    assert facts["families_not_in_every_world"] == ["test_rain"] and "left out of the pooled tables: `test_rain`" in text
+    assert "kitti:test_rain" not in facts and "OOD kitti:test_fog_s0.2 / kitti:test_fog_s0.3 / kitti:test_fog_s0.4" in text
+    pooled = pd.read_csv(runs / "tables" / "ood_methods__kitti-test_clear__kitti-test_fog_s0.2.csv")
+    cols = ["AUROC", "AUROC_std", "FPR", "FPR_std"]  # the same scores, pooled by family: the same means and spreads
+    np.testing.assert_allclose(pooled[cols].to_numpy(float), pooled_before[cols].to_numpy(float))
+    iv, iv_before = facts["intervals"], before["intervals"]
+    assert iv["cells"] == iv_before["cells"] * 3 // 4 and iv["heldout_checks"] == 3 * iv["cells"]  # rain left out
+    assert "| test_fog at s0.2 / s0.3 / s0.4 | i2i X3 (Ours) |" in text
+    assert "| test_fog grade 1 |" in text and "| world of seed0 | world of seed1 | world of seed2 | seed0 |" in text
+    assert (runs / "tables_heldout" / "without_seed0" / "ood_methods__kitti-test_clear__kitti-test_fog_s0.2.csv").is_file()
+
+
 def test_reproduction_refuses_a_world_dir_without_a_world(tmp_path, caplog):
     from dsdtool.reproduction import main
 
