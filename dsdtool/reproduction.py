@@ -26,6 +26,7 @@ import pandas as pd
 from dsdtool.errors import DsdError
 from dsdtool.provenance import ARITHMETICS
 from dsdtool.report.columns import LOWER_IS_BETTER, METHOD_ORDER, OOD_COLUMNS
+from dsdtool.report.criteria import UNMET_MARK
 from dsdtool.report.markdown import best_marks, markdown_grid, wrap_mark
 from dsdtool.spreads import (
     METHOD_LABEL,
@@ -157,6 +158,11 @@ def _bounds(rows) -> list[list[tuple[float, float]]] | None:
     return [[(float(r[f"{m}_lo"]), float(r[f"{m}_hi"])) for m in METRICS] for r in rows]
 
 
+def _marked(label: str, row) -> str:
+    """A row label with ``†`` where a seed's model missed its criterion (the table's ``criterion_met``)."""
+    return f"{label} {UNMET_MARK}" if str(row.get("criterion_met", "")).strip().lower() == "false" else label
+
+
 def measured_tables(tables: Path, id_ref: str, ood_refs: list[str]) -> tuple[str, dict]:
     """Markdown of the measured mean ± std tables and the facts the reading refers to."""
     parts, facts = [], {}
@@ -168,8 +174,8 @@ def measured_tables(tables: Path, id_ref: str, ood_refs: list[str]) -> tuple[str
         stds = [[float(r.get(f"{m}_std", 0.0)) for m in METRICS] for _, r in lt.iterrows()]
         parts.append(f"**Per layer (i2i, mean aggregate): ID {id_ref}, OOD {shown}** — mean ± std [95 % run interval] "
                      f"over {n_runs} seeds, n_id = {int(lt['n_id'].iloc[0])}, n_ood = {int(lt['n_ood'].iloc[0])} per seed\n\n"
-                     + _grid(list(lt["row"]), [[float(r[m]) for m in METRICS] for _, r in lt.iterrows()], stds,
-                             _bounds(lt.iterrows())))
+                     + _grid([_marked(r["row"], r) for _, r in lt.iterrows()],
+                             [[float(r[m]) for m in METRICS] for _, r in lt.iterrows()], stds, _bounds(lt.iterrows())))
         rows = []
         for det in METHOD_ORDER:
             sel = mt[(mt["detector"] == det) & ~mt["variant"].isin(["nll"])] if det == "lr" else mt[mt["detector"] == det]
@@ -180,11 +186,13 @@ def measured_tables(tables: Path, id_ref: str, ood_refs: list[str]) -> tuple[str
         nll = mt[(mt["detector"] == "lr") & (mt["variant"] == "nll")]
         if len(nll):
             rows.append(("lr (nll, no regret)", nll.iloc[0]))
-        labels = [METHOD_LABEL.get(k, k) for k, _ in rows]
+        labels = [_marked(METHOD_LABEL.get(k, k), r) for k, r in rows]
         parts.append(f"**Per method: ID {id_ref}, OOD {shown}** — mean ± std [95 % run interval] over {n_runs} seeds\n\n"
                      + _grid(labels, [[float(r[m]) for m in METRICS] for _, r in rows],
                              [[float(r.get(f"{m}_std", 0.0)) for m in METRICS] for _, r in rows],
-                             _bounds(rows)))
+                             _bounds(rows))
+                     + (f"\n\n{UNMET_MARK} the model of at least one seed missed its training criterion (that seed's "
+                        "tables.md names the criterion and the measured value)" if any(UNMET_MARK in x for x in labels) else ""))
         seed_rows = {k: r for k, r in rows if k in METHOD_ORDER}
         base = {k: r for k, r in seed_rows.items() if k != "i2i"}
         best_base = min(base, key=lambda k: base[k]["FPR"]) if base else None
@@ -245,9 +253,10 @@ def depth_table(runs: list[Path]) -> str:
     lines = ["| split | abs_rel | sq_rel | rmse (m) | rmse_log | a1 (%) |", "| --- |" + " ---: |" * len(cols)]
     for split in mean.index:
         label = split if n[split] == len(frames) else f"{split} ({n[split]} of {len(frames)} worlds)"
+        digits = {c: 1 if c == "a1" else 3 for c in cols}
         lines.append(f"| {label} | " + " | ".join(
-            f"{mean.loc[split, c]:.3f} ± {std.loc[split, c]:.3f}" if c != "a1" else
-            f"{mean.loc[split, c]:.1f} ± {std.loc[split, c]:.1f}" for c in cols) + " |")
+            f"{mean.loc[split, c]:.{digits[c]}f}" + (f" ± {std.loc[split, c]:.{digits[c]}f}" if n[split] > 1 else "")
+            for c in cols) + " |")
     return "\n".join(lines)
 
 

@@ -273,7 +273,7 @@ def _copy_run(src, dst):
     import shutil
 
     dst.mkdir(parents=True)
-    for name in ("summary.json", "config.json", "scores.csv"):
+    for name in ("summary.json", "config.json", "scores.csv", "scores.csv.runs.jsonl"):  # (its models: the run's)
         shutil.copy(src / name, dst / name)
     shutil.copytree(src / "stages", dst / "stages")
     shutil.copytree(src / "tables", dst / "tables")
@@ -306,6 +306,8 @@ def test_reproduction_report_from_finished_runs(demo_run, tmp_path):
     assert "Per layer (i2i, mean aggregate): ID kitti:test_clear, OOD kitti:test_domain" in text
     assert " ± " in text and "n/a" in text  # mean ± std cells; the illegible published row
     assert "[95 % run interval]" in text and "] |" in text  # every measured cell carries its run interval
+    # the tiny models miss their criteria: the rows say so, as report tables' own do
+    assert "| i2i X3 (Ours) † |" in text and "† the model of at least one seed missed its training criterion" in text
     assert set(facts) == {f"kitti:test_{c}" for c in ("fog", "night", "rain", "domain")} | {"intervals"}
     iv = facts["intervals"]
     assert iv["cells"] > 0 and iv["heldout_checks"] == 3 * iv["cells"]  # each seed held out once per cell
