@@ -2,7 +2,8 @@
 
 A bench-size run takes 30-40 minutes per seed, far too long for `make bench` to repeat, so
 this reads what the last runs wrote: each stage's seconds from its marker
-(``<run>/stages/*.json``; the world's under ``<root>/world/stages``) and the machine's reference
+(``<run>/stages/*.json``; the world's under ``<root>/world/stages``, or each seed's own world
+that its config.json names) and the machine's reference
 speed that run measured before and after its stages (``summary.json``). Runs looked at:
 ``$DSD_BENCH_RUNS`` (default ``repro_out``: `make reproduction`) and ``$DSD_DEMO_OUT``
 (default ``demo_out``: `make demo`).
@@ -36,6 +37,13 @@ def _reference(run: Path) -> str:
     return f"size {size}; machine reference {' / '.join(map(str, ref))} images/s before / after" if ref else f"size {size}"
 
 
+def _own_world(run: Path) -> Path | None:
+    """The world folder a run's config.json names, when it has stages of its own there."""
+    cfg = run / "config.json"
+    wd = json.loads(cfg.read_text()).get("world_dir") if cfg.is_file() else None
+    return Path(wd) if wd and (Path(wd) / "stages").is_dir() else None
+
+
 def main() -> int:
     runs_root = ROOT / os.environ.get("DSD_BENCH_RUNS", "repro_out")
     demo_out = ROOT / os.environ.get("DSD_DEMO_OUT", "demo_out")
@@ -48,6 +56,9 @@ def main() -> int:
             print(_line(f"bench {run.name} (detectors)", recorded_seconds(run)) + f"; {_reference(run)}")
     for run in sorted(p for p in runs_root.glob("seed*") if p.is_dir()) if not found else []:
         found = True
+        world = _own_world(run)  # make reproduction-worlds: each seed's world beside it
+        if world is not None:
+            print(_line(f"bench world of {run.name} ({world.name})", recorded_seconds(world)))
         print(_line(f"{runs_root.name}/{run.name}", recorded_seconds(run)) + f"; {_reference(run)}")
     if (demo_out / "stages").is_dir():
         found = True
