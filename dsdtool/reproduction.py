@@ -6,7 +6,9 @@ tables as mean ± sample std over the runs (``report tables --runs``), and rewri
 between the GENERATED markers of ``docs/reproduction.md``; the prose outside the markers (the
 reading of the numbers) is kept. ``--compare OTHER`` adds the machine-to-machine check: the same
 seeds run elsewhere (``--run-only`` on another machine, or here under ``--arithmetic avx``) set
-against this run's intervals. Nothing here is typed in by hand except the published tables,
+against this run's intervals. ``--own-worlds`` gives each seed a world of its own, so the
+intervals cover the world and the MDE too (``make reproduction-worlds``; the checks are
+:mod:`dsdtool.spreads`). Nothing here is typed in by hand except the published tables,
 transcribed from ``seeds/000`` (its text extraction loses the Cityscapes X4 row of Table S1,
 marked "n/a").
 """

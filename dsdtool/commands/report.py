@@ -37,6 +37,11 @@ def _refs(ood: list[str] | None):
     return None if ood is None else parse_split_refs(ood, "--ood")
 
 
+def _run_refs(run_ood: list[str] | None):
+    """One tuple of split references per --run-ood (each a comma list: one run's splits)."""
+    return None if run_ood is None else tuple(parse_split_refs([r], "--run-ood") for r in run_ood)
+
+
 def _variants(variant: list[str] | None):
     return None if variant is None else parse_variants(split_items(variant))
 
@@ -64,9 +69,9 @@ def tables(
 ):
     """Per-layer (Table S1) and per-method (Table S2) tables, plus depth, stereo, scale and pixel level."""
     cfg = build(ReportTablesConfig, out=out, scores=scores, runs=paths_or_none(runs), id_ref=parse_split_ref(id_, "--id"),
-                ood_refs=_refs(ood), run_ood=None if run_ood is None else tuple(parse_split_refs([r], "--run-ood") for r in run_ood),
-                layer=layer, aggregate=aggregate, convention=convention, variants=_variants(variant), bootstrap=bootstrap, ci=ci, seed=seed, depth=paths_or_none(depth), stereo=paths_or_none(stereo),
-                scale=paths_or_none(scale), uncertainty=paths_or_none(uncertainty))
+                ood_refs=_refs(ood), run_ood=_run_refs(run_ood), layer=layer, aggregate=aggregate, convention=convention,
+                variants=_variants(variant), bootstrap=bootstrap, ci=ci, seed=seed, depth=paths_or_none(depth),
+                stereo=paths_or_none(stereo), scale=paths_or_none(scale), uncertainty=paths_or_none(uncertainty))
     written = write_tables(cfg, quiet=quiet(quiet_))
     typer.echo(written["tables.md"].read_text())
     typer.echo(f"wrote {len(written)} files to {cfg.out} (CSV values in %, see docs/report.md)")
