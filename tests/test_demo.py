@@ -449,6 +449,9 @@ def test_reproduction_refuses_a_world_dir_without_a_world(tmp_path, caplog):
     caplog.clear()  # a subset of detectors is for a second machine's runs, not for the report
     assert main(["--out", str(tmp_path / "o"), "--seeds", "0", "--no-run", "--detectors", "vae"]) == 2
     assert "--detectors: only with --run-only" in caplog.text and not (tmp_path / "o").exists()
+    caplog.clear()  # a world of its own per seed is a bench-size run's
+    assert main(["--out", str(tmp_path / "o"), "--seeds", "0", "--run-only", "--own-worlds", "--size", "tiny"]) == 2
+    assert "--own-worlds: only at the bench size" in caplog.text and not (tmp_path / "o").exists()
 
 
 def test_reproduction_reexecutes_itself_under_another_arithmetic(tmp_path):
