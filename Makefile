@@ -75,12 +75,12 @@ reproduction-avx-aten: $(STAMP)
 		--detectors vae --world-dir repro_out/world
 	$(MAKE) reproduction
 
-# docs/reproduction-worlds.md: seeds 0, 1, 2 each on a world of its own (data, MDE, calibration;
-# world seed = the seed), so the run intervals cover another world too (~2.5 h on 2 cores: 13 min
+# docs/reproduction-worlds.md: seeds 0-4 each on a world of its own (data, MDE, calibration;
+# world seed = the seed), so the run intervals cover another world too (~4 h on 2 cores: 12-19 min
 # a world and 26-42 min a seed; it resumes); with the whole pipeline's machine-to-machine section
 # when reproduction-avx-world has run (a world of seed 0 under other kernels)
 reproduction-worlds: $(STAMP)
-	$(PY) -m dsdtool.reproduction --out repro_out_worlds --seeds 0,1,2 --size bench --own-worlds \
+	$(PY) -m dsdtool.reproduction --out repro_out_worlds --seeds 0,1,2,3,4 --size bench --own-worlds \
 		--doc docs/reproduction-worlds.md \
 		$(if $(wildcard repro_out_avx_world/seed0/summary.json),--compare repro_out_avx_world)
 

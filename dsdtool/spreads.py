@@ -90,9 +90,9 @@ def pooled_splits(runs: list[Path]) -> tuple[str, list[str], Names, list[str]]:
 
 
 def _label(ood: str, names: Names) -> str:
-    """An OOD split's row label: its split, or its family at each run's grade where they differ."""
-    splits = list(dict.fromkeys(n[ood].split(":")[1] for n in names.values())) if names else [ood.split(":")[1]]
-    if len(splits) == 1:
+    """An OOD split's row label: its split, or its family at each run's grade (in run order) where they differ."""
+    splits = [n[ood].split(":")[1] for n in names.values()] if names else [ood.split(":")[1]]
+    if len(set(splits)) == 1:
         return splits[0]
     fam = family(splits[0])
     return f"{fam} at " + " / ".join(x[len(fam):].lstrip("_") for x in splits)

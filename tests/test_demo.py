@@ -440,6 +440,15 @@ def test_reproduction_pools_worlds_of_their_own_family_by_family(demo_run, tmp_p
     assert (runs / "tables_heldout" / "without_seed0" / "ood_methods__kitti-test_clear__kitti-test_fog_s0.2.csv").is_file()
 
 
+def test_a_pooled_row_names_every_worlds_grade_in_run_order_repeats_kept():
+    from dsdtool.spreads import _label
+
+    names = {f"seed{s}": {"kitti:test_rain_s0.9": f"kitti:test_rain_s{g}"} for s, g in enumerate((0.9, 0.03, 0.26, 0.03))}
+    assert _label("kitti:test_rain_s0.9", names) == "test_rain at s0.9 / s0.03 / s0.26 / s0.03"  # two worlds at one grade: both named
+    same = {f"seed{s}": {"kitti:test_fog": "kitti:test_fog"} for s in range(3)}
+    assert _label("kitti:test_fog", same) == "test_fog"
+
+
 def test_reproduction_refuses_a_world_dir_without_a_world(tmp_path, caplog):
     from dsdtool.reproduction import main
 
