@@ -253,9 +253,9 @@ def depth_table(runs: list[Path]) -> str:
     g = df.groupby("split", sort=False)[cols]
     mean, std, n = g.mean(), g.std(ddof=1).fillna(0.0), g.size()
     lines = ["| split | abs_rel | sq_rel | rmse (m) | rmse_log | a1 (%) |", "| --- |" + " ---: |" * len(cols)]
+    digits = {c: 1 if c == "a1" else 3 for c in cols}
     for split in mean.index:
         label = split if n[split] == len(frames) else f"{split} ({n[split]} of {len(frames)} worlds)"
-        digits = {c: 1 if c == "a1" else 3 for c in cols}
         lines.append(f"| {label} | " + " | ".join(
             f"{mean.loc[split, c]:.{digits[c]}f}" + (f" ± {std.loc[split, c]:.{digits[c]}f}" if n[split] > 1 else "")
             for c in cols) + " |")

@@ -54,13 +54,12 @@ def run_tables(out: Path, runs: list[Path], id_ref: str, ood_refs: list[str], qu
     """
     from dsdtool.report.tables import ReportTablesConfig, write_tables
 
-    ds = id_ref.split(":")[0]
     run_ood = tuple(tuple(parse_split_ref(names[r.name][o], "--run-ood") for o in ood_refs) for r in runs) if names else ()
     if all(refs == run_ood[0] for refs in run_ood):
         run_ood = ()  # one world, or worlds that agree: the plain --runs tables
     write_tables(ReportTablesConfig(
-        out=out, runs=tuple(r / "scores.csv" for r in runs), id_ref=(ds, id_ref.split(":")[1]),
-        ood_refs=tuple((ds, o.split(":")[1]) for o in ood_refs), run_ood=run_ood, layer=3), quiet=quiet)
+        out=out, runs=tuple(r / "scores.csv" for r in runs), id_ref=parse_split_ref(id_ref, "--id"),
+        ood_refs=tuple(parse_split_ref(o, "--ood") for o in ood_refs), run_ood=run_ood, layer=3), quiet=quiet)
 
 
 # run name -> {OOD split of the first run -> that run's split of the same family, at its world's grade}
