@@ -105,9 +105,14 @@ SSD_CHANCE_FRACTION = 0.8
 
 
 def _ssd_check(det, train) -> tuple[bool, float]:
-    b = min(int(det.cfg.batch_size), int(train.n))
+    """NT-Xent over its chance level, both averaged over the last 10 % of steps. Each step logs
+    its own ``chance`` (an epoch's short last batch has fewer negatives: a lower chance level);
+    a log without the column (an older fit) falls back to the full batch's."""
     _, last = curve_ends(det.train_log, "nt_xent")
-    r = last / math.log(2 * b - 1)
+    _, chance = curve_ends(det.train_log, "chance")
+    if not math.isfinite(chance):
+        chance = math.log(2 * min(int(det.cfg.batch_size), int(train.n)) - 1)
+    r = last / chance
     return bool(r <= SSD_CHANCE_FRACTION), r
 
 
@@ -245,7 +250,9 @@ class SSDDetector(Detector):
                     loss = nt_xent(head_w(enc_w(v1)).float(), head_w(enc_w(v2)).float(), temp)
                 opt.zero_grad(set_to_none=True)
                 par.step(loss, opt)
-                return {"nt_xent": loss.item()}
+                # chance: the loss of views that say nothing of each other, ln(2b - 1) for this
+                # step's b images (a short last batch has a lower one)
+                return {"nt_xent": loss.item(), "chance": math.log(2 * x.shape[0] - 1)}
 
             task = TrainTask(modules={"enc": enc, "head": head}, optimizers={"opt": opt}, step=step,
                              schedulers={"cos": sched}, lr_of="opt")
