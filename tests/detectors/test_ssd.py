@@ -61,3 +61,39 @@ def test_singular_covariance_warns(caplog):
 def test_too_many_clusters():
     with pytest.raises(ValueError, match="3 clusters for 2 training samples"):
         fit_gaussians(np.ones((2, 4)), clusters=3)
+
+
+def _with_log(rows, batch_size=32):
+    from types import SimpleNamespace
+
+    from dsdtool.detectors.ssd import SSDConfig, SSDDetector
+
+    det = SSDDetector(SSDConfig(batch_size=batch_size))
+    det.train_log = rows
+    return det, SimpleNamespace(n=596)
+
+
+def test_criterion_divides_by_each_steps_own_chance_level():
+    import math
+
+    from dsdtool.detectors.ssd import _ssd_check
+
+    # 19 steps an epoch: 18 of 32 images, the last of 20 (chance ln 63 and ln 39)
+    rows = [{"nt_xent": 3.2 if s % 19 else 2.8, "chance": math.log(2 * (32 if s % 19 else 20) - 1)}
+            for s in range(1, 191)]
+    met, r = _ssd_check(*_with_log(rows))
+    last = rows[-19:]
+    want = sum(x["nt_xent"] for x in last) / sum(x["chance"] for x in last)
+    assert r == pytest.approx(want) and met == (want <= 0.8)
+    # against the full batch's chance alone the short batches would read low
+    assert r > sum(x["nt_xent"] for x in last) / 19 / math.log(63)
+
+
+def test_criterion_of_a_log_without_chance_uses_the_full_batch():
+    import math
+
+    from dsdtool.detectors.ssd import _ssd_check
+
+    rows = [{"nt_xent": 3.0} for _ in range(40)]
+    met, r = _ssd_check(*_with_log(rows))
+    assert r == pytest.approx(3.0 / math.log(63)) and met
