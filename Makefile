@@ -77,7 +77,7 @@ reproduction-avx-aten: $(STAMP)
 
 # docs/reproduction-worlds.md: seeds 0-4 each on a world of its own (data, MDE, calibration;
 # world seed = the seed), so the run intervals cover another world too (~3.5 h on 2 cores: 11-19 min
-# a world and 24-44 min a seed; it resumes); with the whole pipeline's machine-to-machine section
+# a world and 22-44 min a seed; it resumes); with the whole pipeline's machine-to-machine section
 # when reproduction-avx-world has run (a world of seed 0 under other kernels)
 reproduction-worlds: $(STAMP)
 	$(PY) -m dsdtool.reproduction --out repro_out_worlds --seeds 0,1,2,3,4 --size bench --own-worlds \

@@ -197,9 +197,9 @@ class SSDDetector(Detector):
     presets: ClassVar[dict[str, dict]] = {
         "tiny": {"epochs": 1, "image_height": 32, "image_width": 64, "width": 8, "batch_size": 16},
         "small": {"epochs": 3, "image_height": 32, "image_width": 96, "width": 16, "batch_size": 32},
-        # bench: the ImageNet-stem ResNet-18 ends at a 1x3 map at 32x96 and took 32 epochs (340 s)
-        # to reach 0.79-0.80 x chance; the convnet (2x6 last map, ~1/6 the compute) reaches 0.76 in
-        # 96 epochs (~180 s) and detects better (docs/detectors.md, measured)
+        # bench: the ImageNet-stem ResNet-18 ends at a 1x3 map at 32x96 and stopped at 0.80-0.81 x
+        # chance after 32 epochs (340 s); the convnet (2x6 last map, ~1/6 the compute) ends at
+        # 0.71-0.77 after 96 epochs (125-210 s) and detects better (docs/detectors.md, measured)
         "bench": {"epochs": 96, "image_height": 32, "image_width": 96, "backbone": "convnet", "width": 16,
                   "batch_size": 32},
         "paper": {"epochs": 100},

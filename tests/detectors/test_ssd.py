@@ -3,12 +3,21 @@
 from __future__ import annotations
 
 import logging
+import math
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
 from sklearn.covariance import LedoitWolf
 
-from dsdtool.detectors.ssd import fit_gaussians, l2_normalise, mahalanobis_min
+from dsdtool.detectors.ssd import (
+    SSDConfig,
+    SSDDetector,
+    _ssd_check,
+    fit_gaussians,
+    l2_normalise,
+    mahalanobis_min,
+)
 
 
 def _norm(f, mean, std):
@@ -64,20 +73,12 @@ def test_too_many_clusters():
 
 
 def _with_log(rows, batch_size=32):
-    from types import SimpleNamespace
-
-    from dsdtool.detectors.ssd import SSDConfig, SSDDetector
-
     det = SSDDetector(SSDConfig(batch_size=batch_size))
     det.train_log = rows
     return det, SimpleNamespace(n=596)
 
 
 def test_criterion_divides_by_each_steps_own_chance_level():
-    import math
-
-    from dsdtool.detectors.ssd import _ssd_check
-
     # 19 steps an epoch: 18 of 32 images, the last of 20 (chance ln 63 and ln 39)
     rows = [{"nt_xent": 3.2 if s % 19 else 2.8, "chance": math.log(2 * (32 if s % 19 else 20) - 1)}
             for s in range(1, 191)]
@@ -90,10 +91,6 @@ def test_criterion_divides_by_each_steps_own_chance_level():
 
 
 def test_criterion_of_a_log_without_chance_uses_the_full_batch():
-    import math
-
-    from dsdtool.detectors.ssd import _ssd_check
-
     rows = [{"nt_xent": 3.0} for _ in range(40)]
     met, r = _ssd_check(*_with_log(rows))
     assert r == pytest.approx(3.0 / math.log(63)) and met
