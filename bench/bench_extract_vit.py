@@ -87,6 +87,11 @@ def bench_shape(tmp: Path, name: str, model, height: int, width: int, n: int, ba
         print(f"extract loop through Depth Anything {name} {n} images {width}x{height} X0-X4 float16 (workers={w}): "
               f"{n / t_loop:.2f} img/s vs bare model(pixel_values) {n / t_bare:.2f} img/s -> ratio {t_bare / t_loop:.2f}x "
               f"(goal >= 0.9x); PNG decode + LANCZOS resize alone {n / t_decode:.2f} img/s on one core")
+        # the floor no extraction can pass: it must decode every frame and run the network once;
+        # where the network is cheaper than the decode (the tiny config) this, not the goal, is the bound
+        print(f"  decode + bare forward in sequence {n / (t_decode + t_bare):.2f} img/s -> extract "
+              f"{(t_decode + t_bare) / t_loop:.2f}x of the work it cannot skip (the goal's ratio cannot pass "
+              f"{t_bare / (t_decode + t_bare):.2f}x in one process on this machine)")
         first = first or (path, t_loop)
     return first
 
