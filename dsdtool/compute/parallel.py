@@ -118,12 +118,15 @@ class Parallel:
 
     # --- modules ---------------------------------------------------------------------------
 
-    def wrap(self, module, *, find_unused: bool = False):
+    def wrap(self, module):
         """``module`` ready to train here: under DDP synchronised BatchNorm + DistributedDataParallel.
 
         Call after ``module.to(device)``. The module itself (its parameters, its state_dict keys)
-        is what optimizers and checkpoints keep using; call the returned one in the step.
-        ``find_unused``: the module has parameters the loss does not reach (DDP then looks for them).
+        is what optimizers and checkpoints keep using; call the returned one in the step. Every
+        parameter that requires a gradient must get one from each step's loss (DDP fails at the
+        2nd step otherwise): freeze the ones the forward never reaches (``requires_grad_(False)``,
+        as :meth:`dsdtool.models.resnet.ResNet.freeze_classifier` does), rather than making DDP
+        search the autograd graph for them on every step.
         """
         import torch
 
@@ -146,7 +149,7 @@ class Parallel:
         # construction only, not at every forward (newer torch names that option differently)
         params = inspect.signature(DistributedDataParallel).parameters
         sync = {"forward_sync_buffers": False} if "forward_sync_buffers" in params else {"broadcast_buffers": False}
-        return DistributedDataParallel(module, device_ids=ids, find_unused_parameters=find_unused, **sync)
+        return DistributedDataParallel(module, device_ids=ids, **sync)
 
     def release(self) -> None:
         """Plain BatchNorm back in the wrapped modules (after training: scoring runs per rank)."""

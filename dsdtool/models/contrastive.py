@@ -48,7 +48,7 @@ class ResNet18Encoder(nn.Module):
 
     def __init__(self):
         super().__init__()
-        self.net = ResNet(18)
+        self.net = ResNet(18).freeze_classifier()  # the forward reads the stages only
         self.dim = 512
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:

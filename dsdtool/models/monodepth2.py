@@ -74,7 +74,7 @@ class ResnetEncoder(nn.Module):
 
     def __init__(self, num_layers: int = 18):
         super().__init__()
-        self.encoder = ResNet(num_layers)
+        self.encoder = ResNet(num_layers).freeze_classifier()  # the forward reads the stages only
         self.num_layers = num_layers
         self.num_ch_enc = np.array(self.encoder.stage_channels)
 

@@ -110,6 +110,14 @@ class ResNet(nn.Module):
         layers += [block(self.inplanes, planes) for _ in range(1, n_blocks)]
         return nn.Sequential(*layers)
 
+    def freeze_classifier(self) -> ResNet:
+        """``fc`` frozen (no gradient) for a ResNet used through :meth:`stages` only, where no loss
+        reaches the classifier: DistributedDataParallel waits for a gradient of every trainable
+        parameter and fails at the 2nd step otherwise. Kept, not dropped: released ``encoder.pth``
+        files and fitted detectors hold its weights."""
+        self.fc.requires_grad_(False)
+        return self
+
     def stages(self, x: torch.Tensor) -> list[torch.Tensor]:
         """[stem, layer1, layer2, layer3, layer4] for an already-normalised (B, 3, H, W) input.
 

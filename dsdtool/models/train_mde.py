@@ -366,7 +366,7 @@ def fit_mde(train_ds, val_ds, cfg: TrainMDEConfig, *, quiet: bool = False,
     net = _build_net(cfg, _median_depth(train_ds, indices, cfg))
     net.to(device)
     par = Parallel(str(device), TrainRuntime(cfg.amp, cfg.cudnn_benchmark), dist)
-    net_w = par.wrap(net, find_unused=True)  # the ResNet's classifier head, the ViT's mask token: never used
+    net_w = par.wrap(net)  # no unused parameters: the builders freeze what the loss never reaches
     opt = torch.optim.Adam(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     sched = _make_scheduler(opt, cfg, steps_per_epoch)
     state_path = out / STATE_FILE

@@ -69,7 +69,16 @@ def build_vit_dpt(*, height: int, width: int, patch: int, max_depth: float) -> V
         backbone_config=backbone, patch_size=patch, reassemble_hidden_size=a["hidden"],
         neck_hidden_sizes=list(a["neck"]), fusion_hidden_size=a["fusion"], head_hidden_size=a["head"],
         depth_estimation_type="metric", max_depth=int(max_depth))
-    return ViTDPT(transformers.DepthAnythingForDepthEstimation(config))
+    return freeze_unreached(ViTDPT(transformers.DepthAnythingForDepthEstimation(config)))
+
+
+def freeze_unreached(net: ViTDPT) -> ViTDPT:
+    """``net`` with the parameters its forward never reaches frozen (no gradient), so that
+    DistributedDataParallel waits for none: DINOv2's ``mask_token`` (masked-image pre-training
+    only) and the first fusion layer's residual unit (the first layer has no residual input)."""
+    net.model.backbone.embeddings.mask_token.requires_grad_(False)
+    net.model.neck.fusion_stage.layers[0].residual_layer1.requires_grad_(False)
+    return net
 
 
 def init_vit_depth_prior(net: ViTDPT, depth_m: float, max_depth: float) -> None:
