@@ -370,7 +370,7 @@ def fit_mde(train_ds, val_ds, cfg: TrainMDEConfig, *, quiet: bool = False,
     opt = torch.optim.Adam(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     sched = _make_scheduler(opt, cfg, steps_per_epoch)
     state_path = out / STATE_FILE
-    start_epoch, history = _resume(state_path, cfg, net, opt, sched, device)
+    start_epoch, history = _resume(state_path, cfg, net, opt, sched, device, par)
     if dist.is_main:
         write_config(cfg, out, CONFIG_ASIDE if cfg.arch == "vit-dpt" else "config.json")
     ssim = SSIM().to(device)
@@ -388,7 +388,7 @@ def fit_mde(train_ds, val_ds, cfg: TrainMDEConfig, *, quiet: bool = False,
                     entry["val"] = validate(net, val_ds, cfg, device=device)
                 log.info("epoch %d: loss %.4f%s", epoch + 1, entry["loss"],
                          f", val abs_rel {entry['val'].get('abs_rel', math.nan):.4f} (median-scaled {entry['val'].get('abs_rel_median', math.nan):.4f})" if entry.get("val") else "")
-                _save_epoch(out, state_path, cfg, net, opt, sched, epoch, history + [entry])
+                _save_epoch(out, state_path, cfg, net, opt, sched, epoch, history + [entry], par)
             history.append(entry)
     par.release()
     distributed.barrier()  # rank 0's last save is done before anyone reads the summary
@@ -420,14 +420,22 @@ def _train_indices(n: int, cfg: TrainMDEConfig):
     return range(n)
 
 
-def _resume(state_path: Path, cfg: TrainMDEConfig, net: Monodepth2 | ViTDPT, opt, sched, device) -> tuple[int, list[dict]]:
-    """Load the training state of an interrupted run into net/opt/sched; (epochs done, history)."""
+def _resume(state_path: Path, cfg: TrainMDEConfig, net: Monodepth2 | ViTDPT, opt, sched, device,
+            par: Parallel | None = None) -> tuple[int, list[dict]]:
+    """Load the training state of an interrupted run into net/opt/sched; (epochs done, history).
+
+    Read on the CPU whatever ``device`` is: the RNG states must be CPU tensors, and
+    ``load_state_dict`` puts the weights and the optimiser's moments on each parameter's device
+    (Adam's step counter stays on the CPU, where it costs no synchronisation). A finished run's
+    state gives epochs done = ``cfg.epochs``: the rerun trains nothing.
+    """
     import torch
 
     if not state_path.is_file():
         return 0, []
+    device = torch.device(device)
     try:
-        state = torch.load(state_path, map_location=device, weights_only=True)  # never run code from a file
+        state = torch.load(state_path, map_location="cpu", weights_only=True)  # never run code from a file
     except Exception as exc:  # noqa: BLE001 - a damaged state file is the user's to remove
         raise CheckpointError(f"{state_path}: unreadable training state ({type(exc).__name__}); delete it to start again") from None
     if state.get("identity") != _identity(cfg):
@@ -436,9 +444,17 @@ def _resume(state_path: Path, cfg: TrainMDEConfig, net: Monodepth2 | ViTDPT, opt
     opt.load_state_dict(state["optimizer"])
     if sched is not None and state.get("scheduler") is not None:
         sched.load_state_dict(state["scheduler"])
-    torch.set_rng_state(state["torch_rng"])
+    torch.set_rng_state(state["torch_rng"].cpu())
+    if state.get("cuda_rng") is not None and device.type == "cuda":
+        torch.cuda.set_rng_state(state["cuda_rng"].cpu(), device)
+    if par is not None:
+        par.load_scaler_states(state.get("scalers"))
     start_epoch, history = int(state["epoch"]), list(state["history"])
-    log.info("%s: resuming after epoch %d of %d", state_path.parent, start_epoch, cfg.epochs)
+    if start_epoch >= cfg.epochs:
+        log.info("%s: already trained for %d epochs; nothing to do (another --out, or more --epochs "
+                 "with --schedule constant, trains further)", state_path.parent, start_epoch)
+    else:
+        log.info("%s: resuming after epoch %d of %d", state_path.parent, start_epoch, cfg.epochs)
     return start_epoch, history
 
 
@@ -502,8 +518,9 @@ def _train_epoch(net: Monodepth2 | ViTDPT, rows: _TrainRows, opt, sched, ssim, c
 
 
 def _save_epoch(out: Path, state_path: Path, cfg: TrainMDEConfig, net: Monodepth2 | ViTDPT, opt, sched, epoch: int,
-                history: list[dict]) -> None:
-    """The checkpoint (weights + metadata) and the resumable training state after ``epoch``."""
+                history: list[dict], par: Parallel | None = None) -> None:
+    """The checkpoint (weights + metadata) and the resumable training state after ``epoch`` (the
+    CPU's and, on CUDA, this device's RNG state; fp16's GradScaler states)."""
     import torch
 
     from dsdtool.models.monodepth2 import save_monodepth2
@@ -520,10 +537,13 @@ def _save_epoch(out: Path, state_path: Path, cfg: TrainMDEConfig, net: Monodepth
         save_vit_dpt(net, out, height=cfg.height, width=cfg.width, patch=VIT_PATCH, config=meta)
     else:
         save_monodepth2(net, out, height=cfg.height, width=cfg.width, use_stereo=use_stereo, config=meta)
+    dev = next(net.parameters()).device
     _save_state(state_path, {
         "epoch": epoch + 1, "epochs": cfg.epochs, "identity": _identity(cfg), "model": net.state_dict(),
         "optimizer": opt.state_dict(), "scheduler": None if sched is None else sched.state_dict(),
         "torch_rng": torch.get_rng_state(), "history": history,
+        "cuda_rng": torch.cuda.get_rng_state(dev) if dev.type == "cuda" else None,
+        "scalers": par.scaler_states() if par is not None else [],
     })
 
 
