@@ -27,7 +27,7 @@ from dsdtool.detectors import flags, registry
 # Set by the root callback (dsdtool.cli.root) on every invocation: the CLI's per-process state.
 ROOT = {"quiet": False, "debug": False}
 
-DEVICE_HELP = "cpu, cuda or cuda:K (under torchrun a bare cuda is each rank's cuda:LOCAL_RANK)."
+DEVICE_HELP = "cpu, cuda or cuda:K (under torchrun: cuda, which gives each rank its cuda:LOCAL_RANK; cuda:K is refused)."
 AMP_HELP = ("Mixed precision (autocast): off, bf16 (CPU or CUDA) or fp16 (CUDA; training adds a GradScaler); "
             "what is stored keeps its dtype (float16 cache, float32 checkpoints, float64 scores).")
 CUDNN_HELP = "CUDA: let cuDNN time its convolution kernels and keep the fastest (fixed input sizes)."

@@ -7,11 +7,16 @@ from __future__ import annotations
 
 import contextlib
 
+from dsdtool.compute import distributed
 from dsdtool.core.errors import ConfigError
 
 
 def require_device(device: str, flag: str = "--device"):
-    """``torch.device(device)``; ConfigError naming ``flag`` if it is not a device or CUDA is absent."""
+    """``torch.device(device)``; ConfigError naming ``flag`` if it is not a device or CUDA is absent.
+
+    Under torchrun a bare ``cuda`` is each rank's ``cuda:LOCAL_RANK`` (which must exist); an
+    index, ``cuda:K``, is refused: every rank on one GPU is what NCCL cannot run.
+    """
     import torch  # lazily: importing this module stays cheap
 
     try:
@@ -19,11 +24,21 @@ def require_device(device: str, flag: str = "--device"):
     except (RuntimeError, TypeError) as exc:
         raise ConfigError(f"{flag}: {device!r} is not a torch device ({exc}); use cpu or cuda") from None
     if dev.type == "cuda":
+        dist = distributed.context()
+        if dist.active and dev.index is not None:
+            raise ConfigError(f"{flag} {device}: under torchrun every process would use that one GPU, which NCCL "
+                              f"refuses; pass {flag} cuda: a bare cuda gives each rank its cuda:LOCAL_RANK "
+                              "(choose the GPUs with CUDA_VISIBLE_DEVICES)")
         if not torch.cuda.is_available():
             raise ConfigError(f"{flag} {device}: CUDA is not available on this machine; use {flag} cpu")
-        if dev.index is not None and dev.index >= torch.cuda.device_count():
-            raise ConfigError(f"{flag} {device}: this machine has {torch.cuda.device_count()} CUDA device(s); "
-                              f"use cuda:0..cuda:{torch.cuda.device_count() - 1}")
+        count = torch.cuda.device_count()
+        if dev.index is not None and dev.index >= count:
+            raise ConfigError(f"{flag} {device}: this machine has {count} CUDA device(s); "
+                              f"use cuda:0..cuda:{count - 1}")
+        if dist.active and dist.local_rank >= count:
+            raise ConfigError(f"{flag} {device}: torchrun's LOCAL_RANK {dist.local_rank} has no GPU of its own "
+                              f"(this process sees {count} CUDA device(s)); start at most {count} processes per "
+                              "node (--nproc-per-node), or check CUDA_VISIBLE_DEVICES")
     return dev
 
 

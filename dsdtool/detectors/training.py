@@ -185,7 +185,7 @@ def _load_checkpoint(path: Path, task: TrainTask, fp: str, device: str,
     import torch
 
     try:
-        state = torch.load(path, map_location=device, weights_only=True)
+        state = torch.load(path, map_location="cpu", weights_only=True)  # load_state_dict places each tensor
     except Exception as exc:  # noqa: BLE001 - a damaged file can raise anything from the unpickler
         raise CheckpointError(f"{path}: unreadable checkpoint ({exc}); delete it or pass --restart") from None
     if state.get("fingerprint") != fp:
