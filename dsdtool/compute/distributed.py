@@ -168,6 +168,28 @@ def all_gather_object(obj) -> list:
     return out
 
 
+# How long :func:`all_gather_when_done` waits: ranks that train for days apart (whole layers per
+# rank) finish at very different times; NCCL's watchdog would end the job after TIMEOUT_S.
+PATIENT_TIMEOUT_S = 30 * 24 * 3600.0
+
+
+def all_gather_when_done(obj) -> list:
+    """:func:`all_gather_object` through a gloo group with a timeout of :data:`PATIENT_TIMEOUT_S`:
+    for ranks that finish their own work at very different times (a rank that dies is caught by
+    torchrun, which stops the others). Every rank must call it (the group is made here)."""
+    if not is_initialized():
+        return [obj]
+    import datetime
+
+    import torch.distributed as td
+
+    group = td.new_group(backend="gloo", timeout=datetime.timedelta(seconds=PATIENT_TIMEOUT_S))
+    out: list = [None] * td.get_world_size()
+    td.all_gather_object(out, obj, group=group)
+    td.destroy_process_group(group)
+    return out
+
+
 def agree(ok: bool, message: str) -> None:
     """Raise on every rank if any rank is not ``ok`` (so no rank waits forever in a barrier)."""
     oks = all_gather_object(bool(ok))

@@ -215,7 +215,7 @@ def _train_i2i(cfg: TrainI2IConfig, dist: distributed.Dist, *, quiet: bool) -> l
             extra_fp={"init_from": str(cfg.init_from or "")}, runtime=runtime,
             dist=distributed.Dist() if split else dist)})
     if split:  # rank 0 waits for every rank's layers and returns them in the order asked
-        done = {r["layer"]: r for part in distributed.all_gather_object(out) for r in part}
+        done = {r["layer"]: r for part in distributed.all_gather_when_done(out) for r in part}
         out = [done[layer] for layer in cfg.layers]
     return out
 
