@@ -69,6 +69,9 @@ FitDevice = Annotated[str | None, opt(FitConfig, "device", "--device", help=DEVI
 FitSeed = Annotated[int | None, opt(FitConfig, "seed", "--seed", help=SEED_HELP)]
 FitAmp = Annotated[Amp | None, opt(FitConfig, "amp", "--amp", help=AMP_HELP)]
 FitCudnn = Annotated[bool | None, opt(FitConfig, "cudnn_benchmark", "--cudnn-benchmark", help=CUDNN_HELP)]
+DETERMINISTIC_HELP = ("CUDA: deterministic kernels and cuBLAS workspace, so a seeded fit repeats bit for bit "
+                      "(slower; a few ops still vary: docs/scale_out.md). The CPU always is.")
+FitDeterministic = Annotated[bool | None, opt(FitConfig, "deterministic", "--deterministic", help=DETERMINISTIC_HELP)]
 
 
 def fit_line(name: str, r: dict) -> str:
@@ -95,6 +98,7 @@ def fit(
     seed: FitSeed = None,
     amp: FitAmp = None,
     cudnn_benchmark: FitCudnn = None,
+    deterministic: FitDeterministic = None,
     split_layers: Annotated[bool | None, opt(TrainI2IConfig, "split_layers", "--split-layers", help=f"i2i only. {SPLIT_LAYERS_HELP}")] = None,
     out: Annotated[Path | None, option("--out", help=FIT_OUT_HELP)] = None,
     restart: FitRestart = None,
@@ -115,7 +119,8 @@ def fit(
     options = {**parse_opt_pairs(opt_), **detector_options(name, flags, "fit", _among or detector_names())}
     cfg = build(fit_config, name=name, options=options, layers=None if layer is None else parse_layers(layer),
                 cache=cache, out=out, val_cache=val_cache, tpr=tpr, init_from=init_from, restart=restart,
-                device=device, seed=seed, amp=amp, cudnn_benchmark=cudnn_benchmark, split_layers=split_layers)
+                device=device, seed=seed, amp=amp, cudnn_benchmark=cudnn_benchmark, deterministic=deterministic,
+                split_layers=split_layers)
     for r in run_fit(cfg, quiet=quiet(quiet_)):
         echo_main(fit_line(name, r))
 
@@ -133,6 +138,7 @@ def train_i2i_command(
     seed: FitSeed = None,
     amp: FitAmp = None,
     cudnn_benchmark: FitCudnn = None,
+    deterministic: FitDeterministic = None,
     split_layers: Annotated[bool | None, opt(TrainI2IConfig, "split_layers", "--split-layers", help=SPLIT_LAYERS_HELP)] = None,
     out: Annotated[Path | None, opt(TrainI2IConfig, "out", "--out", help="Model folder (one sub-folder per layer).")] = None,
     restart: FitRestart = None,

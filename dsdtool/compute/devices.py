@@ -80,6 +80,55 @@ def cudnn_benchmark(device, enabled: bool = False):
         torch.backends.cudnn.benchmark = was
 
 
+# cuBLAS picks its reduction order per call unless its workspace is fixed (NVIDIA's cuBLAS
+# documentation, "Results reproducibility"); read when the first cuBLAS handle is made.
+CUBLAS_DETERMINISTIC = ":4096:8"
+
+
+def deterministic_cuda_env() -> None:
+    """``CUBLAS_WORKSPACE_CONFIG`` set for repeatable cuBLAS results (a value already set is kept).
+    Call before any CUDA work of the process (``--deterministic`` does, in the command)."""
+    import os
+
+    os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", CUBLAS_DETERMINISTIC)
+
+
+@contextlib.contextmanager
+def deterministic(device, strict: bool = False):
+    """The block's determinism, restored after (docs/scale_out.md, "Repeatable runs").
+
+    CPU: ``torch.use_deterministic_algorithms(True)``: a seeded fit repeats bit for bit on one
+    machine and thread count. CUDA: nothing by default (cuDNN and atomics choose freely: repeatable
+    statistically); ``strict`` (``--deterministic``) adds deterministic algorithms, deterministic
+    cuDNN and no autotuner, slower. Ops without a deterministic CUDA kernel (bilinear upsampling's
+    and reflection/replication padding's backward) still vary; their warnings are not repeated
+    at every step (documented instead).
+    """
+    import warnings
+
+    import torch
+
+    cuda = is_cuda(device)
+    if cuda and not strict:
+        yield
+        return
+    was, was_warn = torch.are_deterministic_algorithms_enabled(), torch.is_deterministic_algorithms_warn_only_enabled()
+    cudnn = torch.backends.cudnn
+    was_cudnn = (cudnn.deterministic, cudnn.benchmark)
+    torch.use_deterministic_algorithms(True, warn_only=True)
+    if cuda:
+        deterministic_cuda_env()
+        cudnn.deterministic, cudnn.benchmark = True, False
+    try:
+        with warnings.catch_warnings():
+            warnings.filterwarnings("ignore", message=".*does not have a deterministic implementation.*")
+            yield
+    finally:
+        torch.use_deterministic_algorithms(was, warn_only=was_warn)
+        if cuda:
+            cudnn.deterministic, cudnn.benchmark = was_cudnn
+
+
 def pin_memory(device) -> bool:
     """Whether DataLoaders feeding ``device`` should pin their batches (CUDA only)."""
     return is_cuda(device)
@@ -132,6 +181,15 @@ def autocast(device, amp: str = "off"):
     dev = torch.device(device)
     dtype = torch.bfloat16 if amp == "bf16" else torch.float16
     return torch.autocast(device_type=dev.type, dtype=dtype)
+
+
+def full_precision(device):
+    """A block that computes in float32 whatever ``--amp`` set around it (autocast disabled): for
+    the computations whose result a half-precision rounding would change (likelihood regret's
+    per-image optimisation, SSD's Gaussian features, the NT-Xent similarities)."""
+    import torch
+
+    return torch.autocast(device_type=torch.device(device).type, enabled=False)
 
 
 def grad_scaler(device, amp: str = "off"):

@@ -37,10 +37,12 @@ log = logging.getLogger(__name__)
 
 @dataclass(frozen=True)
 class TrainRuntime:
-    """How a fit runs (not what it trains): mixed precision and the cuDNN autotuner."""
+    """How a fit runs (not what it trains): mixed precision, the cuDNN autotuner, and
+    ``deterministic`` (CUDA: deterministic algorithms, slower; the CPU always is)."""
 
     amp: str = "off"
     cudnn_benchmark: bool = False
+    deterministic: bool = False
 
     def __post_init__(self):
         check_amp(self.amp, "cuda")  # the choice; the device is checked where it is known

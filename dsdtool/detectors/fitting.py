@@ -23,7 +23,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from dsdtool.compute import distributed
-from dsdtool.compute.devices import check_amp, require_device
+from dsdtool.compute.devices import check_amp, deterministic_cuda_env, require_device
 from dsdtool.compute.parallel import TrainRuntime, check_global_batch
 from dsdtool.core.config import to_dict, write_config
 from dsdtool.core.errors import ConfigError, StaleFitError
@@ -51,9 +51,13 @@ class FitConfig:
     restart: bool = False
     amp: str = "off"
     cudnn_benchmark: bool = False
+    deterministic: bool = False  # CUDA: repeatable bit for bit, slower (the CPU always is)
 
     def __post_init__(self):
         check_amp(self.amp, self.device)
+        if self.deterministic and self.cudnn_benchmark:
+            raise ConfigError("--deterministic with --cudnn-benchmark: the autotuner picks kernels by their timing, "
+                              "which varies from run to run; pass one of them")
         if not 0.0 < self.tpr <= 1.0:
             raise ConfigError(f"--tpr: expected (0, 1], got {self.tpr}")
 
@@ -169,9 +173,11 @@ def _open(path: Path):
     return FeatureCache.open(path)
 
 
-def _start(device: str, batch_size: int | None) -> None:
-    """Checks before any work: the device exists; under DDP the global batch divides among the ranks."""
-    require_device(device)
+def _start(device: str, batch_size: int | None, deterministic: bool = False) -> None:
+    """Checks before any work: the device exists; under DDP the global batch divides among the
+    ranks. ``deterministic`` on CUDA: cuBLAS's workspace fixed before CUDA starts."""
+    if require_device(device).type == "cuda" and deterministic:
+        deterministic_cuda_env()
     dist = distributed.context()
     if dist.active and batch_size is not None:
         check_global_batch(int(batch_size), dist)
@@ -183,7 +189,7 @@ def train_i2i(cfg: TrainI2IConfig, *, quiet: bool = False) -> list[dict]:
     Under torchrun: each layer trained by DDP over every rank, or (``split_layers``) whole
     layers per rank; rank 0 writes config.json and returns every layer's summary.
     """
-    _start(cfg.device, None if cfg.split_layers else cfg.i2i.batch_size)
+    _start(cfg.device, None if cfg.split_layers else cfg.i2i.batch_size, cfg.deterministic)
     with distributed.session(cfg.device) as dist:
         return _train_i2i(cfg, dist, quiet=quiet)
 
@@ -200,7 +206,7 @@ def _train_i2i(cfg: TrainI2IConfig, dist: distributed.Dist, *, quiet: bool) -> l
         train.shape(layer)  # fail before any training if a layer is missing
     if dist.is_main:
         write_config(cfg, cfg.out)
-    runtime = TrainRuntime(cfg.amp, cfg.cudnn_benchmark)
+    runtime = TrainRuntime(cfg.amp, cfg.cudnn_benchmark, cfg.deterministic)
     split = cfg.split_layers and dist.active
     layers = cfg.layers[dist.rank::dist.world_size] if split else cfg.layers
     if split:
@@ -229,7 +235,7 @@ def fit_baseline(cfg: BaselineFitConfig, *, quiet: bool = False) -> dict:
     cls = get_detector(cfg.name)
     det = cls(cfg.detector) if cfg.detector is not None else cls()
     trained = hasattr(det.cfg, "epochs") and hasattr(det.cfg, "batch_size")
-    _start(cfg.device, det.cfg.batch_size if trained else None)
+    _start(cfg.device, det.cfg.batch_size if trained else None, cfg.deterministic)
     with distributed.session(cfg.device) as dist:
         device = distributed.rank_device(cfg.device, dist)
         train = _open(cfg.cache)
@@ -239,7 +245,7 @@ def fit_baseline(cfg: BaselineFitConfig, *, quiet: bool = False) -> dict:
         if dist.is_main:
             write_config(cfg, cfg.out)
         return fit_detector(det, train, cfg.out, val=val, tpr=cfg.tpr, device=device, seed=cfg.seed,
-                            quiet=quiet, restart=cfg.restart, runtime=TrainRuntime(cfg.amp, cfg.cudnn_benchmark),
+                            quiet=quiet, restart=cfg.restart, runtime=TrainRuntime(cfg.amp, cfg.cudnn_benchmark, cfg.deterministic),
                             dist=dist)
 
 

@@ -33,6 +33,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from dsdtool.compute.devices import full_precision
 from dsdtool.core.config import check_positive
 from dsdtool.core.errors import CheckpointError, ConfigError
 from dsdtool.core.progress import bar
@@ -216,7 +217,14 @@ class LRDetector(Detector):
     # --- score -----------------------------------------------------------------------------
 
     def regret(self, x: torch.Tensor, rows, *, seed: int = 0, device: str = "cpu") -> tuple[np.ndarray, np.ndarray]:
-        """(regret, nll_before) for a batch of images x (P, 3, H, W) in [0, 1] at cache rows ``rows``."""
+        """(regret, nll_before) for a batch of images x (P, 3, H, W) in [0, 1] at cache rows ``rows``.
+
+        In float32 whatever ``--amp`` (the optimisation has no GradScaler, and a regret is the
+        difference of two NLLs of about 1e3 nats, which half-precision logits would swamp)."""
+        with full_precision(device):
+            return self._regret(x, rows, seed=seed, device=device)
+
+    def _regret(self, x: torch.Tensor, rows, *, seed: int, device: str) -> tuple[np.ndarray, np.ndarray]:
         import torch
         from torch.func import functional_call, vmap
 

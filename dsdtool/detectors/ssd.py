@@ -26,6 +26,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from dsdtool.compute.devices import full_precision
 from dsdtool.core.config import check_positive, check_size
 from dsdtool.core.errors import CheckpointError, ConfigError
 from dsdtool.core.progress import bar
@@ -258,7 +259,8 @@ class SSDDetector(Detector):
         enc = self.encoder.to(device).eval() if self.encoder is not None else None
         if "contrastive" in c.variants and enc is None:
             raise CheckpointError(f"{self.name}: no contrastive encoder (not fitted)")
-        with torch.no_grad(), bar("ssd features", cache.n, quiet=quiet) as b:
+        # float32 whatever --amp: the Gaussians were fit on float32 features (docs/detectors.md)
+        with torch.no_grad(), full_precision(device), bar("ssd features", cache.n, quiet=quiet) as b:
             for rows, data in cache.iter_batches(names, batch_size):
                 if "contrastive" in c.variants:
                     x = self._maps(torch.from_numpy(data["disp"]).to(device))

@@ -8,9 +8,10 @@ state): rerunning an interrupted fit with the same config continues from the las
 epoch and gives the same result as an uninterrupted run on the same device.
 
 Every optimisation step is logged (:class:`TrainHistory`'s ``steps``: epoch, step, each loss,
-lr, seconds since the fit began); the fitted detector writes them to ``train_log.csv``. Training
-runs with ``torch.use_deterministic_algorithms(True)`` (restored afterwards), so a seeded fit
-repeats bit for bit on one machine and thread count.
+lr, seconds since the fit began); the fitted detector writes them to ``train_log.csv``. On the
+CPU training runs with ``torch.use_deterministic_algorithms(True)`` (restored afterwards), so a
+seeded fit repeats bit for bit on one machine and thread count; on CUDA only with
+``--deterministic`` (:func:`dsdtool.compute.devices.deterministic` says what that covers).
 
 Under torchrun a :class:`~dsdtool.compute.parallel.Parallel` shares the fit between the ranks:
 ``batch_size`` is the global batch, each rank trains on its slice of every batch of the
@@ -32,6 +33,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from dsdtool.compute.devices import deterministic
 from dsdtool.compute.prefetch import prefetch
 from dsdtool.core.errors import CheckpointError
 from dsdtool.core.outputs import atomic_path
@@ -132,23 +134,6 @@ class TrainHistory(list):
         self.steps: list[dict] = list(steps)
 
 
-@contextmanager
-def deterministic_torch():
-    """``torch.use_deterministic_algorithms(True)`` inside the block, the caller's setting after.
-
-    ``warn_only``: an op without a deterministic kernel warns rather than fails (none of the
-    CPU ops the detectors use lacks one; CUDA scatter/index ops may).
-    """
-    import torch
-
-    was, was_warn = torch.are_deterministic_algorithms_enabled(), torch.is_deterministic_algorithms_warn_only_enabled()
-    torch.use_deterministic_algorithms(True, warn_only=True)
-    try:
-        yield
-    finally:
-        torch.use_deterministic_algorithms(was, warn_only=was_warn)
-
-
 @dataclass
 class TrainTask:
     """What one kind of model brings to :func:`run_training`.
@@ -216,7 +201,8 @@ def run_training(task: TrainTask, batches: CacheBatches, *, epochs: int, seed: i
     ``par`` (under torchrun): losses averaged over ranks, every rank resumes from the same
     checkpoint, rank 0 alone writes it; the wrapped modules get plain BatchNorm back at the end.
     """
-    with deterministic_torch(), (par.backend_flags() if par is not None else _null()):
+    strict = par is not None and par.runtime.deterministic
+    with deterministic(device, strict), (par.backend_flags() if par is not None else _null()):
         try:
             return _run_training(task, batches, epochs=epochs, seed=seed, work_dir=work_dir, fp=fp, restart=restart,
                                  quiet=quiet, description=description, device=device, par=par)

@@ -76,13 +76,17 @@ class ProjectionHead(nn.Module):
 
 
 def nt_xent(z1: torch.Tensor, z2: torch.Tensor, temperature: float = 0.5) -> torch.Tensor:
-    """SimCLR's NT-Xent loss of two views (B, P) each: mean over the 2B anchors."""
+    """SimCLR's NT-Xent loss of two views (B, P) each: mean over the 2B anchors.
+
+    In float32 whatever autocast is on around it: bf16's 8-bit mantissa would round the cosine
+    logits in [-1/t, 1/t] to steps of about 0.01."""
     b = z1.shape[0]
-    z = F.normalize(torch.cat([z1, z2], 0), dim=1)
-    sim = z @ z.t() / temperature
-    sim.fill_diagonal_(float("-inf"))
-    target = torch.cat([torch.arange(b, 2 * b), torch.arange(0, b)]).to(z.device)
-    return F.cross_entropy(sim, target)
+    with torch.autocast(device_type=z1.device.type, enabled=False):
+        z = F.normalize(torch.cat([z1, z2], 0).float(), dim=1)
+        sim = z @ z.t() / temperature
+        sim.fill_diagonal_(float("-inf"))
+        target = torch.cat([torch.arange(b, 2 * b, device=z.device), torch.arange(0, b, device=z.device)])
+        return F.cross_entropy(sim, target)
 
 
 def augment(x: torch.Tensor, *, scale=(0.35, 1.0), ratio=(3 / 4, 4 / 3), gain=(0.8, 1.2),
