@@ -24,6 +24,7 @@ from dsdtool.commands import (
     evaluate,
     fit,
     mde,
+    monitor,
     report,
     score,
     stereo,
@@ -91,6 +92,7 @@ app.add_typer(stereo.app)
 app.add_typer(uav.app, name="uav")
 app.add_typer(report.app, name="report")
 app.add_typer(demo.app)
+app.add_typer(monitor.app)
 
 
 @app.callback(invoke_without_command=True)

@@ -144,7 +144,7 @@ def test_every_package_says_what_it_holds():
 
 # docs/architecture.md, "What each room may import": a room imports only rooms of a lower layer.
 LAYERS = {"metrics": 1, "core": 1, "compute": 2, "data": 3, "models": 4, "cache": 5, "detectors": 6,
-          "scoring": 7, "evaluation": 8, "stereo": 8, "uav": 8, "report": 9, "benchmark": 10,
+          "scoring": 7, "evaluation": 8, "stereo": 8, "uav": 8, "report": 9, "monitor": 9, "benchmark": 10,
           "commands": 11, "cli": 12, "__main__": 13}
 # the two file formats a fit writes, which sit below the detectors although scoring/ holds them
 ALLOWED_UP = {("detectors", "dsdtool.scoring.scores_file"), ("detectors", "dsdtool.scoring.thresholds")}

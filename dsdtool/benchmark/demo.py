@@ -29,6 +29,7 @@ from dataclasses import dataclass
 from functools import partial
 from pathlib import Path
 
+from dsdtool.benchmark.monitor_stage import monitor_stage
 from dsdtool.benchmark.presets import PRESETS, detector_preset, detector_presets
 from dsdtool.benchmark.stages import Stage, run_stages
 from dsdtool.core.config import write_config
@@ -470,6 +471,8 @@ def demo_stages(cfg: DemoConfig, *, quiet: bool = False) -> list[Stage]:
         Stage("uncertainty", partial(_uncertainty, d), reads=_score_names(cfg), outputs=(out / "uncertainty",)),
         Stage("report", partial(_report, d), reads=(*_score_names(cfg), "depth", "uncertainty"),
               outputs=(out / "tables", out / "plots"), options={"layer": cfg.table_layer}),
+        Stage("monitor", partial(monitor_stage, d, split_refs=_split_refs), reads=("score_i2i",) if "i2i" in cfg.detectors else "report",
+              outputs=(out / "monitor",), options={"layer": cfg.table_layer}),
     ]
 
 
@@ -543,6 +546,7 @@ def run_demo(cfg: DemoConfig, *, quiet: bool = False) -> dict:
         "stage_seconds_when_run": _with_baselines(run.seconds_when_run, cfg),
         # the machine's speed before and after the stages (bare ResNet-18 at 320x96, images/s)
         "reference_images_per_s": [round(ref_before, 1), round(ref_after, 1)],
+        "monitor": run.results.get("monitor"),
     }
     summary["notice"] = size_notice(cfg, run.results)
     atomic_write_text(out / "summary.json", json.dumps(summary, indent=2) + "\n")

@@ -55,5 +55,14 @@ def demo(
     if summary["stage_seconds"] != summary["stage_seconds_when_run"]:
         typer.echo(f"stage seconds when they ran (reused stages took no time now): {summary['stage_seconds_when_run']}")
     typer.echo(f"all outputs under {summary['out']} (tables/, plots/, scores.csv, models/, config.json)")
+    mon = summary.get("monitor") or {}
+    if "detection_delay" in mon:
+        delay = mon["detection_delay"]
+        typer.echo(f"monitor (i2i {mon['layer']}, k-of-n 3/5, threshold at 95 % ID TPR) on clear -> fog at frame "
+                   f"{mon['onset']} -> clear at frame {mon['end']}: "
+                   + (f"alarm {delay} frame(s) after the onset" if delay is not None else "the shift was not detected")
+                   + (f", cleared {mon['clearing_delay']} frame(s) after it" if mon.get("clearing_delay") is not None else "")
+                   + f"; {mon['false_alarms']} false alarm(s) on {2 * mon['onset']} ID frames; latency p50 "
+                   f"{mon['latency_ms_p50']} ms ({mon['summary']})")
     if summary.get("notice"):
         typer.echo(summary["notice"])

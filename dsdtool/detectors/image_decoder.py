@@ -163,6 +163,9 @@ def resolve_mde(mde_path: str, cache, *, device: str = "cpu"):
     from dsdtool.models import load_mde
     from dsdtool.models.mde import parse_load_record
 
+    loaded = getattr(cache, "loaded_mde", None)  # a monitored stream's network, already in memory
+    if loaded is not None:
+        return loaded
     path = str(mde_path or cache.attrs.get("model", "") or "")
     if not path:
         raise CheckpointError(f"{cache.path}: records no MDE path (attribute 'model'); pass --opt mde=PATH, "

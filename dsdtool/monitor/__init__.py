@@ -1,0 +1,10 @@
+"""The deployment side: ``dsdtool monitor`` (a depth network and a fitted detector on a live
+stream, with a threshold from ID validation data and an alarm rule) and ``dsdtool export``
+(the network and the detector as one ONNX / TorchScript module).
+
+Modules: ``alarms`` (k-of-n, CUSUM), ``model`` (the detector and its operating threshold),
+``source`` (folders, globs, videos, cameras), ``scorer`` (one frame, the PyTorch path),
+``frames_out`` (the frame loop and its outputs), ``truth`` (per-frame ground truth),
+``safety`` (detection delay, false alarms, Safety Gain / Residual Hazard / Availability Cost),
+``run`` (``run_monitor``), ``export`` and ``onnx_engine`` (the exported path).
+"""
