@@ -44,6 +44,17 @@ def pytest_collection_modifyitems(config, items):
     items.sort(key=lambda item: rank.get(item.nodeid.split("::", 1)[0], len(rank)))  # stable: in-module order kept
 
 
+@pytest.fixture(scope="session", autouse=True)
+def _brief_reference_speed():
+    """Demo runs time the machine's reference speed in one forward instead of ten (tests/_helpers/reference.py)."""
+    from tests._helpers.reference import shorten_reference_speed
+
+    mp = pytest.MonkeyPatch()
+    shorten_reference_speed(mp)
+    yield
+    mp.undo()
+
+
 @pytest.fixture
 def device(request) -> str:
     return request.config.getoption("--device")

@@ -9,11 +9,13 @@ from __future__ import annotations
 from dsdtool.core.provenance import cpu_model
 
 
-def reference_speed(batch: int = 8, iters: int = 10) -> float:
+def reference_speed(batch: int = 8, iters: int = 10, warmup: int = 3) -> float:
     """The machine's reference speed (images/s): a bare ResNet-18 encoder forward at 320x96.
 
     Printed beside every absolute time (the demo's stages, ``make bench``), so that times from
-    machines of different speed can be read against each other (they differ about 2x).
+    machines of different speed can be read against each other (they differ about 2x). ``warmup``
+    untimed forwards first, then ``iters`` timed ones (the test suite, which only prints it, runs
+    one of each: tests/_helpers/reference.py).
     """
     import time
 
@@ -24,7 +26,7 @@ def reference_speed(batch: int = 8, iters: int = 10) -> float:
     net = ResnetEncoder(18).eval()
     x = torch.rand(batch, 3, 96, 320)
     with torch.no_grad():
-        for _ in range(3):
+        for _ in range(warmup):
             net(x)
         t0 = time.perf_counter()
         for _ in range(iters):

@@ -64,7 +64,10 @@ def make_root(path: Path, n: int, seed: int = 0, hw=(70, 100), gt: bool = True) 
 
 
 if __name__ == "__main__":
+    from tests._helpers.reference import shorten_reference_speed
+
     register()
+    shorten_reference_speed()  # as in the test session (tests/_helpers/reference.py)
     from dsdtool.cli import app
 
     sys.exit(app(sys.argv[1:], standalone_mode=True))
