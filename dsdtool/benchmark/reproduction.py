@@ -28,6 +28,7 @@ import pandas as pd
 from dsdtool.benchmark.measurements import write_section
 from dsdtool.benchmark.run_checks import (
     METHOD_LABEL,
+    compare_pairs,
     family,
     folder_label,
     interval_check,
@@ -367,6 +368,8 @@ def generate(out: Path, seeds: list[int], size: str, doc: Path, *, run: bool = T
     """
     runs = run_seeds(out, seeds, size, quiet=quiet, own_worlds=own_worlds) if run else [out / f"seed{s}" for s in seeds]
     check_finished(runs, out, seeds, size, " --own-worlds" if own_worlds else "")
+    for other in compare:  # a folder without the seeds, or of another size, fails before the tables are made
+        compare_pairs(runs, other)
     worlds, world_labels, varied = _worlds(out, runs)
     id_ref, ood_refs, names, left_out = pooled_splits(runs)
     run_tables(out / "tables", runs, id_ref, ood_refs, quiet=quiet, names=names)

@@ -220,6 +220,21 @@ def _grades_there(there: Path, ood_refs: list[str]) -> tuple[dict[str, str], lis
             [r for r in refs if family(r) not in ours])
 
 
+def compare_pairs(runs: list[Path], other: Path) -> list[tuple[Path, Path]]:
+    """(seed run here, the same seed's run under ``other``) for each seed ``other`` has finished;
+    raises DsdError when it has none, or one of another size (checked before any table is made)."""
+    pairs = [(r, other / r.name) for r in runs if (other / r.name / "tables").is_dir()]
+    if not pairs:
+        raise DsdError(f"{other}: no finished seed run of {', '.join(r.name for r in runs)} with tables; run "
+                       f"`python -m dsdtool.benchmark.reproduction --out {other} --seeds ... --run-only` on the other machine first")
+    for here, there in pairs:
+        sizes = [_run_config(r).get("size") for r in (here, there)]
+        if sizes[0] != sizes[1]:
+            raise DsdError(f"{there / 'config.json'}: size {sizes[1]!r}, but {here} ran size {sizes[0]!r}; "
+                           f"compare runs of one size (rerun it there with --size {sizes[0]})")
+    return pairs
+
+
 def machine_check(out: Path, runs: list[Path], other: Path, id_ref: str, ood_refs: list[str],
                   names: Names | None = None) -> tuple[str, dict]:
     """Does a seed run on another machine (or arithmetic) land inside this run's intervals?
@@ -233,15 +248,7 @@ def machine_check(out: Path, runs: list[Path], other: Path, id_ref: str, ood_ref
     The text says which. ``names``: each run's split of each OOD split (:func:`pooled_splits`).
     """
     names = names or {r.name: {o: o for o in ood_refs} for r in runs}
-    pairs = [(r, other / r.name) for r in runs if (other / r.name / "tables").is_dir()]
-    if not pairs:
-        raise DsdError(f"{other}: no finished seed run of {', '.join(r.name for r in runs)} with tables; run "
-                       f"`python -m dsdtool.benchmark.reproduction --out {other} --seeds ... --run-only` on the other machine first")
-    for here, there in pairs:
-        sizes = [_run_config(r).get("size") for r in (here, there)]
-        if sizes[0] != sizes[1]:
-            raise DsdError(f"{there / 'config.json'}: size {sizes[1]!r}, but {here} ran size {sizes[0]!r}; "
-                           f"compare runs of one size (rerun it there with --size {sizes[0]})")
+    pairs = compare_pairs(runs, other)
     here0 = [names[pairs[0][0].name][o] for o in ood_refs]  # the first pair's splits here
     grades0, only_there = _grades_there(pairs[0][1], here0)
     grades = {o: grades0[h] for o, h in zip(ood_refs, here0, strict=True) if h in grades0}
