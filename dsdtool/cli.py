@@ -21,6 +21,7 @@ from dsdtool.commands import (
     baselines,
     datasets,
     demo,
+    doctor,
     evaluate,
     fit,
     mde,
@@ -92,6 +93,7 @@ app.add_typer(stereo.app)
 app.add_typer(uav.app, name="uav")
 app.add_typer(report.app, name="report")
 app.add_typer(demo.app)
+app.add_typer(doctor.app)
 app.add_typer(monitor.app)
 
 

@@ -324,3 +324,8 @@ class CacheRows:
 
 
 
+
+
+def hdf5_versions() -> dict[str, str]:
+    """The h5py and HDF5 library versions this process reads caches with (``dsdtool doctor``)."""
+    return {"h5py": h5py.__version__, "hdf5": h5py.version.hdf5_version}

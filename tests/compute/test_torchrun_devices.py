@@ -12,7 +12,7 @@ from dsdtool.cli import app
 from dsdtool.compute import distributed
 from dsdtool.compute.devices import require_device
 from dsdtool.core.errors import ConfigError
-from tests.reliability.test_device_flags import DEVICE_COMMANDS, _argv
+from tests._helpers.cli_walk import DEVICE_COMMANDS, argv_for
 
 FIX = "a bare cuda gives each rank its cuda:LOCAL_RANK"
 
@@ -25,7 +25,7 @@ def _rank(monkeypatch, rank: int, world: int = 2) -> None:
 @pytest.mark.parametrize("path, cmd", DEVICE_COMMANDS, ids=[" ".join(p) for p, _ in DEVICE_COMMANDS])
 def test_cuda_index_under_torchrun_exits_2_with_the_fix(path, cmd, tmp_path, monkeypatch):
     _rank(monkeypatch, 0)
-    res = CliRunner().invoke(app, _argv(path, cmd, tmp_path, "cuda:1"))
+    res = CliRunner().invoke(app, argv_for(path, cmd, tmp_path, "cuda:1"))
     assert res.exit_code == 2, res.output
     lines = [ln for ln in res.output.splitlines() if ln.strip()]
     assert len(lines) == 1 and "--device cuda:1" in lines[0] and FIX in lines[0], res.output

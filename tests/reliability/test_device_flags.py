@@ -5,56 +5,14 @@ without it), and what is stored keeps its dtype whatever the compute dtype."""
 
 from __future__ import annotations
 
-import enum
 from pathlib import Path
 
 import numpy as np
 import pytest
-import typer
-import typer.core
 from typer.testing import CliRunner
 
 from dsdtool.cli import app
-
-ROOT = typer.main.get_command(app)
-
-
-def _commands_with(option: str) -> list[tuple[tuple[str, ...], object]]:
-    """(command path, command) of every command of the CLI that has ``option``."""
-    out = []
-
-    def walk(cmd, path: tuple[str, ...]):
-        if hasattr(cmd, "commands"):
-            for name, sub in sorted(cmd.commands.items()):
-                walk(sub, (*path, name))
-        elif any(option in getattr(p, "opts", ()) for p in cmd.params):
-            out.append((path, cmd))
-
-    walk(ROOT, ())
-    return out
-
-
-DEVICE_COMMANDS = _commands_with("--device")
-# values for required parameters: enough to reach the config (the device is checked first)
-REQUIRED = {"--dataset": "folder", "--scores": "{tmp}/scores.csv", "--id": "d:id", "--ood": "d:ood"}
-# optional ones some commands need before they build their config
-ALSO = {"--root": "{tmp}", "--mde": "{tmp}/x"}
-
-
-def _argv(path: tuple[str, ...], cmd, tmp: Path, device: str) -> list[str]:
-    argv = list(path)
-    for p in cmd.params:
-        if not p.required:
-            if p.opts and p.opts[0] in ALSO:
-                argv += [p.opts[0], ALSO[p.opts[0]].format(tmp=tmp)]
-            continue
-        kind = getattr(getattr(p, "type_descriptor", None), "annotation", None)
-        if isinstance(kind, type) and issubclass(kind, enum.Enum):
-            value = str(next(iter(kind)).value)
-        else:
-            value = REQUIRED.get(p.opts[0], "{tmp}/x").format(tmp=tmp)
-        argv += [value] if isinstance(p, typer.core.TyperArgument) else [p.opts[0], value]
-    return [*argv, "--device", device]
+from tests._helpers.cli_walk import DEVICE_COMMANDS, argv_for, commands_with
 
 
 def test_the_walk_finds_the_inference_and_training_commands():
@@ -69,24 +27,24 @@ def test_absent_cuda_device_is_a_usage_error(path, cmd, tmp_path):
     device, pattern = "cuda", "--device cuda: CUDA is not available on this machine; use --device cpu"
     if torch.cuda.is_available():  # then the bad input is a device index this machine lacks
         device, pattern = "cuda:999", "--device cuda:999: this machine has"
-    res = CliRunner().invoke(app, _argv(path, cmd, tmp_path, device))
+    res = CliRunner().invoke(app, argv_for(path, cmd, tmp_path, device))
     assert res.exit_code == 2, res.output
     lines = [ln for ln in res.output.splitlines() if ln.strip()]
     assert len(lines) == 1 and pattern in lines[0], res.output
     assert "internal error" not in res.output
 
 
-@pytest.mark.parametrize("path, cmd", _commands_with("--amp"), ids=[" ".join(p) for p, _ in _commands_with("--amp")])
+@pytest.mark.parametrize("path, cmd", commands_with("--amp"), ids=[" ".join(p) for p, _ in commands_with("--amp")])
 def test_fp16_on_cpu_is_a_usage_error(path, cmd, tmp_path):
-    res = CliRunner().invoke(app, [*_argv(path, cmd, tmp_path, "cpu"), "--amp", "fp16"])
+    res = CliRunner().invoke(app, [*argv_for(path, cmd, tmp_path, "cpu"), "--amp", "fp16"])
     assert res.exit_code == 2, res.output
     assert "--amp fp16 needs a CUDA device" in res.output
 
 
 def test_inference_commands_take_amp():
-    names = {" ".join(path) for path, _ in _commands_with("--amp")}
+    names = {" ".join(path) for path, _ in commands_with("--amp")}
     assert {"extract", "score", "baselines score"} <= names
-    assert {"extract", "score", "baselines score"} <= {" ".join(p) for p, _ in _commands_with("--cudnn-benchmark")}
+    assert {"extract", "score", "baselines score"} <= {" ".join(p) for p, _ in commands_with("--cudnn-benchmark")}
 
 
 @pytest.fixture(scope="module")
