@@ -71,71 +71,96 @@ def test_reproduction_report_from_finished_runs(demo_run, tmp_path):
     assert bad.read_text() == "# no markers\n"
 
 
+def _machine_section(text: str, name: str) -> str:
+    """The Machine-to-machine section of the compare folder ``name`` (the first one of that name)."""
+    head = f"### Machine-to-machine spread against the run intervals (Table S2 AUROC, the same seed in `{name}`)"
+    assert head in text, name
+    return text.split(head, 1)[1].split("\n###", 1)[0]
+
+
 @pytest.mark.slow  # reads the demo run
 def test_reproduction_sets_another_machines_seed_against_the_intervals(demo_run, tmp_path):
+    """Another machine's seed run against this run's intervals, one --compare folder per case, all
+    in one generate(): there = here digit for digit; fog calibrated to another grade there; another
+    corruption family picked there; the detectors run on this run's world (given twice); one
+    cell moved out of every interval."""
+    import shutil
+
     from dsdtool.benchmark.reproduction import BEGIN, END, generate, main
     from dsdtool.core.errors import DsdError
 
     out, _, _, _ = demo_run
-    runs, other = tmp_path / "runs", tmp_path / "other"
+    runs, same = tmp_path / "runs", tmp_path / "same"
     _seed_runs(out, runs)
     doc = tmp_path / "reproduction.md"
     doc.write_text(f"{BEGIN}\n{END}\n")
     # "another machine" without a finished seed run: a one-line error naming the folder and the command
-    assert main(["--out", str(runs), "--seeds", "0,1,2", "--doc", str(doc), "--no-run", "--compare", str(other)]) == 2
-    _copy_run(out, other / "seed0")  # there = here digit for digit
-    cfg = json.loads((other / "seed0" / "config.json").read_text())
+    assert main(["--out", str(runs), "--seeds", "0,1,2", "--doc", str(doc), "--no-run", "--compare", str(same)]) == 2
+    _copy_run(out, same / "seed0")  # there = here digit for digit
+    cfg = json.loads((same / "seed0" / "config.json").read_text())
     cfg["provenance"]["env"] = {"MKL_CBWR": "AVX", "OMP_NUM_THREADS": "2"}
-    (other / "seed0" / "config.json").write_text(json.dumps(cfg))
-    same = generate(runs, [0, 1, 2], "tiny", doc, run=False, compare=(other,))["machines"]["other"]
-    text = doc.read_text()
-    assert "Machine-to-machine spread against the run intervals" in text and "`MKL_CBWR=AVX`" in text
-    assert f"--size tiny --compare {folder_label(other)}` (`make reproduction`)" in text  # the command that made the page
-    assert "OMP_NUM_THREADS" not in text.split("Machine-to-machine")[1].split("###")[0]  # caps only
-    assert same["cells"] > 0 and same["median_abs_difference"] == 0.0 and same["max_abs_difference"] == 0.0
-    assert "the world, the MDE and the detectors were all made anew" in text  # each run made its own world
-    assert same["regraded"] == [] and "other grades" not in text
+    (same / "seed0" / "config.json").write_text(json.dumps(cfg))
     # a world of its own calibrated fog to another grade there: the family is compared at its grade
-    summary = json.loads((other / "seed0" / "summary.json").read_text())
+    regraded = tmp_path / "regraded"
+    shutil.copytree(same, regraded)
+    summary = json.loads((regraded / "seed0" / "summary.json").read_text())
     summary["ood"] = [o.replace("test_fog", "test_fog_s0.3") for o in summary["ood"]]
-    (other / "seed0" / "summary.json").write_text(json.dumps(summary))
-    for path in (other / "seed0" / "tables").glob("ood_*test_fog*"):
+    (regraded / "seed0" / "summary.json").write_text(json.dumps(summary))
+    for path in (regraded / "seed0" / "tables").glob("ood_*test_fog*"):
         path.rename(path.with_name(path.name.replace("test_fog", "test_fog_s0.3")))
-    regraded = generate(runs, [0, 1, 2], "tiny", doc, run=False, compare=(other,))["machines"]["other"]
-    assert regraded["cells"] == same["cells"] and regraded["regraded"] == ["test_fog_s0.3"]
-    assert "| test_fog (there test_fog_s0.3) |" in doc.read_text() and "chose other grades" in doc.read_text()
     # ... and picked another corruption family: rain here is compared with nothing, shot noise there too
+    picked = tmp_path / "picked"
+    shutil.copytree(regraded, picked)
     refs = summary["ood"]
-    summary["ood"] = [o for o in refs if "test_rain" not in o] + ["kitti:test_clear_shot_noise_s3"]
-    (other / "seed0" / "summary.json").write_text(json.dumps(summary))
-    picked = generate(runs, [0, 1, 2], "tiny", doc, run=False, compare=(other,))["machines"]["other"]
-    section = doc.read_text().split("### Machine-to-machine")[1]
-    assert picked["only_here"] == ["test_rain"] and picked["only_there"] == ["test_clear_shot_noise_s3"]
-    assert 0 < picked["cells"] < same["cells"] and "| test_rain |" not in section
-    assert "picked other families: `test_clear_shot_noise_s3` there, compared with nothing, where this run has `test_rain`" in section
-    summary["ood"] = refs
-    (other / "seed0" / "summary.json").write_text(json.dumps(summary))
-    for run in (runs / "seed0", other / "seed0"):  # both on one world: only the detectors differ
+    (picked / "seed0" / "summary.json").write_text(json.dumps(
+        {**summary, "ood": [o for o in refs if "test_rain" not in o] + ["kitti:test_clear_shot_noise_s3"]}))
+    # both on one world: only the detectors differ
+    shared = tmp_path / "shared"
+    shutil.copytree(regraded, shared)
+    for run in (runs / "seed0", shared / "seed0"):
         c = json.loads((run / "config.json").read_text())
         (run / "config.json").write_text(json.dumps({**c, "world_dir": str(tmp_path / "world")}))
-    twice = generate(runs, [0, 1, 2], "tiny", doc, run=False, compare=(other, other))["machines"]
-    assert "the detectors ran on this run's world and MDE" in doc.read_text() and list(twice) == ["other"]
-    assert doc.read_text().count("### Machine-to-machine spread") == 2  # a section per --compare
-    cfg = json.loads((other / "seed0" / "config.json").read_text())
     # one cell moved out of every interval there: exactly one fewer inside each
-    name = next((other / "seed0" / "tables").glob("ood_methods__*test_fog*.csv"))  # (regraded above)
+    moved = tmp_path / "moved"
+    shutil.copytree(regraded, moved)
+    name = next((moved / "seed0" / "tables").glob("ood_methods__*test_fog*.csv"))  # (regraded above)
     table = pd.read_csv(name)
     table.loc[(table["detector"] == "i2i") & (table["variant"] != "nll"), "AUROC"] = 250.0
     table.to_csv(name, index=False)
-    moved = generate(runs, [0, 1, 2], "tiny", doc, run=False, compare=(other,))["machines"]["other"]
-    assert moved["cells"] == same["cells"]
-    assert moved["inside_run_interval"] == same["inside_run_interval"] - 1
-    assert moved["inside_single_run_interval"] == same["inside_single_run_interval"] - 1
-    assert "(+" in doc.read_text() and moved["max_abs_difference"] > 100
+    folders = (same, regraded, picked, shared, shared, moved)  # a folder given twice gets a section each
+    facts = generate(runs, [0, 1, 2], "tiny", doc, run=False, compare=folders)["machines"]
+    text = doc.read_text()
+    assert list(facts) == ["same", "regraded", "picked", "shared", "moved"]
+    assert text.count("### Machine-to-machine spread") == len(folders)
+    cmd = "".join(f" --compare {folder_label(f)}" for f in folders)
+    assert f"--size tiny{cmd}` (`make reproduction`)" in text  # the command that made the page
+    # there = here
+    sec, got = _machine_section(text, "same"), facts["same"]
+    assert "`MKL_CBWR=AVX`" in sec and "OMP_NUM_THREADS" not in sec  # caps only
+    assert got["cells"] > 0 and got["median_abs_difference"] == 0.0 and got["max_abs_difference"] == 0.0
+    assert "the world, the MDE and the detectors were all made anew" in sec  # each run made its own world
+    assert got["regraded"] == [] and "other grades" not in sec
+    # regraded
+    sec, got = _machine_section(text, "regraded"), facts["regraded"]
+    assert got["cells"] == facts["same"]["cells"] and got["regraded"] == ["test_fog_s0.3"]
+    assert "| test_fog (there test_fog_s0.3) |" in sec and "chose other grades" in sec
+    # picked
+    sec, got = _machine_section(text, "picked"), facts["picked"]
+    assert got["only_here"] == ["test_rain"] and got["only_there"] == ["test_clear_shot_noise_s3"]
+    assert 0 < got["cells"] < facts["same"]["cells"] and "| test_rain |" not in sec
+    assert "picked other families: `test_clear_shot_noise_s3` there, compared with nothing, where this run has `test_rain`" in sec
+    # one world
+    assert "the detectors ran on this run's world and MDE" in _machine_section(text, "shared")
+    # moved
+    got, ref = facts["moved"], facts["same"]
+    assert got["cells"] == ref["cells"]
+    assert got["inside_run_interval"] == ref["inside_run_interval"] - 1
+    assert got["inside_single_run_interval"] == ref["inside_single_run_interval"] - 1
+    assert "(+" in _machine_section(text, "moved") and got["max_abs_difference"] > 100
     cfg["size"] = "bench"  # runs of another size are refused, naming the file
-    (other / "seed0" / "config.json").write_text(json.dumps(cfg))
+    (same / "seed0" / "config.json").write_text(json.dumps(cfg))
     with pytest.raises(DsdError, match=r"seed0/config.json: size 'bench'"):
-        generate(runs, [0, 1, 2], "tiny", doc, run=False, compare=(other,))
+        generate(runs, [0, 1, 2], "tiny", doc, run=False, compare=(same,))
 
 
 def _regrade_fog(run, grade, world):
