@@ -355,6 +355,14 @@ def generate_arch(out: Path, seeds: list[int], size: str, doc: Path, arch: str, 
     return {"comparison": cmp, "tables": facts}
 
 
+def _doc_text(doc: Path) -> str:
+    """The text of ``doc`` (a new page with the markers where there is none); DsdError without its markers."""
+    text = doc.read_text() if doc.is_file() else f"# Reproduction report\n\n{BEGIN}\n{END}\n"
+    if BEGIN not in text or END not in text:
+        raise DsdError(f"{doc}: no GENERATED markers; add the lines {BEGIN!r} and {END!r} where the tables go")
+    return text
+
+
 def generate(out: Path, seeds: list[int], size: str, doc: Path, *, run: bool = True, quiet: bool = True,
              compare: tuple[Path, ...] = (), own_worlds: bool = False) -> dict:
     """Run (or reuse) the seeds, write the runs tables and the generated block of ``doc``.
@@ -366,6 +374,7 @@ def generate(out: Path, seeds: list[int], size: str, doc: Path, *, run: bool = T
     (:func:`machine_check`); a section each is added after the seed-to-seed one, and
     ``facts["machines"]`` maps each folder's name to its counts.
     """
+    _doc_text(doc)  # a doc without the markers fails before any run or table
     runs = run_seeds(out, seeds, size, quiet=quiet, own_worlds=own_worlds) if run else [out / f"seed{s}" for s in seeds]
     check_finished(runs, out, seeds, size, " --own-worlds" if own_worlds else "")
     for other in compare:  # a folder without the seeds, or of another size, fails before the tables are made
@@ -411,10 +420,7 @@ def generate(out: Path, seeds: list[int], size: str, doc: Path, *, run: bool = T
         "```json\n" + json.dumps(facts, indent=1) + "\n```",
         END,
     ])
-    text = doc.read_text() if doc.is_file() else f"# Reproduction report\n\n{BEGIN}\n{END}\n"
-    if BEGIN not in text or END not in text:
-        raise DsdError(f"{doc}: no GENERATED markers; add the lines {BEGIN!r} and {END!r} where the tables go")
-    head, rest = text.split(BEGIN, 1)
+    head, rest = _doc_text(doc).split(BEGIN, 1)
     tail = rest.split(END, 1)[1]
     atomic_write_text(doc, head + block + tail)
     write_section(doc.with_name("measurements.md"), doc.stem, stage_table(worlds + runs, world_labels + [r.name for r in runs]),
