@@ -208,14 +208,15 @@ class FeatureCache:
         """Per-row shape of ``name``, e.g. (256, H/16, W/16) for X3."""
         return tuple(self._dataset(name).shape[1:])
 
-    def read(self, name: str, rows) -> np.ndarray:
+    def read(self, name: str, rows, *, stored: bool = False) -> np.ndarray:
         """Rows of ``name``: int -> (C, H, W), slice / index array -> (b, C, H, W).
 
-        Layers, disp and gt_depth come back as float32; native_hw (int32) and K (float64)
-        keep their stored type.
+        Layers, disp and gt_depth come back as float32 (``stored``: in the file's dtype, e.g.
+        float16 for a GPU to widen after a copy of half the bytes); native_hw (int32) and K
+        (float64) keep their stored type.
         """
         ds = self._dataset(name)
-        out_dtype = np.float32 if ds.dtype.kind == "f" and ds.dtype.itemsize <= 4 else ds.dtype
+        out_dtype = np.float32 if ds.dtype.kind == "f" and ds.dtype.itemsize <= 4 and not stored else ds.dtype
         if isinstance(rows, int | np.integer):
             i = int(rows)
             if not (-self.n <= i < self.n):

@@ -220,6 +220,16 @@ class Parallel:
         td.all_reduce(t)
         return dict(zip(values, (t / self.dist.world_size).tolist(), strict=True))
 
+    def mean_tensor(self, t):
+        """Tensor ``t`` averaged over the ranks (itself in one process): one all-reduce for many values."""
+        if not self.active:
+            return t
+        import torch.distributed as td
+
+        t = t.to(self.device if self.cuda else "cpu").clone()
+        td.all_reduce(t)
+        return t / self.dist.world_size
+
     def backend_flags(self):
         """``--cudnn-benchmark`` for the block (restored after); nothing on CPU."""
         return cudnn_benchmark(self.device, self.runtime.cudnn_benchmark)

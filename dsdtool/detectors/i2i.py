@@ -271,7 +271,7 @@ class I2IDetector(Detector):
                 loss_gan = bce(pred, torch.ones_like(pred))
                 l1 = F.l1_loss(fake.float(), b)
             par.step(loss_gan + lam * l1, opt_g)
-            return {"G_GAN": loss_gan.item(), "L1_disp": 0.5 * scale * l1.item(), "D": loss_d.item()}
+            return {"G_GAN": loss_gan.detach(), "L1_disp": l1.detach().double() * (0.5 * scale), "D": loss_d.detach()}
 
         task = TrainTask(modules={"G": G, "D": D}, optimizers={"G": opt_g, "D": opt_d}, step=step,
                          schedulers=scheds, lr_of="G")

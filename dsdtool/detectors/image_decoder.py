@@ -410,7 +410,7 @@ class FeatureDecoderDetector(Detector):
                 loss, logs = self._loss(out, batch)
             opt.zero_grad(set_to_none=True)
             par.step(loss, opt)
-            return {"loss": loss.item(), **logs}
+            return {"loss": loss.detach(), **logs}
 
         task = TrainTask(modules={"decoder": decoder}, optimizers={"opt": opt}, step=step,
                          schedulers={"step": sched}, lr_of="opt")
@@ -507,7 +507,7 @@ class ImgDecDetector(FeatureDecoderDetector):
         size = target.shape[-2:]
         losses = [(upsampled(out[("disp", s)], size) - target).abs().mean() for s in self.cfg.scales]
         loss = torch.stack(losses).mean()
-        return loss, {"L1_rgb": losses[self.cfg.scales.index(0)].item()}
+        return loss, {"L1_rgb": losses[self.cfg.scales.index(0)].detach()}
 
     def _map(self, decoder, feats, batch, rows, seed):
         rgb = self._decode(decoder, feats)[("disp", 0)]

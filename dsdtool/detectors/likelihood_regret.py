@@ -205,7 +205,7 @@ class LRDetector(Detector):
             opt_e.zero_grad(set_to_none=True)
             opt_d.zero_grad(set_to_none=True)
             par.step(loss, opt_e, opt_d)
-            return {"recon_nats": recl.item(), "kl": kld.item()}
+            return {"recon_nats": recl.detach(), "kl": kld.detach()}
 
         task = TrainTask(modules={"enc": enc, "dec": dec}, optimizers={"enc": opt_e, "dec": opt_d}, step=step, lr_of="enc")
         batches = CacheBatches(train, ("X0",), c.batch_size, device=device, par=par)

@@ -155,7 +155,7 @@ class LogDetector(FeatureDecoderDetector):
             mu0 = out[("disp", 0)]
             v = valid.to(mu0.dtype)
             l1 = ((mu0 - target).abs() * v).sum() / v.sum().clamp_min(1.0)
-        return torch.stack(losses).mean(), {"L1_mu": l1.item()}
+        return torch.stack(losses).mean(), {"L1_mu": l1.detach()}
 
     def _map(self, decoder, feats, batch, rows, seed):
         import torch

@@ -106,7 +106,7 @@ class DropDetector(FeatureDecoderDetector):
         target = self._target(batch)
         size = target.shape[-2:]
         losses = [(upsampled(out[("disp", s)], size) - target).abs().mean() for s in self.cfg.scales]
-        return torch.stack(losses).mean(), {"L1_disp": losses[self.cfg.scales.index(0)].item()}
+        return torch.stack(losses).mean(), {"L1_disp": losses[self.cfg.scales.index(0)].detach()}
 
     def _map(self, decoder, feats, batch, rows, seed):
         import torch

@@ -223,7 +223,7 @@ class TSDetector(Detector):
             with torch.no_grad():
                 l1 = (out[("disp", scales[0])] - F.interpolate(target, size=out[("disp", scales[0])].shape[-2:],
                                                                mode="bilinear", align_corners=False)).abs().mean()
-            return {"loss": loss.item(), "L1_disp": l1.item()}
+            return {"loss": loss.detach(), "L1_disp": l1.detach()}
 
         task = TrainTask(modules={"student": net}, optimizers={"opt": opt}, step=step,
                          schedulers={"step": sched}, lr_of="opt")

@@ -236,7 +236,7 @@ class SSDDetector(Detector):
                 par.step(loss, opt)
                 # chance: the loss of views that say nothing of each other, ln(2b - 1) for this
                 # step's b images (a short last batch has a lower one)
-                return {"nt_xent": loss.item(), "chance": math.log(2 * x.shape[0] - 1)}
+                return {"nt_xent": loss.detach(), "chance": math.log(2 * x.shape[0] - 1)}
 
             task = TrainTask(modules={"enc": enc, "head": head}, optimizers={"opt": opt}, step=step,
                              schedulers={"cos": sched}, lr_of="opt")

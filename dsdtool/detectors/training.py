@@ -33,7 +33,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from dsdtool.compute.devices import deterministic
+from dsdtool.compute.devices import deterministic, is_cuda
 from dsdtool.compute.prefetch import prefetch
 from dsdtool.core.errors import CheckpointError
 from dsdtool.core.outputs import atomic_path
@@ -48,6 +48,7 @@ log = logging.getLogger(__name__)
 
 CHECKPOINT_FILE = "checkpoint.pt"
 PRELOAD_MAX_BYTES = 2 << 30  # caches smaller than this (as float32) are read into memory once
+LOG_EVERY = 50  # steps between reads of the logged losses (a GPU sync and, under DDP, an all-reduce each)
 
 
 def fingerprint(payload: dict) -> str:
@@ -63,26 +64,41 @@ def epoch_seed(seed: int, epoch: int) -> int:
 class CacheBatches:
     """Training batches of cache datasets as float32 tensors on ``device``.
 
-    Small caches (< ``preload_max_bytes`` as float32) are read once into memory; larger ones
-    stream from the HDF5 file with the next batch read on a background thread. Each epoch is
-    a seeded permutation; a trailing batch of a single sample is dropped (BatchNorm).
+    Small caches (< ``preload_max_bytes`` as float32; None: :data:`PRELOAD_MAX_BYTES`) are read
+    once into memory: on a GPU into its memory in the cache's dtype (float16), so that a batch is
+    an index on the device, widened there. Larger ones stream from the HDF5 file: the next batches
+    are read, widened (CPU) or pinned in the cache's dtype (GPU: half the bytes to copy, widened
+    after the copy) on a background thread. Each epoch is a seeded permutation; a trailing batch
+    of a single sample is dropped (BatchNorm).
 
     With ``par`` under torchrun, ``batch_size`` is the global batch and each epoch yields this
     rank's slice of every global batch (a trailing batch that does not split evenly between
-    the ranks is dropped). Batches bound for a GPU are copied from pinned memory.
+    the ranks is dropped).
     """
 
     def __init__(self, cache, names: tuple[str, ...], batch_size: int, *, device: str = "cpu",
-                 preload_max_bytes: int = PRELOAD_MAX_BYTES, transform: Callable | None = None,
-                 par: Parallel | None = None):
+                 preload_max_bytes: int | None = None, transform: Callable | None = None,
+                 par: Parallel | None = None, read_ahead: int = 2):
         self.cache, self.names, self.batch_size = cache, tuple(names), int(batch_size)
-        self.device, self.transform, self.par = device, transform, par
-        self.pin = str(device).startswith("cuda")
+        self.device, self.transform, self.par, self.read_ahead = device, transform, par, int(read_ahead)
+        self.cuda = is_cuda(device)
         self.n = cache.n
         per_row = sum(int(np.prod(cache.shape(nm))) * 4 for nm in self.names)
+        budget = PRELOAD_MAX_BYTES if preload_max_bytes is None else preload_max_bytes
         self.arrays = None
-        if per_row * self.n <= preload_max_bytes:
-            self.arrays = {nm: cache.read(nm, slice(None)) for nm in self.names}
+        if per_row * self.n <= budget:
+            if self.cuda:
+                import torch
+
+                self.arrays = {nm: torch.from_numpy(cache.read(nm, slice(None), stored=True)).to(device)
+                               for nm in self.names}
+            else:
+                self.arrays = {nm: cache.read(nm, slice(None)) for nm in self.names}
+
+    @property
+    def streams(self) -> bool:
+        """True when the batches are read from the file as the epoch goes (the cache is over budget)."""
+        return self.arrays is None
 
     def __len__(self) -> int:
         full, rest = divmod(self.n, self.batch_size)
@@ -101,19 +117,28 @@ class CacheBatches:
             chunks = chunks[:-1]
         return chunks
 
-    def _read(self, rows: np.ndarray) -> dict[str, np.ndarray]:
-        if self.arrays is not None:
-            return {nm: self.arrays[nm][rows] for nm in self.names}
-        # FeatureCache.read reads the sorted unique rows and returns them in the order asked
-        return {nm: self.cache.read(nm, rows) for nm in self.names}
-
-    def _to_device(self, data: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
+    def _host(self, rows: np.ndarray) -> dict[str, torch.Tensor]:
+        """One streamed batch in host memory (on the read-ahead thread): float32 for the CPU;
+        the cache's dtype, pinned, for a GPU. FeatureCache.read reads the sorted unique rows and
+        returns them in the order asked."""
         import torch
 
-        host = {k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in data.items()}
-        if self.pin:  # a pinned page-locked copy lets the host-to-GPU copy run asynchronously
-            host = {k: v.pin_memory() for k, v in host.items()}
-        out = {k: v.to(self.device, non_blocking=True) for k, v in host.items()}
+        host = {nm: torch.from_numpy(self.cache.read(nm, rows, stored=self.cuda)) for nm in self.names}
+        return {k: v.pin_memory() for k, v in host.items()} if self.cuda else host
+
+    def _on_device(self, host: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        if self.cuda:
+            host = {k: v.to(self.device, non_blocking=True).float() for k, v in host.items()}
+        return self.transform(host) if self.transform is not None else host
+
+    def _preloaded(self, rows: np.ndarray) -> dict[str, torch.Tensor]:
+        import torch
+
+        if self.cuda:
+            idx = torch.from_numpy(rows).to(self.device, non_blocking=True)
+            out = {nm: a.index_select(0, idx).float() for nm, a in self.arrays.items()}
+        else:
+            out = {nm: torch.from_numpy(np.ascontiguousarray(a[rows])) for nm, a in self.arrays.items()}
         return self.transform(out) if self.transform is not None else out
 
     def epoch(self, seed: int) -> Iterator[dict[str, torch.Tensor]]:
@@ -121,9 +146,10 @@ class CacheBatches:
         chunks = self._rows(seed)
         if self.arrays is not None:
             for rows in chunks:
-                yield self._to_device(self._read(rows))
+                yield self._preloaded(rows)
             return
-        yield from (self._to_device(d) for d in prefetch(map(self._read, chunks)))
+        reads = map(self._host, chunks)
+        yield from map(self._on_device, prefetch(reads, self.read_ahead) if self.read_ahead > 0 else reads)
 
 
 class TrainHistory(list):
@@ -138,7 +164,8 @@ class TrainHistory(list):
 class TrainTask:
     """What one kind of model brings to :func:`run_training`.
 
-    step(batch) runs one optimisation step and returns its losses (floats); schedulers are
+    step(batch) runs one optimisation step and returns its losses (floats, or 0-d tensors left on
+    the device: :func:`run_training` reads them every :data:`LOG_EVERY` steps); schedulers are
     stepped once per epoch; ``lr_of`` names the optimizer whose LR the history records.
     """
 
@@ -241,20 +268,22 @@ def _run_training(task: TrainTask, batches: CacheBatches, *, epochs: int, seed: 
             sums: dict[str, float] = {}
             steps, samples, t0 = 0, 0, time.perf_counter()
             base = history.steps[-1]["seconds"] if history.steps else 0.0
+            pending: list[tuple[dict, dict]] = []  # steps whose losses are not read yet
+            label = f"ep {epoch + 1}/{epochs}"
             for batch in batches.epoch(epoch_seed(seed, epoch)):
                 losses = task.step(batch)
-                if world > 1:
-                    losses = par.mean(losses)  # the global batch's loss: the mean of the ranks' equal shares
                 steps += 1
-                row = {"epoch": epoch + 1, "step": len(history.steps) + 1, **{k: float(v) for k, v in losses.items()}}
+                row = {"epoch": epoch + 1, "step": len(history.steps) + 1, **dict.fromkeys(losses)}
                 if task.lr_of is not None:
                     row["lr"] = task.optimizers[task.lr_of].param_groups[0]["lr"]
                 row["seconds"] = round(base + time.perf_counter() - t0, 4)
                 history.steps.append(row)
+                pending.append((row, losses))
                 samples += int(next(iter(batch.values())).shape[0]) * world
-                for k, v in losses.items():
-                    sums[k] = sums.get(k, 0.0) + float(v)
-                b.advance(1, info=f"ep {epoch + 1}/{epochs} " + " ".join(f"{k} {v:.4g}" for k, v in losses.items()))
+                b.advance(1)
+                if len(pending) >= LOG_EVERY:
+                    _read_pending(pending, sums, par, world, b, label)
+            _read_pending(pending, sums, par, world, b, label)
             dt = time.perf_counter() - t0
             rec = {"epoch": epoch + 1, **{k: v / max(steps, 1) for k, v in sums.items()},
                    "seconds": round(dt, 3), "samples_per_s": round(samples / dt, 2) if dt > 0 else None}
@@ -272,6 +301,47 @@ def _run_training(task: TrainTask, batches: CacheBatches, *, epochs: int, seed: 
         log.warning("%s: only %d optimisation steps in total; the model is likely undertrained "
                     "(raise --epochs for small caches)", description, total_steps)
     return history
+
+
+def _read_pending(pending: list[tuple[dict, dict]], sums: dict, par, world: int, b, label: str) -> None:
+    """Read the pending steps' losses (:func:`_read_losses`) into their rows, the epoch's sums and
+    the progress bar; empties ``pending``."""
+    read = _read_losses(pending, par, world)
+    for row_losses in read:
+        for k, v in row_losses.items():
+            sums[k] = sums.get(k, 0.0) + v
+    if read:
+        b.set_info(f"{label} " + " ".join(f"{k} {v:.4g}" for k, v in read[-1].items()))
+    pending.clear()
+
+
+def _read_losses(pending: list[tuple[dict, dict]], par: Parallel | None, world: int) -> list[dict[str, float]]:
+    """The losses of the ``pending`` steps as floats (each step's row filled in too), read at once.
+
+    A step returns its losses as floats or as 0-d tensors left on the device: reading a tensor
+    waits for the GPU, so the steps' tensors are stacked and read in one go (one wait, and under
+    torchrun one all-reduce for the mean over the ranks, per :data:`LOG_EVERY` steps).
+    """
+    import torch
+
+    if not pending:
+        return []
+    values = [v for _, losses in pending for v in losses.values()]
+    tensors = [v.detach().reshape(()).double() for v in values if torch.is_tensor(v)]
+    dev = torch.device(par.device) if world > 1 and par.cuda else tensors[0].device if tensors and world == 1 \
+        else torch.device("cpu")
+    floats = torch.tensor([float(v) for v in values if not torch.is_tensor(v)], dtype=torch.float64).to(dev)
+    flat = torch.cat([torch.stack([t.to(dev) for t in tensors]) if tensors else floats[:0], floats])
+    if world > 1:
+        flat = par.mean_tensor(flat)
+    got = flat.tolist()
+    it_t, it_f = iter(got[:len(tensors)]), iter(got[len(tensors):])
+    out = []
+    for row, losses in pending:
+        read = {k: next(it_t) if torch.is_tensor(v) else next(it_f) for k, v in losses.items()}
+        row.update(read)
+        out.append(read)
+    return out
 
 
 def remove_checkpoint(work_dir: Path | None) -> None:

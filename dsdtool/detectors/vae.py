@@ -162,7 +162,7 @@ class VAEDetector(Detector):
                     loss = mse + kl_w * kl / n_values
             opt.zero_grad(set_to_none=True)
             par.step(loss, opt)
-            return {"mse": mse.item(), "kl": kl.item()}
+            return {"mse": mse.detach(), "kl": kl.detach()}
 
         task = TrainTask(modules={"vae": model}, optimizers={"vae": opt}, step=step, lr_of="vae")
         batches = CacheBatches(train, ("X0",), c.batch_size, device=device, par=par)
