@@ -12,7 +12,8 @@ OUT    ?= demo_out
 
 # constraints.txt pins the exact tested versions; pyproject.toml keeps loose ranges.
 # The demo needs the package only; the tests add the dev tools (pytest, pytest-xdist, ...) and the
-# hf extra (transformers), whose depth networks the tests build as tiny random models.
+# hf extra (transformers), whose depth networks the tests build as tiny random models, and the
+# deploy extra (onnx, onnxruntime, onnxscript), which the export tests run.
 $(STAMP): pyproject.toml constraints.txt
 	$(PYTHON) -m venv $(VENV)
 	# CPU build of torch from the local wheel cache first, so nothing pulls a CUDA build.
@@ -21,7 +22,7 @@ $(STAMP): pyproject.toml constraints.txt
 	touch $(STAMP)
 
 $(DEV): $(STAMP)
-	$(PIP) install -q -c constraints.txt -e ".[dev,hf]"
+	$(PIP) install -q -c constraints.txt -e ".[dev,hf,deploy]"
 	touch $(DEV)
 
 # the hf extra alone (transformers): what --mde-arch vit-dpt and the transformers family need

@@ -23,6 +23,7 @@ from dsdtool.commands import (
     demo,
     doctor,
     evaluate,
+    export,
     fit,
     mde,
     monitor,
@@ -94,6 +95,7 @@ app.add_typer(uav.app, name="uav")
 app.add_typer(report.app, name="report")
 app.add_typer(demo.app)
 app.add_typer(doctor.app)
+app.add_typer(export.app)
 app.add_typer(monitor.app)
 
 
