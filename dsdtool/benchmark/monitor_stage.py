@@ -4,14 +4,19 @@ The stream is the world's clear test frames, then a shift (fog: the quick sizes'
 the bench size's middle fog severity), then clear frames again; ``dsdtool monitor`` runs the
 fitted I2I of the tables' layer over it with the threshold of its ID validation scores (95 %
 TPR) and the default k-of-n 3/5 alarm, and the stage records the detection delay, the clearing
-delay and the false alarms per 1,000 ID frames (``OUT/monitor/summary.json``).
+delay and the false alarms per 1,000 ID frames (``OUT/monitor/summary.json``). The stream's
+scores are then replayed through other alarm rules (:data:`SWEEP`): their delays and false
+alarms go to ``OUT/monitor/rules.csv`` and ``rules.png`` (docs/deployment.md shows one).
 """
 
 from __future__ import annotations
 
 from pathlib import Path
 
-from dsdtool.core.outputs import atomic_write_bytes
+from dsdtool.core.outputs import atomic_path, atomic_write_bytes, atomic_write_csv
+
+SWEEP = ("k-of-n:1/1", "k-of-n:2/3", "k-of-n:3/5", "k-of-n:4/5", "k-of-n:5/8",
+         "cusum:1,0.5", "cusum:2,0.5", "cusum:5,0.5", "cusum:10,0.5")
 
 
 def _fog_split(names: list[str]) -> str | None:
@@ -54,9 +59,62 @@ def monitor_stage(d, done: dict, split_refs) -> dict:
                                   detector="i2i", layer=layer, onsets=f"{onset}:{end}", device=d.cfg.device,
                                   seed=d.cfg.seed, overwrite=True), quiet=d.quiet)
     shift = s["stream"]["shifts"][0]
-    return {"frames": s["frames"], "onset": onset, "end": end, "layer": layer, "variant": s["variant"],
+    sweep = write_sweep(out, s, onset, end)
+    return {"rules": sweep, "frames": s["frames"], "onset": onset, "end": end, "layer": layer, "variant": s["variant"],
             "threshold": s["threshold"], "detection_delay": shift.get("detection_delay"),
             "clearing_delay": shift.get("clearing_delay"), "false_alarms": s["stream"]["false_alarms"],
             "false_alarms_per_1000_id_frames": s["stream"]["false_alarms_per_1000_id_frames"],
             "id_fraction_above": s["stream"]["id_fraction_above"], "latency_ms_p50": s["latency_ms"]["p50"],
             "summary": str(out / "summary.json")}
+
+
+def write_sweep(out: Path, summary: dict, onset: int, end: int) -> str:
+    """rules.csv and rules.png of the monitored stream (the scores of ``out/frames.csv``)."""
+    import numpy as np
+    import pandas as pd
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    from dsdtool.monitor.records import read_rows, to_float
+    from dsdtool.monitor.safety import rule_sweep
+
+    rows = read_rows(out / "frames.csv")
+    scores = [to_float(r.get("score")) for r in rows]
+    op = summary["operating_point"]
+    table = pd.DataFrame(rule_sweep(scores, SWEEP, threshold=summary["threshold"], mean=op.get("val_mean"),
+                                    std=op.get("val_std"), onsets=[(onset, end)], tpr=op.get("tpr")))
+    atomic_write_csv(out / "rules.csv", table, float_format="%.6g")
+    fig = Figure(figsize=(9, 3.2), dpi=100)
+    FigureCanvasAgg(fig)
+    ax, bx = fig.add_subplot(1, 2, 1), fig.add_subplot(1, 2, 2)
+    s = [v if v is not None else float("nan") for v in scores]
+    ax.plot(range(len(s)), s, lw=1, color="0.2", label="score")
+    ax.axhline(summary["threshold"], color="tab:red", lw=1, ls="--", label="threshold (95 % ID TPR)")
+    ax.axvspan(onset, end, color="tab:blue", alpha=0.12, label="shift")
+    alarm = [r["alarm"] == "1" for r in rows]
+    finite = [v for v in s if v == v] or [0.0]
+    lo, hi = min(finite + [summary["threshold"]]), max(finite + [summary["threshold"]])
+    ax.fill_between(range(len(s)), lo, lo + 0.06 * (hi - lo or 1.0), where=alarm, color="tab:orange", step="mid",
+                    label=f"alarm on ({summary['alarm']})")
+    ax.set_xlabel("frame")
+    ax.set_title(f"{summary['detector']} {summary['variant']} on clear -> shift -> clear", fontsize=9)
+    ax.legend(fontsize=7, loc="best")
+    missed_at = end - onset  # a missed shift is drawn at its length, marked x
+    for kind, mark in (("k-of-n", "o"), ("cusum", "s")):
+        sub = table[table["rule"].str.startswith(kind)]
+        x = sub["false_alarms_per_1000_id_frames"].astype(float).to_numpy()
+        d = sub["detection_delay"].astype(float).to_numpy()
+        got = d == d
+        bx.plot(x[got], d[got], mark + "-", label=kind)
+        if (~got).any():
+            bx.plot(x[~got], np.full((~got).sum(), missed_at), "x", color="tab:red", label=f"{kind}: missed")
+        for xi, di, rule in zip(x, d, sub["rule"], strict=True):
+            bx.annotate(rule.split(":")[1], (xi, di if di == di else missed_at), fontsize=7)
+    bx.set_xlabel("false alarms per 1,000 ID frames")
+    bx.set_ylabel("detection delay (frames)")
+    bx.set_title("alarm rules on this stream", fontsize=9)
+    bx.legend(fontsize=7)
+    fig.tight_layout()
+    with atomic_path(out / "rules.png") as tmp:
+        fig.savefig(tmp, format="png")
+    return str(out / "rules.csv")

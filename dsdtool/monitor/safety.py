@@ -144,3 +144,26 @@ def safety_figures(hazardous: np.ndarray, stopped: np.ndarray) -> dict:
     return {"frames_with_gt": n, "hazardous": int(h.sum()), "safety_gain": tp / n, "residual_hazard": fn / n,
             "availability_cost": fp / n, "hazards_stopped": tp / (tp + fn) if tp + fn else math.nan,
             "stopped_hazardous": tp, "accepted_hazardous": fn, "stopped_safe": fp}
+
+
+def rule_sweep(scores, rules, *, threshold: float, mean: float | None, std: float | None,
+               onsets: list[tuple[int, int | None]], tpr: float | None) -> list[dict]:
+    """Each alarm rule of ``rules`` (``--alarm`` texts) replayed on one stream's ``scores``:
+    its detection and clearing delay per shift and its false alarms (the trade-off of
+    docs/deployment.md). Rules that need the ID validation statistics are left out without them."""
+    from dsdtool.monitor.alarms import parse_alarm, replay
+
+    above = np.asarray([s is not None and s > threshold for s in scores], dtype=bool)
+    out = []
+    for text in rules:
+        spec = parse_alarm(text)
+        if spec.kind == "cusum" and (mean is None or not std):
+            continue
+        alarm = np.asarray(replay(spec, scores, threshold=threshold, mean=mean, std=std), dtype=bool)
+        fig = stream_figures(above, alarm, onsets, tpr=tpr)
+        first = fig["shifts"][0] if fig["shifts"] else {}
+        out.append({"rule": spec.text(), "detection_delay": first.get("detection_delay"),
+                    "clearing_delay": first.get("clearing_delay"), "false_alarms": fig["false_alarms"],
+                    "false_alarms_per_1000_id_frames": fig["false_alarms_per_1000_id_frames"],
+                    "id_fraction_in_alarm": fig["id_fraction_in_alarm"]})
+    return out

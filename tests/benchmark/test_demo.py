@@ -42,6 +42,23 @@ def test_demo_writes_every_output(demo_run):
     assert (per == PRESETS["tiny"]["test_frames"]).loc[:, :, "test_clear"].all()
 
 
+def test_demo_monitors_a_clear_fog_clear_stream(demo_run):
+    """The monitor stage: the stream, its rows and figures, the alarm rules replayed on it."""
+    out, first, _, _ = demo_run
+    mon = json.loads((out / "summary.json").read_text())["monitor"]
+    k = PRESETS["tiny"]["test_frames"] // 2
+    assert (mon["onset"], mon["end"], mon["frames"]) == (k, 2 * k, 3 * k)
+    assert len(list((out / "monitor" / "stream").glob("*.png"))) == 3 * k
+    s = json.loads((out / "monitor" / "summary.json").read_text())
+    assert s["threshold_origin"].endswith("models/i2i/X3/val_scores.csv") and s["stream"]["id_frames"] == 2 * k
+    assert mon["false_alarms"] == s["stream"]["false_alarms"] and "monitor (i2i X3" in first[1]
+    rules = pd.read_csv(out / "monitor" / "rules.csv")
+    assert "k-of-n:3/5" in set(rules["rule"]) and (out / "monitor" / "rules.png").stat().st_size > 1000
+    # the replayed default rule is what the run itself decided
+    row = rules[rules["rule"] == "k-of-n:3/5"].iloc[0]
+    assert row["false_alarms"] == s["stream"]["false_alarms"]
+
+
 @pytest.mark.slow  # a demo run: seconds to minutes
 def test_demo_evaluates_the_maps_at_pixel_level(demo_run):
     out, _, _, _ = demo_run
@@ -150,8 +167,9 @@ def test_demo_stage_list():
 
     stages = demo_stages(DemoConfig(size="tiny", detectors=("vae", "i2i", "lr")))
     assert [s.name for s in stages] == ["data", "mde", "extract", "depth", "i2i", "baseline_vae", "baseline_lr",
-                                        "score_vae", "score_i2i", "score_lr", "uncertainty", "report"]
+                                        "score_vae", "score_i2i", "score_lr", "uncertainty", "report", "monitor"]
     by_name = {s.name: s for s in stages}
+    assert by_name["monitor"].reads == ("score_i2i",)  # the monitor runs the I2I: a refit reruns it
     # each detector's scoring reads its own fit, so a changed preset rescores that detector only
     assert [by_name[f"score_{d}"].reads for d in ("vae", "i2i", "lr")] == ["baseline_vae", "i2i", "baseline_lr"]
     assert by_name["report"].reads[:3] == ("score_vae", "score_i2i", "score_lr")  # in the order asked

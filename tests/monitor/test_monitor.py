@@ -216,3 +216,24 @@ def test_bad_models_and_options(monitor_world, tmp_path):
             args[args.index("--detector") + 1] = "vae"
             args = args[:len(args) - 2]
         one_line_exit_2(runner.invoke(app, args), needle)
+
+
+def test_a_video_file_is_a_source(monitor_world, tmp_path):
+    import cv2
+
+    w = monitor_world
+    clip = tmp_path / "clip.avi"
+    vw = cv2.VideoWriter(str(clip), cv2.VideoWriter_fourcc(*"MJPG"), 10.0, (64, 64))
+    frames = sorted(w["stream"].iterdir())[:6]
+    for p in frames:
+        vw.write(cv2.imread(str(p)))
+    vw.release()
+    a = base_args(w, tmp_path / "v")
+    a[a.index("--source") + 1] = str(clip)
+    r = runner.invoke(app, a)
+    assert r.exit_code == 0, r.output
+    got = rows(tmp_path / "v")
+    assert [x["source"] for x in got] == [f"clip.avi#{i}" for i in range(6)] and all(x["score"] for x in got)
+    a[a.index("--source") + 1] = "7"  # a camera index this machine does not have
+    a[a.index("--out") + 1] = str(tmp_path / "cam")
+    one_line_exit_2(runner.invoke(app, a), "camera 7")
