@@ -66,10 +66,14 @@ from dsdtool.cache.spec import (
     PARTIAL_SUFFIX,
     SCHEMA,
 )
+from dsdtool.compute.prefetch import prefetch
 from dsdtool.core.errors import CacheError
 from dsdtool.models.layers import FEATURE_NAMES
 
 log = logging.getLogger(__name__)
+
+
+READ_AHEAD = 2  # batches :meth:`FeatureCache.iter_batches` reads ahead on a background thread
 
 
 def _attr(v):
@@ -243,8 +247,13 @@ class FeatureCache:
             pos += run.size
         return out[inverse]
 
-    def iter_batches(self, names, batch_size: int = 32, *, rows=None) -> Iterator[tuple[np.ndarray, object]]:
-        """Stream ``(row_indices, data)`` in order; data is an array for one name, else a dict."""
+    def iter_batches(self, names, batch_size: int = 32, *, rows=None,
+                     read_ahead: int | None = None) -> Iterator[tuple[np.ndarray, object]]:
+        """Stream ``(row_indices, data)`` in order; data is an array for one name, else a dict.
+
+        The next ``read_ahead`` batches (None: :data:`READ_AHEAD`) are read on a background
+        thread while the caller computes on this one (0: read in the caller's thread).
+        """
         if batch_size < 1:
             raise ValueError(f"batch_size must be >= 1, got {batch_size}")
         single = isinstance(names, str)
@@ -252,12 +261,17 @@ class FeatureCache:
         for name in wanted:
             self._dataset(name)
         order = np.arange(self.n) if rows is None else np.asarray(rows, dtype=np.int64).reshape(-1)
-        for s in range(0, order.size, batch_size):
-            idx = order[s:s + batch_size]
-            contiguous = idx.size > 0 and np.all(np.diff(idx) == 1)
-            sel = slice(int(idx[0]), int(idx[-1]) + 1) if contiguous else idx
-            data = {name: self.read(name, sel) for name in wanted}
-            yield idx, (data[wanted[0]] if single else data)
+
+        def batches():
+            for s in range(0, order.size, batch_size):
+                idx = order[s:s + batch_size]
+                contiguous = idx.size > 0 and np.all(np.diff(idx) == 1)
+                sel = slice(int(idx[0]), int(idx[-1]) + 1) if contiguous else idx
+                data = {name: self.read(name, sel) for name in wanted}
+                yield idx, (data[wanted[0]] if single else data)
+
+        ahead = READ_AHEAD if read_ahead is None else int(read_ahead)
+        return prefetch(batches(), ahead) if ahead > 0 else batches()
 
     def rows(self, start: int, stop: int) -> CacheRows:
         """Rows [start, stop) of this cache as a cache of their own (see :class:`CacheRows`)."""
@@ -314,10 +328,11 @@ class CacheRows:
     def __len__(self) -> int:
         return self.n
 
-    def iter_batches(self, names, batch_size: int = 32, *, rows=None) -> Iterator[tuple[np.ndarray, object]]:
+    def iter_batches(self, names, batch_size: int = 32, *, rows=None,
+                     read_ahead: int | None = None) -> Iterator[tuple[np.ndarray, object]]:
         """:meth:`FeatureCache.iter_batches` over this view's rows (or ``rows`` of the whole cache)."""
         order = np.arange(self.start, self.stop) if rows is None else rows
-        return self._cache.iter_batches(names, batch_size, rows=order)
+        return self._cache.iter_batches(names, batch_size, rows=order, read_ahead=read_ahead)
 
 
 # --- writer ----------------------------------------------------------------------------

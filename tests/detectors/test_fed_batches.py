@@ -79,3 +79,26 @@ def test_a_fit_streamed_from_the_file_equals_the_fit_from_memory(cache, tmp_path
     a, b = mem.model.state_dict(), streamed.model.state_dict()
     assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
     assert [r["mse"] for r in mem.train_log] == [r["mse"] for r in streamed.train_log]
+
+
+def test_scoring_reads_ahead_the_same_batches(cache):
+    import threading
+
+    plain = list(cache.iter_batches(["X3", "disp"], 4, read_ahead=0))
+    threads = set()
+    real = cache.read
+
+    def spy(*a, **k):
+        threads.add(threading.current_thread().name)
+        return real(*a, **k)
+
+    cache.read = spy
+    try:
+        ahead = list(cache.iter_batches(["X3", "disp"], 4))  # the default: READ_AHEAD batches ahead
+        first = next(iter(cache.iter_batches("X3", 4)))  # leaving early stops the reader
+    finally:
+        del cache.read
+    assert threads == {"dsdtool-prefetch"}
+    assert len(ahead) == len(plain) and np.array_equal(first[1], plain[0][1]["X3"])
+    for (ia, da), (ib, db) in zip(ahead, plain, strict=True):
+        assert np.array_equal(ia, ib) and all(np.array_equal(da[k], db[k]) for k in db)
