@@ -123,6 +123,11 @@ CASES = [
     ("stereo-calib-corrupt", ["stereo", "--left", "{left}", "--right", "{right}", "--calib", "{calib_corrupt}", "--out", "{out}/st"], r"calib_corrupt.txt: entry 'P_rect_02' should hold 12 numbers"),
     ("stereo-pair-sizes-differ", ["stereo", "--left", "{left}", "--right", "{right_small}", "--fx", "50", "--cx", "32", "--cy", "24", "--baseline", "0.5", "--out", "{out}/st"], r"right_small.png: right image is 60x40"),
     ("stereo-left-missing", ["stereo", "--left", "{out}/none.png", "--right", "{right}", "--fx", "50", "--cx", "32", "--cy", "24", "--baseline", "0.5", "--out", "{out}/st"], r"none.png: image not found"),
+    # --- monitor
+    ("monitor-source-missing", ["monitor", "--source", "{out}/nope", "--mde", "{weights}", "--detector", "i2i", "--model", "{out}/m", "--out", "{out}/mon"], r"--source .*nope: no such folder, file or glob"),
+    ("monitor-source-empty", ["monitor", "--source", "{empty_dir}", "--mde", "{weights}", "--detector", "i2i", "--model", "{out}/m", "--out", "{out}/mon"], r"empty_dir: the folder holds no images"),
+    ("monitor-alarm-bad", ["monitor", "--source", "{folder}", "--mde", "{weights}", "--detector", "i2i", "--model", "{out}/m", "--alarm", "k-of-n:5/3", "--out", "{out}/mon"], r"--alarm k-of-n:5/3: need 1 <= K <= N"),
+    ("monitor-model-missing", ["monitor", "--source", "{folder}", "--mde", "{weights}", "--detector", "i2i", "--model", "{out}/m", "--out", "{out}/mon"], r"m: no such model folder"),
     # --- devices
     ("extract-device-cuda", [*EXTRACT, "--device", "cuda"], r"--device cuda: CUDA is not available on this machine; use --device cpu"),
     ("train-i2i-device-cuda", ["train-i2i", "--cache", "{cache}", "--layer", "4", "--device", "cuda", "--out", "{out}/i"], r"--device cuda: CUDA is not available"),
