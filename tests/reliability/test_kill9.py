@@ -86,16 +86,28 @@ def score_rows(path: Path) -> pd.DataFrame:
     return df.sort_values(["detector", "variant", "key"]).reset_index(drop=True)
 
 
+def in_process(*args) -> None:
+    """`dsdtool --quiet ARGS` in this process (memtest registered): the inputs the killed commands
+    read, made once, without a child's start-up."""
+    from typer.testing import CliRunner
+
+    from dsdtool.cli import app
+
+    mem_dataset.register()
+    res = CliRunner().invoke(app, ["--quiet", *map(str, args)])
+    assert res.exit_code == 0, res.output
+
+
 @pytest.fixture(scope="module")
 def world(tmp_path_factory):
     """A tiny memtest root, an MDE trained on it, and its cache (made once, uninterrupted)."""
     tmp = tmp_path_factory.mktemp("kill9")
     root = mem_dataset.make_root(tmp / "data", 16, seed=5, hw=(64, 96))
     mde = tmp / "mde"
-    run(cli("train-mde", "--dataset", "memtest", "--root", root, "--height", 64, "--width", 96,
-            "--epochs", 1, "--batch-size", 4, "--out", mde))
-    run(cli("extract", "--dataset", "memtest", "--root", root, "--mde", mde, "--layers", "0,3",
-            "--batch-size", 4, "--out", tmp / "cache"))
+    in_process("train-mde", "--dataset", "memtest", "--root", root, "--height", 64, "--width", 96,
+               "--epochs", 1, "--batch-size", 4, "--out", mde)
+    in_process("extract", "--dataset", "memtest", "--root", root, "--mde", mde, "--layers", "0,3",
+               "--batch-size", 4, "--out", tmp / "cache")
     return {"tmp": tmp, "root": root, "mde": mde, "cache": tmp / "cache" / "memtest" / "all.h5"}
 
 
