@@ -327,11 +327,13 @@ def _read_losses(pending: list[tuple[dict, dict]], par: Parallel | None, world: 
     if not pending:
         return []
     values = [v for _, losses in pending for v in losses.values()]
-    tensors = [v.detach().reshape(()).double() for v in values if torch.is_tensor(v)]
+    tensors = [v for v in values if torch.is_tensor(v)]
     dev = torch.device(par.device) if world > 1 and par.cuda else tensors[0].device if tensors and world == 1 \
         else torch.device("cpu")
     floats = torch.tensor([float(v) for v in values if not torch.is_tensor(v)], dtype=torch.float64).to(dev)
-    flat = torch.cat([torch.stack([t.to(dev) for t in tensors]) if tensors else floats[:0], floats])
+    # one stack of the 0-d tensors (stack promotes mixed dtypes), widened once: values unchanged
+    stacked = torch.stack(tensors).detach().to(dev, torch.float64) if tensors else floats[:0]
+    flat = torch.cat([stacked.reshape(-1), floats])
     if world > 1:
         flat = par.mean_tensor(flat)
     got = flat.tolist()
