@@ -50,7 +50,7 @@ class DoctorConfig:
 
     run: bool = False
     device: str | None = None
-    frames: int = 32
+    frames: int = 16
     amp: str | None = None
     torchrun: int | None = None
     work_dir: Path | None = None
