@@ -78,7 +78,9 @@ def mean_image_mse(cache, height: int, width: int, batch_size: int = 64) -> floa
 
 def _vae_check(det, train) -> tuple[bool, float]:
     c = det.cfg
-    l2 = det._l2(train, device="cpu", batch_size=64, quiet=True)
+    # the training scores the fit just computed on its device (the Gamma thresholds' input), not a
+    # second pass on the CPU; a detector that did not just fit computes them here
+    l2 = det.train_scores if det.train_scores is not None else det._l2(train, device="cpu", batch_size=64, quiet=True)
     mse = float(np.mean(l2 ** 2)) / (3 * c.image_height * c.image_width)
     ref = mean_image_mse(train, c.image_height, c.image_width)
     det.fit_info["train_recon_mse"], det.fit_info["mean_image_mse"] = mse, ref
@@ -124,6 +126,7 @@ class VAEDetector(Detector):
     def __init__(self, cfg: VAEConfig | None = None):
         super().__init__(cfg)
         self.model: MLPVAE | None = None
+        self.train_scores: np.ndarray | None = None  # L2 of the training cache after this process's fit
 
     def inputs(self) -> tuple[str, ...]:
         return ("X0",)
@@ -171,8 +174,8 @@ class VAEDetector(Detector):
                                     restart=restart, quiet=quiet, description="vae", device=device, par=par)
         self.model = model.cpu().eval()
         self.fit_info["kl_weight"] = kl_w
-        train_scores = self._l2(train, device=device, batch_size=64, quiet=True)
-        self.fit_info["gamma_thresholds"] = gamma_thresholds(train_scores)
+        self.train_scores = self._l2(train, device=device, batch_size=64, quiet=True)
+        self.fit_info["gamma_thresholds"] = gamma_thresholds(self.train_scores)
 
     def _l2(self, cache, *, device, batch_size, quiet) -> np.ndarray:
         import torch

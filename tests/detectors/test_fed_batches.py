@@ -102,3 +102,15 @@ def test_scoring_reads_ahead_the_same_batches(cache):
     assert len(ahead) == len(plain) and np.array_equal(first[1], plain[0][1]["X3"])
     for (ia, da), (ib, db) in zip(ahead, plain, strict=True):
         assert np.array_equal(ia, ib) and all(np.array_equal(da[k], db[k]) for k in db)
+
+
+def test_vae_criterion_reuses_the_training_scores_of_its_fit(cache, monkeypatch):
+    from dsdtool.detectors.vae import VAEConfig, VAEDetector
+
+    calls = []
+    real = VAEDetector._l2
+    monkeypatch.setattr(VAEDetector, "_l2", lambda self, c, **kw: calls.append(kw["device"]) or real(self, c, **kw))
+    det = VAEDetector(VAEConfig(epochs=1, batch_size=4, image_height=16, image_width=32, hidden=16)).fit(cache)
+    assert calls == ["cpu"]  # one pass over the training cache (the Gamma thresholds'), not a second on the CPU
+    l2 = real(det, cache, device="cpu", batch_size=64, quiet=True)
+    assert det.fit_info["train_recon_mse"] == float(np.mean(l2 ** 2)) / (3 * 16 * 32)
