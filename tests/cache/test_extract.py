@@ -124,12 +124,19 @@ def _extract_cmd(root, weights, out, *extra):
             "--mde", str(weights), "--layers", "0,1,2,3,4", "--batch-size", "2", "--out", str(out), *extra]
 
 
+def _clean_extract(root, weights, out) -> None:
+    """The uninterrupted reference cache of the child-process extracts below, made in this process
+    (the same command; no child start-up)."""
+    code, output = run_cli(*_extract_cmd(root, weights, out)[3:])
+    assert code == 0, output
+
+
 @pytest.mark.slow
 def test_sigkill_and_resume_is_bit_identical(tmp_path, weights):
     root = make_root(tmp_path / "data", 30, seed=3)
     env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(Path(__file__).parents[2])}
     clean = tmp_path / "clean"
-    subprocess.run(_extract_cmd(root, weights, clean), env=env, check=True, timeout=120)
+    _clean_extract(root, weights, clean)
     out = tmp_path / "killed"
     final = cache_path(out, "memtest", "all")
     partial = Path(str(final) + ".partial")
@@ -162,7 +169,7 @@ def test_two_concurrent_extracts_make_one_complete_cache(tmp_path, weights):
     root = make_root(tmp_path / "data", 16, seed=4)
     env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(Path(__file__).parents[2])}
     clean = tmp_path / "clean"
-    subprocess.run(_extract_cmd(root, weights, clean), env=env, check=True, timeout=120)
+    _clean_extract(root, weights, clean)
     out = tmp_path / "both"
     final = cache_path(out, "memtest", "all")
     for _ in range(2):  # twice: once racing from the start, once with the file already there
