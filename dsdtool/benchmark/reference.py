@@ -13,9 +13,9 @@ def reference_speed(batch: int = 8, iters: int = 10, warmup: int = 3) -> float:
     """The machine's reference speed (images/s): a bare ResNet-18 encoder forward at 320x96.
 
     Printed beside every absolute time (the demo's stages, ``make bench``), so that times from
-    machines of different speed can be read against each other (they differ about 2x). ``warmup``
-    untimed forwards first, then ``iters`` timed ones (the test suite, which only prints it, runs
-    one of each: tests/_helpers/reference.py).
+    machines of different speed can be read against each other (they differ about 2x): ``warmup``
+    untimed forwards, then ``iters`` timed ones (fewer where the figure is only printed, as in the
+    test suite).
     """
     import time
 
