@@ -67,8 +67,21 @@ def warp_from_right(right: torch.Tensor, disp_px: torch.Tensor) -> torch.Tensor:
     return F.grid_sample(right, grid, mode="bilinear", padding_mode="border", align_corners=True)
 
 
-def _valid_log_diff(pred: torch.Tensor, gt: torch.Tensor, valid: torch.Tensor) -> list[torch.Tensor]:
-    return [torch.log(p[v]) - torch.log(g[v]) for p, g, v in zip(pred, gt, valid, strict=True) if v.any()]
+def _valid_log_diff(pred: torch.Tensor, gt: torch.Tensor, valid: torch.Tensor):
+    """(d, w, n, has): d = log pred - log gt per pixel (B, N) where valid, 0 elsewhere; w the valid
+    mask as weights; n its count per image; has = n > 0. Masked sums, not boolean indexing: no
+    per-image host synchronisation on a GPU (an image without valid pixels has weight 0)."""
+    w = valid.flatten(1).to(pred.dtype)
+    safe = torch.where(valid, gt, torch.ones_like(gt))  # log(0) of an invalid pixel never enters
+    d = torch.where(valid, torch.log(pred) - torch.log(safe), torch.zeros_like(pred)).flatten(1)
+    n = w.sum(1)
+    return d, w, n, n > 0
+
+
+def _mean_over_images(terms: torch.Tensor, has: torch.Tensor, pred: torch.Tensor) -> torch.Tensor:
+    """The mean of the per-image ``terms`` over the images with valid pixels (0 if none)."""
+    k = has.sum()
+    return torch.where(k > 0, (terms * has).sum() / k.clamp_min(1), pred.sum() * 0.0)
 
 
 def silog_loss(pred: torch.Tensor, gt: torch.Tensor, valid: torch.Tensor, lam: float = 0.85) -> torch.Tensor:
@@ -77,21 +90,18 @@ def silog_loss(pred: torch.Tensor, gt: torch.Tensor, valid: torch.Tensor, lam: f
     Eigen et al. 2014's scale-invariant log error; lam = 0.85 and the factor 10 as in BTS.
     pred, gt: (B, 1, H, W) depth in metres; valid: (B, 1, H, W) bool.
     """
-    terms = []
-    for d in _valid_log_diff(pred, gt, valid):
-        # mean d^2 - lam (mean d)^2 written as var(d) + (1 - lam)(mean d)^2: no float32 cancellation
-        m = d.mean()
-        value = ((d - m) ** 2).mean() + (1 - lam) * m**2
-        terms.append(torch.sqrt(torch.clamp(value, min=1e-8)) * 10.0)
-    if not terms:
-        return pred.sum() * 0.0
-    return torch.stack(terms).mean()
+    d, w, n, has = _valid_log_diff(pred, gt, valid)
+    nn = n.clamp_min(1)
+    m = (d * w).sum(1) / nn
+    # mean d^2 - lam (mean d)^2 written as var(d) + (1 - lam)(mean d)^2: no float32 cancellation
+    value = (((d - m[:, None]) ** 2) * w).sum(1) / nn + (1 - lam) * m**2
+    return _mean_over_images(torch.sqrt(torch.clamp(value, min=1e-8)) * 10.0, has, pred)
 
 
 def l1_log_loss(pred: torch.Tensor, gt: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
     """Mean |log pred - log gt| over the valid pixels of each image, averaged over images."""
-    terms = [d.abs().mean() for d in _valid_log_diff(pred, gt, valid)]
-    return torch.stack(terms).mean() if terms else pred.sum() * 0.0
+    d, w, n, has = _valid_log_diff(pred, gt, valid)
+    return _mean_over_images((d.abs() * w).sum(1) / n.clamp_min(1), has, pred)
 
 
 def berhu_loss(pred: torch.Tensor, gt: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
