@@ -501,15 +501,17 @@ def _train_epoch(net: Monodepth2 | ViTDPT, rows: _TrainRows, opt, sched, ssim, c
             with par.autocast() if par is not None else contextlib.nullcontext():
                 outputs = {k: v.float() for k, v in net(batch["color_aug"]).items()}
                 loss = stereo_photometric_loss(outputs, batch, cfg, ssim) if use_stereo else depth_supervised_loss(outputs, batch, cfg)
-            value = par.mean({"loss": loss.item()})["loss"] if par is not None else loss.item()
-            if not math.isfinite(value):
-                raise ConfigError(f"train-mde: the loss became {value} at epoch {epoch + 1}; lower --lr")
             opt.zero_grad(set_to_none=True)
             if par is not None:
                 par.step(loss, opt)
             else:
                 loss.backward()
                 opt.step()
+            # read after the step is queued (a GPU runs backward meanwhile); a non-finite loss stops
+            # the run here, before any checkpoint of this epoch is written
+            value = par.mean({"loss": loss.item()})["loss"] if par is not None else loss.item()
+            if not math.isfinite(value):
+                raise ConfigError(f"train-mde: the loss became {value} at epoch {epoch + 1}; lower --lr")
             if cfg.schedule == "onecycle":
                 sched.step()
             losses.append(value)
