@@ -220,7 +220,7 @@ def check_line(c: Check, bare: float | None) -> str:
         parts.append(f"{rate:8.1f} images/s" + (f" ({rate / bare:.2f}x the bare forward)" if bare else ""))
     if c.peak_gib is not None:
         parts.append(f"peak GPU memory {c.peak_gib:.2f} GiB")
-    return f"ok    {c.name:<34} " + ", ".join(parts)
+    return f"ok    {c.name:<38} " + ", ".join(parts)
 
 
 class _Runner:
