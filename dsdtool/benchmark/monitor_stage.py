@@ -16,7 +16,7 @@ from pathlib import Path
 from dsdtool.core.outputs import atomic_path, atomic_write_bytes, atomic_write_csv
 
 SWEEP = ("k-of-n:1/1", "k-of-n:2/3", "k-of-n:3/5", "k-of-n:4/5", "k-of-n:5/8",
-         "cusum:1,0.5", "cusum:2,0.5", "cusum:5,0.5", "cusum:10,0.5")
+         "cusum:1,0.5", "cusum:2,0.5", "cusum:5,0.5", "cusum:10,0.5", "cusum:5,0.5,10")
 
 
 def _fog_split(names: list[str]) -> str | None:
@@ -99,20 +99,25 @@ def write_sweep(out: Path, summary: dict, onset: int, end: int) -> str:
     ax.set_xlabel("frame")
     ax.set_title(f"{summary['detector']} {summary['variant']} on clear -> shift -> clear", fontsize=9)
     ax.legend(fontsize=7, loc="best")
-    missed_at = end - onset  # a missed shift is drawn at its length, marked x
-    for kind, mark in (("k-of-n", "o"), ("cusum", "s")):
-        sub = table[table["rule"].str.startswith(kind)]
-        x = sub["false_alarms_per_1000_id_frames"].astype(float).to_numpy()
-        d = sub["detection_delay"].astype(float).to_numpy()
-        got = d == d
-        bx.plot(x[got], d[got], mark + "-", label=kind)
-        if (~got).any():
-            bx.plot(x[~got], np.full((~got).sum(), missed_at), "x", color="tab:red", label=f"{kind}: missed")
-        for xi, di, rule in zip(x, d, sub["rule"], strict=True):
-            bx.annotate(rule.split(":")[1], (xi, di if di == di else missed_at), fontsize=7)
-    bx.set_xlabel("false alarms per 1,000 ID frames")
-    bx.set_ylabel("detection delay (frames)")
-    bx.set_title("alarm rules on this stream", fontsize=9)
+    # right: per rule, frames to raise after the onset and to clear after the end (hatched: never
+    # within the stream), with the false alarms on the stream's ID frames written above
+    x = np.arange(len(table))
+    span = float(len(rows) - end)
+    for off, col, name in ((-0.2, "detection_delay", "to raise"), (0.2, "clearing_delay", "to clear")):
+        v = table[col].astype(float).to_numpy()
+        never = v != v
+        bars = bx.bar(x + off, np.where(never, span, v), width=0.4, label=f"frames {name}",
+                      color="tab:blue" if off < 0 else "tab:green")
+        for bar_, n in zip(bars, never, strict=True):
+            if n:
+                bar_.set_hatch("//")
+                bar_.set_alpha(0.35)
+    for xi, fa in zip(x, table["false_alarms_per_1000_id_frames"], strict=True):
+        bx.annotate(f"{fa:g}" if fa == fa else "-", (xi, 0), textcoords="offset points", xytext=(0, -22),
+                    ha="center", fontsize=6, color="tab:red")
+    bx.set_xticks(x, [r.replace("k-of-n:", "").replace("cusum:", "c") for r in table["rule"]], fontsize=6, rotation=45)
+    bx.set_ylabel("frames")
+    bx.set_title("alarm rules on this stream\n(red: false alarms per 1,000 ID frames; hatched: never in the stream)", fontsize=8)
     bx.legend(fontsize=7)
     fig.tight_layout()
     with atomic_path(out / "rules.png") as tmp:

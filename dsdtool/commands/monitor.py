@@ -43,7 +43,7 @@ def monitor(
     threshold: Annotated[float | None, opt(C, "threshold", "--threshold", help="The score above which a frame is flagged.")] = None,
     threshold_from: Annotated[str | None, opt(C, "threshold_from", "--threshold-from", help="'val' (the model's own val_scores.csv) or an ID validation scores.csv: the score at --tpr ID acceptance (default: val when the model has it).")] = None,
     tpr: Annotated[float | None, opt(C, "tpr", "--tpr", help="ID acceptance of the threshold: 95 (percent) or 0.95 (the tables' FPR95 point).")] = None,
-    alarm: Annotated[str | None, opt(C, "alarm", "--alarm", help="k-of-n:K/N (K of the last N frames above) or cusum:H[,K] (CUSUM of the standardised score).")] = None,
+    alarm: Annotated[str | None, opt(C, "alarm", "--alarm", help="k-of-n:K/N (K of the last N frames above) or cusum:H[,K[,CAP]] (CUSUM of the standardised score; CAP bounds how long it stays on after a shift).")] = None,
     gt: Annotated[Path | None, opt(C, "gt", "--gt", help="Ground truth: a cache .h5 with gt_depth (row k = frame k) or a folder of <frame>.npy / 16-bit .png depth maps.")] = None,
     hazard: Annotated[str | None, opt(C, "hazard", "--hazard", help="When a frame is hazardous (with --gt): METRIC>VALUE or METRIC<VALUE.")] = None,
     onsets: Annotated[str | None, opt(C, "onsets", "--onsets", help="Known shifts START[:END],... (frame numbers): detection delay and false alarms.")] = None,

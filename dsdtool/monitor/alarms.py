@@ -6,11 +6,14 @@ raised them:
 - ``k-of-n:K/N`` (default 3/5): the alarm is on at frame t while at least K of the last N
   frames (t included) scored above the threshold. The first N - 1 frames count the frames
   seen so far. K = N = 1 is the bare per-frame flag.
-- ``cusum:H[,K]``: CUSUM (Page 1954) on the score standardised with the ID validation mean
+- ``cusum:H[,K[,CAP]]``: CUSUM (Page 1954) on the score standardised with the ID validation mean
   and standard deviation, ``z_t = (s_t - mu) / sd``; ``S_t = max(0, S_{t-1} + z_t - K)`` with
   ``S_0 = 0``; the alarm is on while ``S_t > H``. K (default 0.5) is the drift allowance: half
   the shift, in ID standard deviations, that the rule is tuned to catch soonest; H trades the
-  detection delay against the mean time between false alarms.
+  detection delay against the mean time between false alarms. After a large shift S falls by at
+  most K per ID frame, so the alarm stays on for (S_max - H) / K frames after the shift ends;
+  CAP (>= H; none by default) bounds S there (``S_t = min(S_t, CAP)``) and so the clearing
+  delay to (CAP - H) / K frames, without changing when the alarm is raised.
 
 A frame without a score (it could not be decoded) leaves the state unchanged.
 """
@@ -36,9 +39,12 @@ class AlarmSpec:
     n: int = 5
     h: float = 5.0
     drift: float = CUSUM_DRIFT
+    cap: float | None = None
 
     def text(self) -> str:
-        return f"k-of-n:{self.k}/{self.n}" if self.kind == "k-of-n" else f"cusum:{self.h:g},{self.drift:g}"
+        if self.kind == "k-of-n":
+            return f"k-of-n:{self.k}/{self.n}"
+        return f"cusum:{self.h:g},{self.drift:g}" + ("" if self.cap is None else f",{self.cap:g}")
 
 
 def parse_alarm(text: str | None) -> AlarmSpec:
@@ -46,7 +52,7 @@ def parse_alarm(text: str | None) -> AlarmSpec:
     raw = (text or DEFAULT_ALARM).strip()
     kind, _, arg = raw.partition(":")
     kind = kind.strip().lower()
-    hint = "expected k-of-n:K/N (e.g. k-of-n:3/5) or cusum:H[,K] (e.g. cusum:5,0.5)"
+    hint = "expected k-of-n:K/N (e.g. k-of-n:3/5) or cusum:H[,K[,CAP]] (e.g. cusum:5,0.5)"
     try:
         if kind == "k-of-n":
             k_s, _, n_s = arg.partition("/")
@@ -55,12 +61,17 @@ def parse_alarm(text: str | None) -> AlarmSpec:
                 raise ConfigError(f"--alarm {raw}: need 1 <= K <= N, got K={k}, N={n}")
             return AlarmSpec("k-of-n", k=k, n=n)
         if kind == "cusum":
-            h_s, _, d_s = arg.partition(",")
-            h = float(h_s)
-            drift = float(d_s) if d_s.strip() else CUSUM_DRIFT
+            parts = [x.strip() for x in arg.split(",")]
+            if len(parts) > 3:
+                raise ValueError(arg)
+            h = float(parts[0])
+            drift = float(parts[1]) if len(parts) > 1 and parts[1] else CUSUM_DRIFT
+            cap = float(parts[2]) if len(parts) > 2 and parts[2] else None
             if not (math.isfinite(h) and h > 0 and math.isfinite(drift) and drift >= 0):
                 raise ConfigError(f"--alarm {raw}: need H > 0 and K >= 0, got H={h:g}, K={drift:g}")
-            return AlarmSpec("cusum", h=h, drift=drift)
+            if cap is not None and not (math.isfinite(cap) and cap >= h):
+                raise ConfigError(f"--alarm {raw}: the cap must be >= H, got CAP={cap:g}, H={h:g}")
+            return AlarmSpec("cusum", h=h, drift=drift, cap=cap)
     except ValueError:
         raise ConfigError(f"--alarm {raw}: {hint}") from None
     raise ConfigError(f"--alarm {raw}: {hint}")
@@ -93,7 +104,7 @@ class Cusum:
         if not (math.isfinite(std) and std > 0):
             raise ConfigError(f"--alarm {spec.text()}: the ID validation scores have standard deviation {std!r}; "
                               "CUSUM needs a spread - use --alarm k-of-n:K/N or more validation images")
-        self.h, self.drift, self.mean, self.std = spec.h, spec.drift, float(mean), float(std)
+        self.h, self.drift, self.mean, self.std, self.cap = spec.h, spec.drift, float(mean), float(std), spec.cap
         self.s = 0.0
         self.on = False
 
@@ -101,6 +112,8 @@ class Cusum:
         if score is not None:
             z = (float(score) - self.mean) / self.std
             self.s = max(0.0, self.s + z - self.drift)
+            if self.cap is not None:
+                self.s = min(self.s, self.cap)
             self.on = self.s > self.h
         return self.on
 

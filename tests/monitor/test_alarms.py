@@ -45,8 +45,20 @@ def test_cusum_follows_its_recursion_by_hand():
     assert got_on == want_on == [False, False, True, True, False, False, True]
 
 
+def test_a_capped_cusum_raises_as_the_plain_one_and_clears_sooner():
+    scores = [0.0] * 3 + [20.0] * 5 + [0.0] * 40
+    plain = replay(parse_alarm("cusum:5,0.5"), scores, threshold=1.0, mean=0.0, std=1.0)
+    capped = replay(parse_alarm("cusum:5,0.5,10"), scores, threshold=1.0, mean=0.0, std=1.0)
+    assert plain.index(True) == capped.index(True) == 3
+    # plain: S reaches 5 * 19.5 = 97.5 and falls 0.5 a frame; capped at 10, S is back at H = 5
+    # (10 - 5) / 0.5 = 10 frames after the last shifted frame (7): off from frame 17
+    assert capped[8:17] == [True] * 9 and not any(capped[17:])
+    assert all(plain[8:48])
+    assert parse_alarm("cusum:5,0.5,10").text() == "cusum:5,0.5,10"
+
+
 def test_bad_alarm_specs_name_the_option():
-    for text in ("k-of-n:4/3", "k-of-n:0/5", "k-of-n:3", "cusum:", "cusum:-1", "cusum:5,-1", "ewma:3", "cusum:x"):
+    for text in ("k-of-n:4/3", "k-of-n:0/5", "k-of-n:3", "cusum:", "cusum:-1", "cusum:5,-1", "ewma:3", "cusum:x", "cusum:5,0.5,4", "cusum:5,0.5,9,1"):
         with pytest.raises(ConfigError, match="--alarm"):
             parse_alarm(text)
     assert parse_alarm(None).text() == "k-of-n:3/5"
