@@ -1,11 +1,18 @@
 """Kill -9 anywhere, rerun, same result: every long command, killed at random points, then run
 again to the end, gives what an uninterrupted run gives (byte for byte where the command is
-deterministic: files, tensors, score rows)."""
+deterministic: files, tensors, score rows).
+
+Each command is a child process forked from the module's CLI server (tests/_helpers/forked_cli.py):
+the process a fresh ``dsdtool`` is, without its two seconds of imports, so the clean run's time,
+which places the kills, is the command's own work."""
 
 from __future__ import annotations
 
+import os
 import re
+import signal
 import subprocess
+import tempfile
 import time
 from pathlib import Path
 
@@ -14,11 +21,26 @@ import pandas as pd
 import pytest
 
 from tests._helpers import datasets as mem_dataset
-from tests._helpers.processes import ENV, cli_cmd
+from tests._helpers.forked_cli import PIDFILE_ENV, forked_cli
+from tests._helpers.processes import ENV
 
 pytestmark = pytest.mark.slow  # seconds each: deselected by `make test-quick`
 
-cli = cli_cmd  # `dsdtool --quiet ARGS` in a child process (memtest registered)
+_CLIENT: list[Path] = []
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _cli_server():
+    """The module's CLI server (tests/_helpers/forked_cli.py): each command a child forked from it."""
+    with forked_cli(ENV) as client:
+        _CLIENT[:] = [client]
+        yield
+        _CLIENT.clear()
+
+
+def cli(*args) -> list[str]:
+    """`dsdtool --quiet ARGS` in a child process (memtest registered), forked from the module's server."""
+    return [str(_CLIENT[0]), "--quiet", *map(str, args)]
 
 
 def run(cmd, timeout=300) -> float:
@@ -33,14 +55,26 @@ def killed_then_finished(cmd, seconds: float, seed: int, kills: int = 1) -> int:
     rng = np.random.default_rng(seed)
     done = 0
     for _ in range(kills):
-        proc = subprocess.Popen(cmd, env=ENV, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        fd, pidfile = tempfile.mkstemp(suffix=".pid")
+        os.close(fd)
+        proc = subprocess.Popen(cmd, env={**ENV, PIDFILE_ENV: pidfile}, stdout=subprocess.DEVNULL,
+                                stderr=subprocess.DEVNULL)
         time.sleep(float(rng.uniform(0.2, 0.7)) * seconds)
         if proc.poll() is None:
-            proc.kill()
+            os.kill(_child_pid(pidfile), signal.SIGKILL)  # the command's process; its client then exits
             done += 1
         proc.wait(timeout=60)
+        os.unlink(pidfile)
     run(cmd)
     return done
+
+
+def _child_pid(pidfile: str) -> int:
+    """The pid the forked command wrote (at once after the fork; waited for briefly)."""
+    deadline = time.monotonic() + 10
+    while not (text := Path(pidfile).read_text().strip()) and time.monotonic() < deadline:
+        time.sleep(0.01)
+    return int(text)
 
 
 def files(root: Path, skip=("config.json",)) -> dict[str, bytes]:
