@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -89,7 +90,7 @@ def forked_cli(env: dict):
     finally:
         proc.terminate()
         proc.wait(timeout=30)
-        sock.unlink(missing_ok=True)
+        shutil.rmtree(folder, ignore_errors=True)
 
 
 if __name__ == "__main__":  # python forked_cli.py SOCK
