@@ -1,7 +1,7 @@
 """``dsdtool export``: the depth network and one fitted detector as ONE module, from an RGB image
 to ``(score, depth, map)``, in an ONNX or TorchScript file that carries its own threshold.
 
-The module (:class:`ExportedDetector`):
+The module (:func:`exported_module`):
 
 - input ``image`` (1, 3, H, W) float32 RGB in [0, 1] at the network's input size (H, W =
   ``mde.height``, ``mde.width``). Resizing a camera frame to it is the caller's, as ``dsdtool
@@ -113,7 +113,7 @@ def export_metadata(*, det, folder: Path, variant: str, op, spec, mde, map_name:
         "layer": getattr(det.cfg, "layer", None), "model": str(folder),
         "threshold": op.threshold, "threshold_origin": op.origin, "tpr": op.tpr,
         "achieved_tpr_on_val": op.achieved_tpr, "val_mean": op.val_mean, "val_std": op.val_std, "val_n": op.val_n,
-        "alarm": spec.text(), "alarm_rule": alarm_text(spec),
+        "alarm": spec.text(), "alarm_rule": alarm_text(spec), "map": map_name,
         "network": {"family": mde.family, "source": str(mde.source), "sha256": mde.sha256,
                     "output_kind": mde.output_kind, "input": f"{mde.height}x{mde.width}",
                     "height": int(mde.height), "width": int(mde.width)},
@@ -127,47 +127,45 @@ def export_metadata(*, det, folder: Path, variant: str, op, spec, mde, map_name:
     }
 
 
-class ExportedDetector:
-    """Factory of the torch module ``image -> (score, depth, map)`` (the module docstring)."""
+def exported_module(mde, det, variant: str, *, seed: int = 0, portable: bool = True):
+    """(module, extra metadata): the torch module ``image -> (score, depth, map)`` (the module
+    docstring) of the network ``mde`` and the fitted ``det``'s head of ``variant``; ``portable``:
+    only operators every ONNX exporter translates."""
+    import torch
+    from torch import nn
 
-    @staticmethod
-    def build(mde, det, variant: str, *, seed: int = 0, portable: bool = True):
-        """(module, extra metadata): the network ``mde`` and the fitted ``det``'s head of ``variant``."""
-        import torch
-        from torch import nn
+    from dsdtool.monitor.heads import build_head
 
-        from dsdtool.monitor.heads import build_head
+    layers = tuple(n for n in det.inputs() if n != "disp")
+    pred_key = mde.pred_key
 
-        layers = tuple(n for n in det.inputs() if n != "disp")
-        pred_key = mde.pred_key
+    class ExportedDetector(nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.net = mde.net  # registered: its weights are the module's
+            self.head = None
 
-        class Module(nn.Module):
-            def __init__(self):
-                super().__init__()
-                self.net = mde.net  # registered: its weights are the module's
-                self.head = None
+        def taps(self, image):
+            feats = mde.features(image)
+            return ({k: feats[k].half().float() for k in layers}, feats[pred_key].float())
 
-            def taps(self, image):
-                feats = mde.features(image)
-                return ({k: feats[k].half().float() for k in layers}, feats[pred_key].float())
+        def forward(self, image):
+            taps, pred = self.taps(image)
+            score, m = self.head(taps, pred)
+            return score.float().reshape(1), pred, m.float()
 
-            def forward(self, image):
-                taps, pred = self.taps(image)
-                score, m = self.head(taps, pred)
-                return score.float().reshape(1), pred, m.float()
-
-        module = Module()
-        with torch.no_grad():
-            example = module.taps(torch.zeros(1, 3, mde.height, mde.width))[0]
-        module.head = build_head(det, variant, (mde.height, mde.width), mde=mde, example=example, seed=seed,
-                                 portable=portable)
-        module.eval()
-        extra = {}
-        if det.name == "drop":
-            extra["drop"] = {"passes": int(det.cfg.passes), "p": float(det.cfg.p), "mask_seed": module.head.mask_seed,
-                             "masks": "fixed: drawn once from torch.Generator().manual_seed(mask_seed), the draw the "
-                                      "PyTorch path makes for stream row 0 with --seed; every frame gets them"}
-        return module, extra
+    module = ExportedDetector()
+    with torch.no_grad():
+        example = module.taps(torch.zeros(1, 3, mde.height, mde.width))[0]
+    module.head = build_head(det, variant, (mde.height, mde.width), mde=mde, example=example, seed=seed,
+                             portable=portable)
+    module.eval()
+    extra = {}
+    if det.name == "drop":
+        extra["drop"] = {"passes": int(det.cfg.passes), "p": float(det.cfg.p), "mask_seed": module.head.mask_seed,
+                         "masks": "fixed: drawn once from torch.Generator().manual_seed(mask_seed), the draw the "
+                                  "PyTorch path makes for stream row 0 with --seed; every frame gets them"}
+    return module, extra
 
 
 def probe_image(height: int, width: int, seed: int = 0) -> np.ndarray:
@@ -276,7 +274,7 @@ def export(cfg: ExportConfig, *, quiet: bool = True) -> dict:
         raise ConfigError(f"--variant {variant}: {folder} scores {', '.join(variants)}; pick one of them")
     op = operating_point(folder, det.name, variant, threshold=cfg.threshold, threshold_from=cfg.threshold_from, tpr=cfg.tpr)
     alarm_rules.make_alarm(spec, threshold=op.threshold, mean=op.val_mean, std=op.val_std)  # CUSUM needs the ID stats
-    module, extra = ExportedDetector.build(mde, det, variant, seed=cfg.seed, portable=cfg.format == "onnx")
+    module, extra = exported_module(mde, det, variant, seed=cfg.seed, portable=cfg.format == "onnx")
     map_name = _map_name(det)
     meta = export_metadata(det=det, folder=folder, variant=variant, op=op, spec=spec, mde=mde, map_name=map_name,
                            extra={**extra, "seed": int(cfg.seed), "export_format": cfg.format,

@@ -247,7 +247,7 @@ class FixedDropout(nn.Module):
         self.decoder = DepthDecoder(decoder.num_ch_enc, decoder.scales, decoder.num_output_channels)
         self.decoder.load_state_dict(decoder.state_dict())  # the same state dict (DropoutDepthDecoder's docstring)
         self.decoder.eval()
-        self.p, self.calls, self.masks, self._k, self._record = float(p), [], [], 0, False
+        self.p, self.calls, self._k, self._record = float(p), [], 0, False
         for i in range(4, -1, -1):
             for j in (0, 1):
                 self.decoder.conv("upconv", i, j).register_forward_hook(self._hook)
@@ -273,7 +273,6 @@ class FixedDropout(nn.Module):
         for k, c in enumerate(self.calls):
             keep = torch.rand(c, generator=g) >= self.p
             self.register_buffer(f"mask{k}", keep.to(torch.float32) / (1.0 - self.p))
-        self.masks = list(range(len(self.calls)))
 
     def reset(self) -> None:
         self._k = 0

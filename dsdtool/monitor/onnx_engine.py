@@ -76,7 +76,7 @@ class OnnxEngine:
         self.device, self.detector_name, self.output_kind = str(cfg.device), meta["detector"], net["output_kind"]
         self.network = {"family": net["family"], "source": net["source"], "sha256": net["sha256"],
                         "input": net["input"], "output_kind": net["output_kind"], "model": str(model)}
-        self.has_map = "zeros" not in str(meta.get("outputs", {}).get("map", ""))
+        self.has_map = meta.get("map") is not None  # else the file's map output is zeros (1, 1, 1, 1)
 
     def __call__(self, image: np.ndarray, row: int = 0, key: str = ""):
         from dsdtool.models.monodepth2 import image_to_input

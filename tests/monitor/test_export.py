@@ -139,6 +139,7 @@ def test_metadata_carries_the_threshold_the_alarm_and_the_network(export_world):
     assert meta["threshold_origin"].endswith("val_scores.csv") and "S_t > 4" in meta["alarm_rule"]
     assert meta["network"] == {"family": "monodepth2", "source": str(mde.source), "sha256": mde.sha256,
                                "output_kind": "disparity", "input": f"{H}x{W}", "height": H, "width": W}
+    assert meta["map"] == "b" and meta["seed"] == 0
     assert meta["dsdtool_version"] and summary["check"]["ok"] and summary["check"]["relative"] <= RTOL
 
 
