@@ -37,7 +37,8 @@ def operating_from(meta: dict, cfg, path: Path):
                                threshold_from=cfg.threshold_from, tpr=cfg.tpr)
     default_tpr = next(f.default for f in dataclasses.fields(type(cfg)) if f.name == "tpr")  # MonitorConfig's
     stored = meta.get("tpr")
-    if stored is not None and cfg.tpr != default_tpr and abs(cfg.tpr / 100.0 - float(stored)) > 1e-9:
+    asked = cfg.tpr / 100.0 if cfg.tpr > 1.0 else cfg.tpr  # 95 or 0.95, as operating_point reads it
+    if stored is not None and cfg.tpr != default_tpr and abs(asked - float(stored)) > 1e-9:
         raise ConfigError(f"--tpr {cfg.tpr:g}: {path} holds the threshold at {100 * float(stored):g} % TPR; pass "
                           "--threshold-from ID_VAL_scores.csv to pick another, or export again with that --tpr")
     return Operating(variant, float(meta["threshold"]), str(meta.get("threshold_origin", "exported")),
