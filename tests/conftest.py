@@ -26,6 +26,9 @@ LONGEST_FIRST = (
     "tests/reliability/test_kill9.py",
     "tests/benchmark/test_reproduction.py",  # reads that demo run: by now it is built
     "tests/distributed/test_train_torchrun.py",
+    "tests/distributed/test_fit_torchrun.py",
+    "tests/monitor/test_export.py",
+    "tests/monitor/test_interrupts.py",
     "tests/detectors/test_cli.py",
     "tests/distributed/test_infer_torchrun.py",
     "tests/cache/test_extract.py",

@@ -409,3 +409,15 @@ def _torchrun_fit(name: str, cache: Path, out: Path, device: str, procs: int) ->
     if proc.returncode != 0:
         tail = [ln for ln in proc.stderr.splitlines() if "error" in ln.lower()] or proc.stderr.splitlines()[-1:]
         raise RuntimeError(f"torchrun fit {name} exited {proc.returncode}: {tail[0] if tail else ''}")
+
+
+def verdict(report) -> str:
+    """The closing line of a doctor run; ChecksFailed (exit 1) with that line when a check failed."""
+    from dsdtool.core.errors import ChecksFailed
+
+    failed = [c for c in report.checks if not c.ok]
+    line = (f"{len(report.checks) - len(failed)} of {len(report.checks)} checks passed"
+            + (f"; first failure: {failed[0].name}" if failed else ""))
+    if failed:
+        raise ChecksFailed(line)
+    return line

@@ -8,7 +8,7 @@ from typing import Annotated
 
 import typer
 
-from dsdtool.benchmark.doctor import DoctorConfig, environment, run_doctor
+from dsdtool.benchmark.doctor import DoctorConfig, environment, run_doctor, verdict
 from dsdtool.commands.common import build, items_or_none, opt
 
 app = typer.Typer()  # doctor: a top-level command
@@ -43,7 +43,5 @@ def doctor(
         return
     typer.echo(f"\nend-to-end check on {cfg.resolved_device} ({cfg.frames} frames at 64x96):")
     report = run_doctor(cfg, typer.echo)
-    failed = [c for c in report.checks if not c.ok]
-    typer.echo(f"\n{len(report.checks) - len(failed)} of {len(report.checks)} checks passed"
-               + (f"; first failure: {failed[0].name}" if failed else ""))
-    raise typer.Exit(1 if failed else 0)
+    typer.echo("")
+    typer.echo(verdict(report))  # a failed check: ChecksFailed, exit 1, the same line on stderr

@@ -40,3 +40,9 @@ class ScoresError(DsdError):
 
 class BusyError(DsdError):
     """Another live process is writing the same output right now (its pid is in the message)."""
+
+
+class ChecksFailed(DsdError):
+    """A self-check (``dsdtool doctor --run``) found a failure: exit 1, the message names the first."""
+
+    exit_code = 1

@@ -6,5 +6,7 @@ Modules: ``alarms`` (k-of-n, CUSUM), ``model`` (the detector and its operating t
 ``source`` (folders, globs, videos, cameras), ``scorer`` (one frame, the PyTorch path),
 ``frames_out`` (the frame loop and its outputs), ``truth`` (per-frame ground truth),
 ``safety`` (detection delay, false alarms, Safety Gain / Residual Hazard / Availability Cost),
-``run`` (``run_monitor``), ``export`` and ``onnx_engine`` (the exported path).
+``records`` (the files appended as it goes), ``run`` (``run_monitor``), and the exported path:
+``export`` (``dsdtool export``), ``heads`` (each detector's score as a torch head),
+``exported_file`` (reading a file back) and ``onnx_engine`` (``monitor --model FILE.onnx``).
 """

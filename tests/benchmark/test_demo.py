@@ -42,6 +42,7 @@ def test_demo_writes_every_output(demo_run):
     assert (per == PRESETS["tiny"]["test_frames"]).loc[:, :, "test_clear"].all()
 
 
+@pytest.mark.slow  # reads the session demo run
 def test_demo_monitors_a_clear_fog_clear_stream(demo_run):
     """The monitor stage: the stream, its rows and figures, the alarm rules replayed on it."""
     out, first, _, _ = demo_run
