@@ -44,7 +44,7 @@ class Operating:
 def load_detector(model: Path, detector: str, layer: str | None):
     """The one fitted detector at ``model`` (a detector folder, or a folder of per-layer folders
     picked by ``--layer``); returns (detector, its folder)."""
-    from dsdtool.detectors.storage import DETECTOR_FILE, read_detector_meta
+    from dsdtool.detectors.storage import read_detector_meta
     from dsdtool.scoring.run import load_detectors
 
     model = Path(model)
@@ -66,7 +66,6 @@ def load_detector(model: Path, detector: str, layer: str | None):
     det = layers[layer]
     folder = Path(det.fit_info["model_dir"])
     read_detector_meta(folder)  # CheckpointError when damaged
-    assert (folder / DETECTOR_FILE).is_file()
     return det, folder
 
 

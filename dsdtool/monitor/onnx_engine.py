@@ -73,6 +73,14 @@ class OnnxEngine:
             raise ConfigError(f"--layer {cfg.layer}: {model} is the {meta['detector']} of layer {meta['layer']}")
         self.op = operating_from(meta, cfg, model)
         net = meta["network"]
+        if cfg.mde is not None:  # optional here; when given it must be the network inside the file
+            from dsdtool.models import load_mde
+            from dsdtool.models.mde import load_options
+
+            sha = load_mde(cfg.mde, **load_options(cfg)).sha256
+            if sha != net["sha256"]:
+                raise ConfigError(f"--mde {cfg.mde}: {net['family']} weights {sha[:12]}..., but {model} holds the network "
+                                  f"{net['sha256'][:12]}... ({net['source']}); leave --mde out or pass the network it was exported with")
         self.height, self.width = int(net["height"]), int(net["width"])
         self.device, self.detector_name, self.output_kind = str(cfg.device), meta["detector"], net["output_kind"]
         self.network = {"family": net["family"], "source": net["source"], "sha256": net["sha256"],

@@ -162,6 +162,16 @@ def test_the_onnx_engine_reads_its_threshold_from_the_file(export_world, tmp_pat
     assert OnnxEngine(MonitorConfig(source=".", out=tmp_path, model=path, threshold=0.125)).op.threshold == 0.125
     with pytest.raises(ConfigError, match="--variant minmax-mean"):
         OnnxEngine(MonitorConfig(source=".", out=tmp_path, model=path, variant="minmax-mean"))
+    # --mde is optional with a file; given, it must be the network inside it
+    assert OnnxEngine(MonitorConfig(source=".", out=tmp_path, model=path, mde=export_world["mde_dir"])).op
+    import torch
+
+    from dsdtool.models.monodepth2 import Monodepth2, save_monodepth2
+
+    torch.manual_seed(7)
+    other = save_monodepth2(Monodepth2(18), tmp_path / "other", height=H, width=W, use_stereo=False)
+    with pytest.raises(ConfigError, match="--mde .*other.*leave --mde out"):
+        OnnxEngine(MonitorConfig(source=".", out=tmp_path, model=path, mde=other))
 
 
 @needs_ort
