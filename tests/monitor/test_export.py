@@ -91,7 +91,10 @@ CASES = ([(n, None, f) for n in EXPORTABLE for f in ("torchscript", "onnx")]
 # i2i's ONNX file through torch's default exporter (torch.export + onnxscript), the others through
 # the TorchScript-based one (several times faster to export): both are what `--onnx-exporter` offers
 DYNAMO_CASE = ("i2i", None, "onnx")
-PARAMS = [pytest.param(*c, marks=needs_ort if c[2] == "onnx" else (), id=f"{c[0]}-{c[1] or 'first'}-{c[2]}") for c in CASES]
+# `make test-quick` keeps one case per format (vae in ONNX, i2i in TorchScript); `make test` runs them all
+QUICK = {("vae", None, "onnx"), ("i2i", None, "torchscript")}
+PARAMS = [pytest.param(*c, marks=([needs_ort] if c[2] == "onnx" else []) + ([] if c in QUICK else [pytest.mark.slow]),
+                       id=f"{c[0]}-{c[1] or 'first'}-{c[2]}") for c in CASES]
 
 
 @pytest.mark.parametrize("name, variant, fmt", PARAMS)

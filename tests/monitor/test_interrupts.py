@@ -15,6 +15,8 @@ import pytest
 
 from tests._helpers.processes import ENV, cli_cmd
 
+pytestmark = pytest.mark.slow  # child processes stopped mid-stream: deselected by `make test-quick`
+
 LONG = 120  # frames: the world's 34 over and over, so that the signal lands mid-stream
 
 
