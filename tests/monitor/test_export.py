@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import copy
 import dataclasses
-import importlib.util
 import json
 import sys
 
@@ -23,8 +22,7 @@ from typer.testing import CliRunner
 
 from tests._helpers.detectors import H, W, mde_net, scenes, tiny_configs, write_mde_cache
 
-HAS_ORT = importlib.util.find_spec("onnxruntime") is not None and importlib.util.find_spec("onnx") is not None
-needs_ort = pytest.mark.skipif(not HAS_ORT, reason='onnxruntime/onnx not installed (pip install "dsdtool[deploy]")')
+# onnx and onnxruntime come with the deploy extra, which `make test` installs: the ONNX cases run, never skip
 EXPORTABLE = ("i2i", "vae", "ssd", "ts", "imgdec", "post", "drop", "log")
 ONE_EPOCH = {"i2i": {"epochs": 1, "decay_epochs": 0}, "vae": {"epochs": 1}, "ssd": {"epochs": 1}, "ts": {"epochs": 1},
              "imgdec": {"epochs": 1}, "drop": {"epochs": 1}, "log": {"epochs": 1}, "post": {}}
@@ -93,7 +91,7 @@ CASES = ([(n, None, f) for n in EXPORTABLE for f in ("torchscript", "onnx")]
 DYNAMO_CASE = ("i2i", None, "onnx")
 # `make test-quick` keeps one case per format (vae in ONNX, i2i in TorchScript); `make test` runs them all
 QUICK = {("vae", None, "onnx"), ("i2i", None, "torchscript")}
-PARAMS = [pytest.param(*c, marks=([needs_ort] if c[2] == "onnx" else []) + ([] if c in QUICK else [pytest.mark.slow]),
+PARAMS = [pytest.param(*c, marks=[] if c in QUICK else [pytest.mark.slow],
                        id=f"{c[0]}-{c[1] or 'first'}-{c[2]}") for c in CASES]
 
 
@@ -146,7 +144,6 @@ def test_metadata_carries_the_threshold_the_alarm_and_the_network(export_world):
     assert meta["dsdtool_version"] and summary["check"]["ok"] and summary["check"]["relative"] <= RTOL
 
 
-@needs_ort
 def test_the_onnx_engine_reads_its_threshold_from_the_file(export_world, tmp_path):
     from dsdtool.core.errors import ConfigError
     from dsdtool.monitor.exported_file import read_metadata
@@ -177,7 +174,6 @@ def test_the_onnx_engine_reads_its_threshold_from_the_file(export_world, tmp_pat
         OnnxEngine(MonitorConfig(source=".", out=tmp_path, model=path, mde=other))
 
 
-@needs_ort
 def test_an_onnx_file_without_dsdtool_metadata_is_refused(export_world, tmp_path):
     import onnx
 
@@ -194,7 +190,6 @@ def test_an_onnx_file_without_dsdtool_metadata_is_refused(export_world, tmp_path
     assert "\n" not in str(err.value)
 
 
-@needs_ort
 def test_without_onnxruntime_the_engine_names_the_extra(export_world, tmp_path, monkeypatch):
     from dsdtool.core.errors import ConfigError
     from dsdtool.monitor.onnx_engine import OnnxEngine
