@@ -133,7 +133,9 @@ def disp_scale_of(cache, max_rows: int = 256) -> float:
 
 
 def aggregate(err: np.ndarray, aggregations) -> dict[str, np.ndarray]:
-    """Per-image aggregates of per-pixel errors ``err`` (b, P): mean, median, p95 -> (b,)."""
+    """Per-image aggregates of per-pixel errors ``err`` (b, P): mean, median, p95 -> (b,).
+
+    The definition, in numpy; scoring computes it on the device with :func:`aggregate_on_device`."""
     out = {}
     for a in aggregations:
         if a == "mean":
@@ -145,6 +147,57 @@ def aggregate(err: np.ndarray, aggregations) -> dict[str, np.ndarray]:
         else:
             raise ValueError(f"unknown aggregation {a!r}")
     return out
+
+
+def _order_statistic(flat: torch.Tensor, k: int) -> torch.Tensor:
+    """The k-th smallest (0-based) of each row of ``flat`` (b, P) -> (b,): a selection, not a sort."""
+    import torch
+
+    return torch.kthvalue(flat, k + 1, dim=1).values
+
+
+def _percentile(flat: torch.Tensor, q: float) -> torch.Tensor:
+    """numpy's ``percentile(flat, 100 q, axis=1)`` ('linear') in float32 on ``flat``'s device:
+    the same two order statistics and numpy's two-sided lerp, so equal bit for bit on CPU
+    (torch.quantile is not used: it refuses inputs over 2**24 elements, a batch of 16 at 375x1242)."""
+    pos = q * (flat.shape[1] - 1)
+    lo = int(pos // 1)
+    t = pos - lo
+    a = _order_statistic(flat, lo)
+    if t == 0.0:
+        return a
+    b = _order_statistic(flat, lo + 1)
+    d = b - a
+    return b - d * (1.0 - t) if t >= 0.5 else a + d * t
+
+
+def aggregate_on_device(err: torch.Tensor, aggregations) -> dict[str, np.ndarray]:
+    """:func:`aggregate` of ``err`` (b, P) where it lies (the GPU): only the (b,) aggregates come
+    to the host, in one copy. The same dtypes as :func:`aggregate` (mean float64, median and p95
+    float32) and, on CPU, the same values (median and p95 bit for bit, the mean to float64
+    rounding: another summation order)."""
+    import torch
+
+    flat = err.float()
+    n = int(flat.shape[1])
+    cols = []
+    for a in aggregations:
+        if a == "mean":
+            cols.append(flat.sum(dim=1, dtype=torch.float64) / n)
+        elif a == "median":
+            med = (_order_statistic(flat, n // 2) if n % 2 else
+                   (_order_statistic(flat, n // 2 - 1) + _order_statistic(flat, n // 2)) / 2)
+            cols.append(med.double())
+        elif a == "p95":
+            cols.append(_percentile(flat, 0.95).double())
+        else:
+            raise ValueError(f"unknown aggregation {a!r}")
+    if not cols:
+        return {}
+    # kthvalue orders a NaN last; numpy's median and percentile give NaN for a row holding one
+    nan = torch.isnan(flat).any(dim=1, keepdim=True)
+    host = torch.where(nan, torch.nan, torch.stack(cols, dim=1)).cpu().numpy()
+    return {a: host[:, i] if a == "mean" else host[:, i].astype(np.float32) for i, a in enumerate(aggregations)}
 
 
 class I2IDetector(Detector):
@@ -362,11 +415,11 @@ class I2IDetector(Detector):
                     torch.manual_seed(int(seed) * 1_000_003 + int(rows[0]))
                 pred = self._to_disp(G(self._prep(x)))
                 err = (disp - pred).abs()[:, 0]
-                err_np = err.float().cpu().numpy()
-                for a, v in aggregate(err_np.reshape(err_np.shape[0], -1), cfg.aggregations).items():
+                # aggregated on the device: only (b,) per variant comes back unless maps are written
+                for a, v in aggregate_on_device(err.flatten(1), cfg.aggregations).items():
                     parts[a].append(v)
                 if writer is not None:
-                    writer.write(rows, err_np, pred[:, 0].float().cpu().numpy())
+                    writer.write(rows, err.float().cpu().numpy(), pred[:, 0].float().cpu().numpy())
                 b.advance(len(rows))
         if writer is not None:
             writer.close()

@@ -7,7 +7,13 @@ import pandas as pd
 import pytest
 import torch
 
-from dsdtool.detectors.i2i import I2IConfig, I2IDetector, aggregate, linear_decay
+from dsdtool.detectors.i2i import (
+    I2IConfig,
+    I2IDetector,
+    aggregate,
+    aggregate_on_device,
+    linear_decay,
+)
 from dsdtool.metrics import ood_metrics
 from dsdtool.models.pix2pix import I2IGenerator, auto_num_downs
 from dsdtool.scoring.maps import MapWriter
@@ -98,6 +104,27 @@ def test_aggregations():
     np.testing.assert_allclose(a["mean"], [1.5, 2.0])
     np.testing.assert_allclose(a["median"], [1.5, 1.0])
     np.testing.assert_allclose(a["p95"], np.percentile(err, 95, axis=1))
+
+
+@pytest.mark.parametrize("n", [1, 2, 7, 20, 96 * 320 + 1])
+def test_aggregations_on_the_device_equal_numpy(n):
+    # odd and even pixel counts, a row of ties, a row holding a NaN: numpy's median, percentile
+    # ('linear') and their dtypes, from the tensor (scoring copies only these (b,) values)
+    rng = np.random.default_rng(n)
+    err = (rng.random((4, n)) * np.array([[1e-3], [1.0], [40.0], [1.0]])).astype(np.float32)
+    err[3, : n // 2] = 0.25
+    nan_row = err[[0]].copy()
+    nan_row[0, n // 3] = np.nan
+    err = np.concatenate([err, nan_row])
+    want = aggregate(err, ("mean", "median", "p95"))
+    got = aggregate_on_device(torch.from_numpy(err), ("p95", "mean", "median"))
+    assert list(got) == ["p95", "mean", "median"]
+    for a in want:
+        assert got[a].dtype == want[a].dtype, a
+    np.testing.assert_array_equal(got["median"], want["median"])
+    np.testing.assert_array_equal(got["p95"], want["p95"])
+    np.testing.assert_allclose(got["mean"], want["mean"], rtol=1e-12)
+    assert np.isnan(got["mean"][-1]) and np.isnan(got["median"][-1]) and np.isnan(got["p95"][-1])
 
 
 @pytest.mark.parametrize("hw,expected", [((192, 640), 6), ((96, 320), 5), ((64, 64), 5), ((512, 512), 8), ((4, 4), 2)])
