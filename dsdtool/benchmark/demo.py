@@ -61,6 +61,8 @@ class DemoConfig:
     ``out``); runs that share it (other detector seeds) reuse the world. world_seed: the seed of
     the world and MDE (None: ``seed``); ``seed`` alone then seeds the detectors. mde_arch:
     ``train-mde --arch`` (resnet; vit-dpt: the MDE and the stages after it under ``<world>/vit-dpt``).
+    plots: draw the report's figures (False: tables only, `dsdtool report plots` draws them later;
+    a run that turns them off removes the figures of an earlier run, which showed other scores).
     """
 
     out: Path = Path("demo_out")
@@ -75,6 +77,7 @@ class DemoConfig:
     world_dir: Path | None = None
     world_seed: int | None = None
     mde_arch: str = "resnet"
+    plots: bool = True
 
     def __post_init__(self):
         if self.world not in DEMO_WORLDS:
@@ -402,7 +405,7 @@ def _report(d: _Demo, done: dict) -> dict:
         out=d.out / "tables", scores=d.scores, id_ref=id_ref, ood_refs=main_ood,
         layer=d.cfg.table_layer, depth=tuple(Path(x) for x in done["depth"]), seed=d.cfg.seed,
         uncertainty=tuple(Path(x) for x in done["uncertainty"])), quiet=d.quiet)
-    plots = write_plots(ReportPlotsConfig(
+    plots = [] if not d.cfg.plots else write_plots(ReportPlotsConfig(
         out=d.out / "plots", scores=d.scores, id_ref=id_ref, ood_refs=ood_refs, layer=d.cfg.table_layer,
         examples=d.out / "maps" if "i2i" in d.cfg.detectors else None, seed=d.cfg.seed,
         uncertainty=tuple(Path(x) for x in done["uncertainty"])), quiet=d.quiet)
@@ -470,7 +473,8 @@ def demo_stages(cfg: DemoConfig, *, quiet: bool = False) -> list[Stage]:
         *_score_stages(d),
         Stage("uncertainty", partial(_uncertainty, d), reads=_score_names(cfg), outputs=(out / "uncertainty",)),
         Stage("report", partial(_report, d), reads=(*_score_names(cfg), "depth", "uncertainty"),
-              outputs=(out / "tables", out / "plots"), options={"layer": cfg.table_layer}),
+              outputs=(out / "tables", out / "plots"),
+              options={"layer": cfg.table_layer} | ({} if cfg.plots else {"plots": False})),
         Stage("monitor", partial(monitor_stage, d, split_refs=_split_refs), reads=("score_i2i",) if "i2i" in cfg.detectors else "report",
               outputs=(out / "monitor",), options={"layer": cfg.table_layer}),
     ]

@@ -40,11 +40,13 @@ def demo(
     world_dir: Annotated[Path | None, opt(DemoConfig, "world_dir", "--world-dir", help="Keep the world's stages (data, MDE, calibration, caches) here, shared by runs of other --seed (default: in --out).")] = None,
     world_seed: Annotated[int | None, opt(DemoConfig, "world_seed", "--world-seed", help="Seed of the world and the MDE (default: --seed; then --seed seeds the detectors only).")] = None,
     mde_arch: Annotated[MDEArch | None, opt(DemoConfig, "mde_arch", "--mde-arch", help="The depth network train-mde trains: resnet (Monodepth2) or vit-dpt (a small ViT + DPT; the hf extra); a vit-dpt run keeps its MDE, calibration and caches under WORLD/vit-dpt.")] = None,
+    plots: Annotated[bool | None, opt(DemoConfig, "plots", "--plots/--no-plots", help="Draw the report's figures (--no-plots: tables only; `dsdtool report plots` draws them later).")] = None,
     quiet_: Quiet = False,
 ):
     """The whole DSD evaluation on the built-in synthetic data, one command (resumes on rerun)."""
     cfg = build(DemoConfig, out=out, world=world, size=size, detectors=items_or_none(detectors), table_layer=layer,
-                device=device, seed=seed, workers=workers, world_dir=world_dir, world_seed=world_seed, mde_arch=mde_arch)
+                device=device, seed=seed, workers=workers, world_dir=world_dir, world_seed=world_seed, mde_arch=mde_arch,
+                plots=plots)
     summary = run_demo(cfg, quiet=quiet(quiet_))
     md = summary["tables"]
     for name in sorted(md):

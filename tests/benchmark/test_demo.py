@@ -103,8 +103,10 @@ def test_demo_tiny_repeats_byte_for_byte(demo_run, tmp_path):
     """A second from-scratch run (one machine, one thread count) gives the same bytes."""
     a = demo_run[0]
     b = tmp_path / "b"
-    res = runner.invoke(app, ["--quiet", "demo", "--out", str(b), "--size", "tiny", "--workers", "1"])
+    # the figures are not compared (the session run draws them): tables only, sooner
+    res = runner.invoke(app, ["--quiet", "demo", "--out", str(b), "--size", "tiny", "--workers", "1", "--no-plots"])
     assert res.exit_code == 0, res.output
+    assert not (b / "plots").exists() and (a / "plots").is_dir()
     assert (a / "scores.csv").read_bytes() == (b / "scores.csv").read_bytes()
     tables = sorted(p.relative_to(a) for p in (a / "tables").rglob("*") if p.suffix in (".csv", ".md"))
     assert tables
@@ -219,7 +221,7 @@ def test_a_registered_detector_brings_its_own_preset(tmp_path, monkeypatch):
 def test_demo_drone_world_end_to_end(tmp_path):
     out = tmp_path / "drone"
     r = runner.invoke(app, ["--quiet", "demo", "--out", str(out), "--world", "drone", "--size", "tiny",
-                            "--detectors", "i2i", "--workers", "1"])
+                            "--detectors", "i2i", "--workers", "1", "--no-plots"])
     assert r.exit_code == 0, r.output
     scores = pd.read_csv(out / "scores.csv")
     assert {"test_clear", "test_fog", "test_dusk", "test_domain"} <= set(scores["split"])
@@ -258,7 +260,7 @@ def test_a_stale_fit_left_by_a_failed_run_is_refit(tmp_path):
     stale.mkdir(parents=True)
     (stale / "detector.json").write_text(json.dumps({"format": 1, "detector": "vae", "fit": {"fit_fingerprint": "old"}}))
     r = runner.invoke(app, ["--quiet", "demo", "--out", str(out), "--size", "tiny", "--detectors", "vae",
-                            "--workers", "1"])
+                            "--workers", "1", "--no-plots"])
     assert r.exit_code == 0, r.output
     meta = json.loads((stale / "detector.json").read_text())
     assert meta["fit"]["fit_fingerprint"] != "old" and (stale / "train_log.csv").is_file()

@@ -73,7 +73,7 @@ def bench_runs(tmp_path_factory):
     try:
         for seed in (0, 1):
             cfg = DemoConfig(out=root / f"seed{seed}", size="bench", detectors=DETECTORS, seed=seed, world_seed=0,
-                             world_dir=world, workers=1)
+                             world_dir=world, workers=1, plots=False)
             runs[seed] = run_demo(cfg, quiet=True)
     finally:
         mp.undo()
