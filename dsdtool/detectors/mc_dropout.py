@@ -12,7 +12,11 @@ Score (mde_ood ``drop_uct``): the per-pixel variance (unbiased, as ``torch.var``
 scale-0 disparity over ``passes`` stochastic passes (8), ``mean`` over the image and
 ``minmax-mean`` (the reference min-max normalises each map). The dropout masks of a sample
 come from a generator seeded by (seed, row), so scores are deterministic and do not depend on
-the batch a sample is scored in.
+the batch a sample is scored in. The generator lives on the scoring device, so the masks are
+drawn there (none crosses PCIe): on CPU the masks (and the scores) are the ones of a CPU
+generator; on CUDA they come from a CUDA generator (Philox), so they differ from the CPU's and
+the scores agree with CPU scores statistically, not to the digit, while staying deterministic
+per (seed, row) on that device.
 
 Deviation: mono-uncertainty's Drop is the whole MDE trained self-supervised with dropout;
 here only the decoder is trained, on the frozen encoder, distilling the MDE's disparity (no
@@ -111,7 +115,9 @@ class DropDetector(FeatureDecoderDetector):
     def _map(self, decoder, feats, batch, rows, seed):
         import torch
 
-        decoder.mask_generators = [torch.Generator().manual_seed(int(seed) * 1_000_003 + int(r)) for r in rows]
+        device = feats[-1].device  # the masks are drawn where the decoder runs (a per-row generator there)
+        decoder.mask_generators = [torch.Generator(device=device).manual_seed(int(seed) * 1_000_003 + int(r))
+                                   for r in rows]
         try:
             disps = torch.stack([self._decode(decoder, feats)[("disp", 0)][:, 0] for _ in range(self.cfg.passes)])
         finally:

@@ -56,8 +56,11 @@ class DropoutDepthDecoder(DepthDecoder):
 
     The dropout sits in forward hooks, so the state dict is exactly a DepthDecoder's (a
     released ``depth.pth`` loads into it and back). ``mask_generators``: None draws masks from
-    torch's global generator (training); a list of one CPU ``torch.Generator`` per sample of
-    the batch draws each sample's channel masks from its own generator (scoring).
+    torch's global generator (training); a list of one ``torch.Generator`` per sample of the
+    batch draws each sample's channel masks from its own generator (scoring), on the generator's
+    device: a generator on the output's device draws the mask there, so no mask crosses PCIe.
+    A CUDA generator draws other numbers than a CPU one of the same seed (Philox, not the
+    Mersenne twister), so CUDA masks differ from CPU masks; each is deterministic per seed.
     """
 
     def __init__(self, num_ch_enc, scales=(0, 1, 2, 3), num_output_channels: int = 1, p: float = DROPOUT_P):
@@ -77,6 +80,6 @@ class DropoutDepthDecoder(DepthDecoder):
         if len(gens) != out.shape[0]:
             raise ValueError(f"{len(gens)} mask generators for a batch of {out.shape[0]}")
         c = out.shape[1]
-        keep = torch.stack([torch.rand(c, generator=g) >= self.p for g in gens])
-        mask = keep.to(device=out.device, dtype=out.dtype) / (1.0 - self.p)
+        keep = torch.stack([torch.rand(c, generator=g, device=g.device) >= self.p for g in gens])
+        mask = keep.to(device=out.device, dtype=out.dtype) / (1.0 - self.p)  # a no-op copy when g is on out's device
         return out * mask[:, :, None, None]

@@ -216,6 +216,21 @@ def test_dropout_decoder_keeps_the_released_layout_and_drops_channels():
         DropoutDepthDecoder(ch, p=1.0)
 
 
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="masks drawn on a CUDA generator need a GPU; none here")
+def test_dropout_masks_are_drawn_on_the_device_deterministic_per_seed():
+    dec = DropoutDepthDecoder([64, 64, 128, 256, 512]).cuda()
+    out = torch.ones(2, 100, 4, 4, device="cuda")
+
+    def masks(seeds):
+        dec.mask_generators = [torch.Generator(device="cuda").manual_seed(s) for s in seeds]
+        return dec._dropout(None, None, out)
+
+    y = masks([3, 4])
+    assert y.device.type == "cuda"
+    assert torch.equal(y, masks([3, 4])) and not torch.equal(y[0], y[1])
+    assert torch.equal(masks([4, 3])[0], y[1])  # a row's mask is its generator's, whatever the batch
+
+
 def test_drop_fit_from_the_mde_decoder(wider_world):
     # lr ~ 0: the fitted decoder is the MDE's depth decoder (Adam moves weights by ~lr per step)
     det = DropDetector(DropConfig(epochs=1, batch_size=4, lr=1e-12, init="mde", scales=(0,))).fit(wider_world["caches"]["train_nostem"])
