@@ -308,8 +308,7 @@ def extract(cfg: ExtractConfig, *, quiet: bool = False) -> Path:
     if cfg.shard is not None:
         raise ConfigError(f"--shard {cfg.shard[0]}/{cfg.shard[1]} under torchrun: each rank takes its own shard; "
                           "drop --shard, or run the shards without torchrun")
-    distributed.init(cfg.device)
-    try:
+    with distributed.session(cfg.device):  # a caller's process group stays the caller's
         if not cfg.merge:
             mine = dataclasses.replace(cfg, shard=dist.shard, device=distributed.rank_device(cfg.device, dist))
             distributed.gather_or_raise(lambda: _extract_one(mine, quiet=quiet or not dist.is_main, merge=False),
@@ -317,8 +316,6 @@ def extract(cfg: ExtractConfig, *, quiet: bool = False) -> Path:
         merged = dataclasses.replace(cfg, merge=True)
         return distributed.gather_or_raise(lambda: _extract_one(merged) if dist.is_main else None,
                                            "extract (rank 0 merging the shards)")[0]
-    finally:
-        distributed.destroy()
 
 
 def _extract_one(cfg: ExtractConfig, *, quiet: bool = False, merge: bool = True) -> Path:

@@ -139,11 +139,8 @@ def run_score(cfg: ScoreConfig, *, quiet: bool = False) -> dict:
     dist = distributed.context()
     if not dist.active:
         return _run_score(cfg, quiet=quiet, dist=dist)
-    distributed.init(cfg.device)
-    try:
+    with distributed.session(cfg.device):  # a caller's process group stays the caller's
         return _run_score(cfg, quiet=quiet or not dist.is_main, dist=dist)
-    finally:
-        distributed.destroy()
 
 
 def _score_rows(det, cache, cfg: ScoreConfig, device: str, maps, quiet: bool, dist) -> dict[str, np.ndarray]:
