@@ -1,5 +1,7 @@
 """OOD metrics on 1M ID + 1M OOD scores: all five vs np.sort of the same 2M values (goal <= 3x)
-and vs sklearn roc_auc_score alone (goal <= 1.0x).
+and vs sklearn roc_auc_score alone (goal <= 1.0x). Risk-coverage on 1M images: AURC + AUGRC vs
+one np.argsort of the 1M scores (goal <= 2x); with Spearman, which also ranks the residuals, vs
+two argsorts (goal <= 2x, each sort within 2x as above) and vs scipy.stats.spearmanr alone.
 
 Each timing is the best of 9 (DSD_BENCH_QUICK=1: 3) runs, ours and the baseline alternately.
 """
@@ -12,7 +14,7 @@ import time
 import numpy as np
 from sklearn.metrics import roc_auc_score
 
-from dsdtool.metrics import ood_metrics
+from dsdtool.metrics import ood_metrics, risk_coverage, risk_metrics
 
 QUICK = os.environ.get("DSD_BENCH_QUICK") == "1"
 REPEAT = 3 if QUICK else 9
@@ -61,6 +63,27 @@ def main() -> None:
     m = ood_metrics(id_s, ood_s)
     print(f"ood_metrics (5 metrics, 1M+1M): {ours:.3f} s vs sklearn roc_auc_score alone {base:.3f} s "
           f"-> ratio {ours / base:.2f}x (goal <= 1.0x); AUROC {m['AUROC']:.4f} vs {roc_auc_score(y, s):.4f}")
+
+    risk_cases()
+
+
+def risk_cases(n: int = 1_000_000) -> None:
+    """AURC / AUGRC (one sort of the scores) and Spearman (one of the residuals too) over n images."""
+    from scipy.stats import spearmanr
+
+    rng = np.random.default_rng(1)
+    score = rng.normal(0.0, 1.0, n)
+    abs_rel = np.abs(0.1 + 0.05 * score + rng.normal(0.0, 0.05, n))
+    for what, s in (("no ties", score), ("rounded to 1e-3: heavy ties", np.round(score, 3))):
+        base, ours = interleaved(lambda s=s: np.argsort(s), lambda s=s: risk_coverage(s, abs_rel))
+        print(f"risk_coverage (AURC + AUGRC, {n // 1000}k images, {what}): {ours:.3f} s vs one np.argsort "
+              f"{base:.3f} s -> ratio {ours / base:.2f}x (goal <= 2x)", flush=True)
+    base, ours = interleaved(lambda: (np.argsort(score), np.argsort(abs_rel)), lambda: risk_metrics(score, abs_rel))
+    print(f"risk_metrics (AURC + AUGRC + spearman, {n // 1000}k): {ours:.3f} s vs two np.argsort (scores and "
+          f"residuals) {base:.3f} s -> ratio {ours / base:.2f}x (goal <= 2x)", flush=True)
+    base = best_of(lambda: spearmanr(score, abs_rel))
+    print(f"risk_metrics vs scipy.stats.spearmanr alone {base:.3f} s -> ratio {ours / base:.2f}x (goal <= 1x); "
+          f"spearman {risk_metrics(score, abs_rel)['spearman']:.6f} vs {spearmanr(score, abs_rel).statistic:.6f}")
 
 
 if __name__ == "__main__":
