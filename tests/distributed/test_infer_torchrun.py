@@ -74,13 +74,40 @@ def job(tmp_path_factory) -> dict:
     return {"root": root, "extract": extract, "cache": cache}
 
 
-def test_extract_two_ranks_equal_one_process(job):
+def score_argvs(job) -> dict[str, list[str]]:
+    return {"i2i": ["score", "--cache", str(job["cache"]), "--model", str(job["root"] / "i2i"), "--batch-size", "3",
+                    "--maps-png", "5"],
+            "ts": ["baselines", "score", "ts", "--cache", str(job["cache"]), "--model", str(job["root"] / "ts"),
+                   "--batch-size", "4"]}
+
+
+@pytest.fixture(scope="module")
+def two_ranks(job) -> list[dict]:
+    """Both extracts and both scorings under ONE torchrun launch (tests/distributed/run_commands.py):
+    each command's exit code and output per rank; one process scores the same into ``root/one``."""
+    import json
+
     root = job["root"]
-    for comp in ("none", "gzip:1"):
-        res = torchrun(*job["extract"], "--out", str(root / f"two-{comp}"), "--compression", comp)
-        assert res.returncode == 0, res.stderr
+    one, two = root / "score-one", root / "score-two"
+    commands = [["--quiet", *job["extract"], "--out", str(root / f"two-{comp}"), "--compression", comp]
+                for comp in ("none", "gzip:1")]
+    for argv in score_argvs(job).values():
+        cli(*argv, "--out", one / "scores.csv", "--maps", one / "maps")
+        commands.append(["--quiet", *argv, "--out", str(two / "scores.csv"), "--maps", str(two / "maps")])
+    (root / "job.json").write_text(json.dumps({"commands": commands, "results": str(root / "results.json")}))
+    cmd = torchrun_cmd(root / "job.json", quiet=False, entry=(str(Path(__file__).with_name("run_commands.py")),))
+    res = subprocess.run(cmd, env=ENV, capture_output=True, text=True, timeout=600)
+    done = json.loads((root / "results.json").read_text()) if (root / "results.json").is_file() else []
+    assert res.returncode == 0 and len(done) == len(commands), (done[-1:] or res.stderr[-3000:])
+    return done
+
+
+def test_extract_two_ranks_equal_one_process(job, two_ranks):
+    root = job["root"]
+    for comp, run in zip(("none", "gzip:1"), two_ranks[:2]):
         merged = root / f"two-{comp}" / "folder" / "all.h5"
-        assert res.stdout.split() == [str(merged)]  # one line, from rank 0
+        assert [r["exit_code"] for r in run["ranks"]] == [0, 0]
+        assert run["ranks"][0]["output"].split() == [str(merged)] and run["ranks"][1]["output"] == ""  # rank 0 prints
         assert sorted(p.name for p in merged.parent.iterdir()) == ["all.h5"]  # shards merged and removed
         if comp == "none":
             assert_same_cache(job["cache"], merged)
@@ -92,15 +119,12 @@ def test_extract_two_ranks_equal_one_process(job):
                 assert all(a[k][()].tobytes() == b[k][()].tobytes() for k in a if k != "keys")
 
 
-def test_score_and_baselines_score_two_ranks_equal_one_process(job, tmp_path):
-    one, two = tmp_path / "one", tmp_path / "two"
-    i2i = ["score", "--cache", str(job["cache"]), "--model", str(job["root"] / "i2i"), "--batch-size", "3", "--maps-png", "5"]
-    ts = ["baselines", "score", "ts", "--cache", str(job["cache"]), "--model", str(job["root"] / "ts"), "--batch-size", "4"]
-    for argv in (i2i, ts):
-        cli(*argv, "--out", one / "scores.csv", "--maps", one / "maps")
-        res = torchrun(*argv, "--out", str(two / "scores.csv"), "--maps", str(two / "maps"))
-        assert res.returncode == 0, res.stderr
-        assert len(res.stdout.strip().splitlines()) == 1, res.stdout  # rank 0's summary only
+def test_score_and_baselines_score_two_ranks_equal_one_process(job, two_ranks):
+    one, two = job["root"] / "score-one", job["root"] / "score-two"
+    for run in two_ranks[2:]:
+        assert [r["exit_code"] for r in run["ranks"]] == [0, 0]
+        out = [r["output"].strip() for r in run["ranks"]]
+        assert len(out[0].splitlines()) == 1 and out[1] == "", out  # rank 0's summary only
     assert (one / "scores.csv").read_bytes() == (two / "scores.csv").read_bytes()
     assert_same_tree(one / "maps", two / "maps")  # .npy maps, index.csv, PNGs, colour scale
 
