@@ -9,7 +9,9 @@ JSON line in ``<out>.runs.jsonl`` (written with the rows, under the scores file'
 
 Per-pixel maps (``--maps DIR``; i2i, ts, imgdec, post, drop, log): one float16 ``.npy`` per
 sample (``DIR/<variant group>/<row>.npy``, shape (H, W), disparity units), an ``index.csv``
-(row, key, file) and a colour PNG of the first few.
+(row, key, file) and a colour PNG of the first few; the ``.npy`` files are written by a
+background thread (:mod:`dsdtool.scoring.maps`), all of them on disk when a detector's scoring
+ends, fails or is interrupted.
 
 Under torchrun (``WORLD_SIZE`` > 1) each rank scores its batch-aligned share of the rows on
 its own device (a view of the cache, :meth:`dsdtool.cache.FeatureCache.rows`); rank 0 gathers
@@ -163,6 +165,19 @@ def _score_rows(det, cache, cfg: ScoreConfig, device: str, maps, quiet: bool, di
     return {v: np.concatenate([p[v] for p in parts if p]) for v in variants}
 
 
+def _score_rows_and_maps(det, cache, cfg: ScoreConfig, device: str, maps, quiet: bool, dist) -> dict[str, np.ndarray]:
+    """:func:`_score_rows`, then every map handed to the writer threads is on disk, also when the
+    scoring failed or was interrupted (their failure is raised unless that one is on its way)."""
+    done = False
+    try:
+        scores = _score_rows(det, cache, cfg, device, maps, quiet, dist)
+        done = True
+        return scores
+    finally:
+        if maps is not None:
+            maps.finish(raise_errors=done)
+
+
 def _run_score(cfg: ScoreConfig, *, quiet: bool, dist) -> dict:
     import pandas as pd
 
@@ -187,7 +202,7 @@ def _run_score(cfg: ScoreConfig, *, quiet: bool, dist) -> dict:
     for det in dets:
         det.with_options(cfg.options)
         t0 = time.perf_counter()
-        scores = _score_rows(det, cache, cfg, device, maps, quiet, dist)
+        scores = _score_rows_and_maps(det, cache, cfg, device, maps, quiet, dist)
         dt = time.perf_counter() - t0
         seconds += dt
         frames.append(score_frame(cache, det.name, scores))

@@ -215,8 +215,9 @@ def test_a_map_that_fails_half_way_is_not_published(tmp_path, monkeypatch):
 
     monkeypatch.setattr(np.lib.format, "write_array", dies_half_way)
     w = MapWriter(tmp_path / "maps", ["a"], n_png=0)
-    with pytest.raises(OSError, match="disk full"):
+    with pytest.raises(OSError, match="disk full"):  # written in the background: raised by close at the latest
         w.write([0], np.ones((1, 4, 5), np.float32))
+        w.close()
     assert list((tmp_path / "maps").iterdir()) == []
 
 
