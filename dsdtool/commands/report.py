@@ -20,6 +20,7 @@ from dsdtool.commands.common import (
 )
 from dsdtool.core.config import parse_split_ref, parse_split_refs
 from dsdtool.metrics.ood import CONVENTIONS
+from dsdtool.report.openood import GROUPS_HELP, parse_groups
 from dsdtool.report.plots import ReportPlotsConfig, write_plots
 from dsdtool.report.tables import ReportTablesConfig, parse_variants, write_tables
 
@@ -66,13 +67,18 @@ def tables(
     stereo: Annotated[list[str] | None, opt(ReportTablesConfig, "stereo", "--stereo", help="Stereo-metric CSV(s) (eval stereo).")] = None,
     scale: Annotated[list[str] | None, opt(ReportTablesConfig, "scale", "--scale", help="Scale-recovery metric CSV(s) (uav eval).")] = None,
     uncertainty: Annotated[list[str] | None, opt(ReportTablesConfig, "uncertainty", "--uncertainty", help="Pixel-level CSV(s) (eval uncertainty): AUSE / AURG per detector map and split.")] = None,
+    risk: Annotated[bool | None, opt(ReportTablesConfig, "risk", "--risk", help="Risk tables risk__<ID>__<OOD>.csv: AURC, AUGRC and Spearman of each detector's score against the per-image Abs Rel of the --depth CSVs, ID and OOD images pooled.")] = None,
+    groups: Annotated[list[str] | None, opt(ReportTablesConfig, "groups", "--groups", help=f"OpenOOD groups of the --ood splits, {GROUPS_HELP} (every --ood split in one group): openood.csv, each split then the group mean.")] = None,
+    leaderboard: Annotated[Path | None, opt(ReportTablesConfig, "leaderboard", "--leaderboard", help="Write FILE.csv: one line per (network, detector) in OpenOOD's result-CSV shape (needs --groups).")] = None,
     quiet_: Quiet = False,
 ):
-    """Per-layer (Table S1) and per-method (Table S2) tables, plus depth, stereo, scale and pixel level."""
+    """Per-layer (Table S1) and per-method (Table S2) tables, plus depth, stereo, scale and pixel level;
+    with --risk the risk-coverage tables, with --groups the OpenOOD layout (and --leaderboard)."""
     cfg = build(ReportTablesConfig, out=out, scores=scores, runs=paths_or_none(runs), id_ref=parse_split_ref(id_, "--id"),
                 ood_refs=_refs(ood), run_ood=_run_refs(run_ood), layer=layer, aggregate=aggregate, convention=convention,
                 variants=_variants(variant), bootstrap=bootstrap, ci=ci, seed=seed, depth=paths_or_none(depth),
-                stereo=paths_or_none(stereo), scale=paths_or_none(scale), uncertainty=paths_or_none(uncertainty))
+                stereo=paths_or_none(stereo), scale=paths_or_none(scale), uncertainty=paths_or_none(uncertainty),
+                risk=risk, groups=None if groups is None else parse_groups(groups), leaderboard=leaderboard)
     written = write_tables(cfg, quiet=quiet(quiet_))
     typer.echo(written["tables.md"].read_text())
     typer.echo(f"wrote {len(written)} files to {cfg.out} (CSV values in %, see docs/report.md)")

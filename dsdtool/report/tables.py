@@ -14,9 +14,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
-import re
 import zlib
-from collections import defaultdict
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -25,13 +23,12 @@ import numpy as np
 
 from dsdtool.core.config import write_config
 from dsdtool.core.errors import ConfigError, ScoresError
+from dsdtool.core.outputs import atomic_write_text
 from dsdtool.core.progress import track
 from dsdtool.evaluation.ood import ood_table
 from dsdtool.report.bootstrap import bootstrap_ood_metrics
 from dsdtool.report.columns import (
     KIND_METRICS,
-    LAYERS,
-    METHOD_ORDER,
     METRIC_KEY,
     OOD_COLUMNS,
     ci_columns,
@@ -39,9 +36,22 @@ from dsdtool.report.columns import (
     to_percent,
 )
 from dsdtool.report.markdown import metric_markdown, ood_markdown
+from dsdtool.report.rows import (  # noqa: F401 - the row rules; their names stay importable from here
+    DEFAULT_VARIANTS,
+    I2I,
+    RowSpec,
+    check_both_classes,
+    i2i_variant,
+    layer_rows,
+    method_rows,
+    pair_counts,
+    pair_name,
+    ref_text,
+    slug,
+)
 from dsdtool.report.runs import runs_table
 from dsdtool.report.staging import StagedFolder
-from dsdtool.scoring.scores_file import read_scores, select
+from dsdtool.scoring.scores_file import read_scores
 
 if TYPE_CHECKING:
     import pandas as pd
@@ -75,6 +85,23 @@ def parse_variants(items) -> tuple[tuple[str, str], ...]:
             raise ConfigError(f"--variant: expected DETECTOR=VARIANT (e.g. ssd=pooled), got {item!r}")
         out.append((det.strip(), var.strip()))
     return tuple(out)
+def check_field_options(cfg) -> None:
+    """--risk / --groups / --leaderboard: what each needs (ConfigError naming the option and the fix)."""
+    if (cfg.risk or cfg.groups) and cfg.scores is None and not cfg.runs:
+        raise ConfigError("--risk / --groups: tables of detector scores; give --scores (or --runs) too")
+    if cfg.risk and not cfg.depth:
+        raise ConfigError("--risk: needs each image's Abs Rel; give --depth with the `dsdtool eval depth --out` CSV "
+                          "(one row per image) of the ID split and of every --ood split")
+    if cfg.leaderboard is not None and not cfg.groups:
+        raise ConfigError("--leaderboard: its Near/Far/Covariate columns need --groups near=...,far=...,covariate=...")
+    if cfg.leaderboard is not None and Path(cfg.leaderboard).suffix != ".csv":
+        raise ConfigError(f"--leaderboard {cfg.leaderboard}: expected a FILE.csv path")
+    if cfg.groups:
+        from dsdtool.report.openood import resolve_groups
+
+        resolve_groups(cfg.groups, cfg.ood_refs)
+
+
 # Bootstrap resamples of the interval every OOD table cell carries by default (seeded by --seed):
 # its cost per scores file is in docs/report.md. 0 turns intervals off.
 DEFAULT_BOOTSTRAP = 1000
@@ -103,6 +130,9 @@ class ReportTablesConfig:
     stereo: tuple[Path, ...] = ()
     scale: tuple[Path, ...] = ()
     uncertainty: tuple[Path, ...] = ()  # `eval uncertainty` CSVs: the pixel-level table
+    risk: bool = False  # risk__*.csv: AURC, AUGRC, Spearman of each score against the per-image Abs Rel (--depth)
+    groups: tuple[tuple[str, tuple[str, ...]], ...] = ()  # OpenOOD groups of the --ood splits: openood.csv
+    leaderboard: Path | None = None  # one line per (network, detector), OpenOOD's result-CSV shape (needs groups)
 
     def __post_init__(self):
         check_report_common(self, "report tables")
@@ -125,6 +155,7 @@ class ReportTablesConfig:
             raise ConfigError(f"--bootstrap: expected a number of resamples >= 0, got {self.bootstrap}")
         if not 0.0 < self.ci < 1.0:
             raise ConfigError(f"--ci: expected a coverage in (0, 1) such as 0.95, got {self.ci}")
+        check_field_options(self)
         if self.scores is None and not self.runs and not (self.depth or self.stereo or self.scale or self.uncertainty):
             raise ConfigError("`dsdtool report tables`: nothing to tabulate; give --scores (or --runs) and/or "
                               "--depth, --stereo, --scale, --uncertainty CSVs")
@@ -133,125 +164,6 @@ class ReportTablesConfig:
 
 log = logging.getLogger(__name__)
 
-# --- names -------------------------------------------------------------------------------------
-
-I2I = "i2i"
-# The variant a per-method row shows when a detector writes several (override with --variant).
-DEFAULT_VARIANTS = {"ssd": "contrastive"}  # SSD's own method; "pooled" is an ablation
-
-
-def i2i_variant(layer: int, aggregate: str) -> str:
-    """The I2I variant name of layer ``layer`` aggregated by ``aggregate`` (e.g. X3-mean)."""
-    return f"X{layer}-{aggregate}"
-
-
-def ref_text(ref: tuple[str, str]) -> str:
-    """``DATASET:SPLIT`` of a split reference."""
-    return f"{ref[0]}:{ref[1]}"
-
-
-def slug(text: str) -> str:
-    """A file-name-safe form of ``text`` (``:`` and other odd characters become ``-``)."""
-    return re.sub(r"[^A-Za-z0-9._-]+", "-", text).strip("-") or "x"
-
-
-def pair_name(id_ref: tuple[str, str], ood_ref: tuple[str, str]) -> str:
-    """The file-name stem of an (ID, OOD) pair, e.g. ``kitti-test__ddad-val``."""
-    return f"{slug(ref_text(id_ref))}__{slug(ref_text(ood_ref))}"
-
-
-# --- which rows ------------------------------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class RowSpec:
-    """One table row: its label and the (detector, variant) whose scores it evaluates."""
-
-    label: str
-    detector: str
-    variant: str
-
-
-def pair_counts(df: pd.DataFrame, id_ref, ood_ref, source) -> tuple[pd.DataFrame, pd.DataFrame, dict]:
-    """ID rows, OOD rows and {(detector, variant): (n_id, n_ood)} over both splits."""
-    id_rows = select(df, *id_ref, path=source)
-    ood_rows = select(df, *ood_ref, path=source)
-    n_id = id_rows.groupby(["detector", "variant"]).size()
-    n_ood = ood_rows.groupby(["detector", "variant"]).size()
-    keys = sorted(set(n_id.index) | set(n_ood.index))
-    counts = {k: (int(n_id.get(k, 0)), int(n_ood.get(k, 0))) for k in keys}
-    return id_rows, ood_rows, counts
-
-
-def check_both_classes(rows: list[RowSpec], counts: dict, id_ref, ood_ref, source) -> None:
-    for r in rows:
-        n_id, n_ood = counts.get((r.detector, r.variant), (0, 0))
-        if n_id == 0 or n_ood == 0:
-            have, miss = (ood_ref, id_ref) if n_id == 0 else (id_ref, ood_ref)
-            raise ScoresError(
-                f"{source or 'scores'}: detector {r.detector}/{r.variant} has {max(n_id, n_ood)} scores "
-                f"on {ref_text(have)} but none on {ref_text(miss)}, so it has only one class of samples; "
-                f"score {ref_text(miss)} with that detector too, or drop its rows"
-            )
-
-
-def layer_rows(counts: dict, aggregate: str, *, pair: str = "", source=None) -> list[RowSpec]:
-    """Rows X0..X4 of the per-layer table (the I2I variants present); [] when no i2i scores."""
-    have = sorted(v for d, v in counts if d == I2I)
-    if not have:
-        return []
-    rows = [RowSpec(f"X{i}", I2I, i2i_variant(i, aggregate)) for i in range(len(LAYERS))
-            if i2i_variant(i, aggregate) in have]
-    if not rows:
-        raise ScoresError(
-            f"{source or 'scores'}: detector i2i has no variant X0-{aggregate}..X4-{aggregate} on {pair}; "
-            f"it has {', '.join(have)}; pick --aggregate from those suffixes"
-        )
-    return rows
-
-
-def method_rows(counts: dict, layer: int, aggregate: str, variants: dict[str, str] | None = None,
-                *, pair: str = "", source=None) -> list[RowSpec]:
-    """Rows of the per-method table, one per detector (or per variant where no default applies).
-
-    The variant of a detector: ``variants[detector]`` if given; for ``i2i`` X{layer}-{aggregate};
-    the only variant where there is one; its DEFAULT_VARIANTS entry; else X{layer}-{aggregate}
-    or ``aggregate`` if present;
-    else every variant gets its own row, labelled ``detector (variant)``.
-    """
-    variants = dict(variants or {})
-    by_det: dict[str, list[str]] = defaultdict(list)
-    for det, var in counts:
-        by_det[det].append(var)
-    for det in variants:
-        if det not in by_det:
-            raise ScoresError(
-                f"--variant {det}={variants[det]}: detector {det!r} has no scores on {pair}; "
-                f"the detectors there are {', '.join(sorted(by_det))}"
-            )
-    order = [d for d in METHOD_ORDER if d in by_det] + sorted(d for d in by_det if d not in METHOD_ORDER)
-    rows: list[RowSpec] = []
-    for det in order:
-        have = sorted(by_det[det])
-        want = i2i_variant(layer, aggregate)
-        if det in variants or det == I2I:
-            choice = variants.get(det, want)
-            if choice not in have:
-                fix = "pick one with --variant" if det in variants else "pick --layer/--aggregate or --variant i2i=..."
-                raise ScoresError(
-                    f"{source or 'scores'}: detector {det} has no variant {choice!r} on {pair}; "
-                    f"it has {', '.join(have)}; {fix}"
-                )
-            rows.append(RowSpec(det, det, choice))
-        elif len(have) == 1:
-            rows.append(RowSpec(det, det, have[0]))
-        elif DEFAULT_VARIANTS.get(det) in have:
-            rows.append(RowSpec(det, det, DEFAULT_VARIANTS[det]))
-        elif want in have or aggregate in have:
-            rows.append(RowSpec(det, det, want if want in have else aggregate))
-        else:
-            rows.extend(RowSpec(f"{det} ({v})", det, v) for v in have)
-    return rows
 
 
 # --- OOD tables ------------------------------------------------------------------------------
@@ -531,6 +443,12 @@ def write_tables(cfg: ReportTablesConfig, *, quiet: bool = False) -> dict[str, P
         for stem, t in metric_tables(paths, kind) if paths else ():
             title = f"{kind.capitalize()} metrics" + (f" ({stem.split('__', 1)[1]})" if "__" in stem else "")
             sections.append((stem, metric_markdown(t, kind, title=title), t, kind))
+    board = None
+    if cfg.risk or cfg.groups:
+        from dsdtool.report.sections import field_sections
+
+        extra, board = field_sections(cfg)
+        sections += extra
     if cfg.uncertainty:
         from dsdtool.report.pixel import pixel_markdown, read_uncertainty
 
@@ -539,10 +457,14 @@ def write_tables(cfg: ReportTablesConfig, *, quiet: bool = False) -> dict[str, P
 
     with StagedFolder(cfg.out) as staged:
         for stem, md, frame, kind in sections:
-            to_percent(frame, kind).to_csv(staged.path(f"{stem}.csv"), index=False, float_format="%.6g" if kind == "pixel" else "%.4f")
+            (frame if kind == "final" else to_percent(frame, kind)).to_csv(staged.path(f"{stem}.csv"), index=False, float_format="%.6g" if kind == "pixel" else "%.4f")
             staged.path(f"{stem}.md").write_text(md)
         doc = "# dsdtool report tables\n\n" + "\n".join(md for _, md, _, _ in sections)
         staged.path("tables.md").write_text(doc)
         write_config(cfg, staged.tmp)
         staged.path("config.json")
-        return staged.commit()
+        written = staged.commit()
+    if board is not None:  # a file of its own, anywhere: written once every table is in place
+        atomic_write_text(Path(cfg.leaderboard), board)
+        written[Path(cfg.leaderboard).name] = Path(cfg.leaderboard)
+    return written
