@@ -14,7 +14,8 @@ and times them; a rerun with the same options reuses what is finished):
 - ``score_<name>`` one stage per detector: score ``val`` and every test split into ``scores.csv``
                 (the detectors with per-pixel maps write them under ``maps/<split>/<map>/``);
 - ``uncertainty`` pixel level: sparsification (AUSE / AURG) of every map against the depth error;
-- ``report``    tables (Table S1 per layer, Table S2 per method, depth, pixel level) and plots.
+- ``report``    tables (Table S1 per layer, Table S2 per method, depth, pixel level, risk-coverage,
+                the OpenOOD layout and ``tables/leaderboard.csv``) and plots.
 
 Everything lands under ``cfg.out``. The world, data and MDE numbers of each size are in
 :data:`PRESETS`; each detector's options per size are in :mod:`dsdtool.benchmark.presets`.
@@ -29,6 +30,7 @@ from dataclasses import dataclass
 from functools import partial
 from pathlib import Path
 
+from dsdtool.benchmark.field_groups import demo_groups
 from dsdtool.benchmark.monitor_stage import monitor_stage
 from dsdtool.benchmark.presets import PRESETS, detector_preset, detector_presets
 from dsdtool.benchmark.stages import Stage, run_stages
@@ -401,10 +403,12 @@ def _report(d: _Demo, done: dict) -> dict:
     from dsdtool.report.tables import ReportTablesConfig, write_tables
 
     id_ref, ood_refs, main_ood = _refs(d, done)
+    # beside Tables S1 / S2: the risk tables, the OpenOOD layout and the leaderboard (groups: field_groups)
     tables = write_tables(ReportTablesConfig(
         out=d.out / "tables", scores=d.scores, id_ref=id_ref, ood_refs=main_ood,
         layer=d.cfg.table_layer, depth=tuple(Path(x) for x in done["depth"]), seed=d.cfg.seed,
-        uncertainty=tuple(Path(x) for x in done["uncertainty"])), quiet=d.quiet)
+        uncertainty=tuple(Path(x) for x in done["uncertainty"]), risk=True, groups=demo_groups(main_ood),
+        leaderboard=d.out / "tables" / "leaderboard.csv"), quiet=d.quiet)
     plots = [] if not d.cfg.plots else write_plots(ReportPlotsConfig(
         out=d.out / "plots", scores=d.scores, id_ref=id_ref, ood_refs=ood_refs, layer=d.cfg.table_layer,
         examples=d.out / "maps" if "i2i" in d.cfg.detectors else None, seed=d.cfg.seed,
@@ -474,7 +478,7 @@ def demo_stages(cfg: DemoConfig, *, quiet: bool = False) -> list[Stage]:
         Stage("uncertainty", partial(_uncertainty, d), reads=_score_names(cfg), outputs=(out / "uncertainty",)),
         Stage("report", partial(_report, d), reads=(*_score_names(cfg), "depth", "uncertainty"),
               outputs=(out / "tables", out / "plots"),
-              options={"layer": cfg.table_layer} | ({} if cfg.plots else {"plots": False})),
+              options={"layer": cfg.table_layer, "tables": "risk+openood"} | ({} if cfg.plots else {"plots": False})),
         Stage("monitor", partial(monitor_stage, d, split_refs=_split_refs), reads=("score_i2i",) if "i2i" in cfg.detectors else "report",
               outputs=(out / "monitor",), options={"layer": cfg.table_layer}),
     ]

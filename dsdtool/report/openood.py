@@ -11,6 +11,7 @@ result CSVs. docs/report.md ("The OOD field's layout") gives the reasoning of th
 
 from __future__ import annotations
 
+import functools
 import json
 import logging
 from pathlib import Path
@@ -199,6 +200,7 @@ def _records(scores_files) -> list[dict]:
     return out
 
 
+@functools.lru_cache(maxsize=256)
 def network_name(cache: str, scores: str) -> str:
     """The depth network that made a cache: ``family-architecture`` from its attributes ('' if unreadable)."""
     from dsdtool.cache.reader import FeatureCache
@@ -222,7 +224,11 @@ def _row_facts(records: list[dict], detector: str, variant: str) -> tuple[str, f
     """(backbone, median scoring ms per image, seeds) of one detector row from the score records."""
     mine = [r for r in records if r.get("detector") == detector and variant in (r.get("variants") or ())]
     ms = [1000.0 * float(r["seconds_per_image"]) for r in mine if r.get("seconds_per_image") is not None]
-    nets = sorted({network_name(str(r["cache"]), r["scores"]) for r in mine if r.get("cache")} - {""})
+    first: dict[str, str] = {}  # one cache per scores file: its splits share the network
+    for r in mine:
+        if r.get("cache"):
+            first.setdefault(r["scores"], str(r["cache"]))
+    nets = sorted({network_name(c, s) for s, c in first.items()} - {""})
     seeds: dict[str, str] = {}
     for r in mine:
         seed = (r.get("config") or {}).get("seed")

@@ -66,15 +66,19 @@ def per_image_abs_rel(paths) -> pd.DataFrame:
     return out
 
 
-def _residuals(rows: pd.DataFrame, depth: pd.DataFrame, ref, source) -> np.ndarray:
-    """The Abs Rel of each scores row of one split (in the rows' order); ScoresError for images without one."""
+def _lookup(depth: pd.DataFrame, ref) -> dict[str, float]:
+    """{key: abs_rel} of one split's images in ``depth``."""
     sub = depth[(depth["dataset"] == ref[0]) & (depth["split"] == ref[1])]
-    lookup = dict(zip(sub["key"], sub["abs_rel"], strict=True))
-    vals = np.array([lookup.get(k, np.nan) for k in rows["key"]], dtype=float)
+    return dict(zip(sub["key"], sub["abs_rel"], strict=True))
+
+
+def _residuals(keys, lookup: dict[str, float], depth: pd.DataFrame, ref, source) -> np.ndarray:
+    """The Abs Rel of each image ``keys`` of one split (in that order); ScoresError for images without one."""
+    vals = np.array([lookup.get(k, np.nan) for k in keys], dtype=float)
     if np.isnan(vals).any():
-        key = rows["key"].to_numpy()[np.isnan(vals)][0]
+        key = np.asarray(keys)[np.isnan(vals)][0]
         files = sorted(set(depth["file"]))
-        have = f"the depth CSVs given ({', '.join(files)}) have {len(sub)} images of it" if len(sub) else \
+        have = f"the depth CSVs given ({', '.join(files)}) have {len(lookup)} images of it" if lookup else \
             f"no depth CSV given holds {ref[0]}:{ref[1]} ({', '.join(files)})"
         raise ScoresError(f"{source or 'scores'}: {int(np.isnan(vals).sum())} image(s) of {ref[0]}:{ref[1]} have no "
                           f"per-image Abs Rel (first {key!r}); {have}; {DEPTH_FIX}")
@@ -96,10 +100,12 @@ def risk_table(df: pd.DataFrame, id_ref, ood_ref, depth: pd.DataFrame, *, layer:
     rows = method_rows(counts, layer, aggregate, variants, pair=pair, source=source)
     check_both_classes(rows, counts, id_ref, ood_ref, source)
     out = []
+    by_id, by_ood = dict(tuple(id_rows.groupby(["detector", "variant"]))), dict(tuple(ood_rows.groupby(["detector", "variant"])))
+    look_id, look_ood = _lookup(depth, id_ref), _lookup(depth, ood_ref)
     for r in rows:
-        a = id_rows[(id_rows["detector"] == r.detector) & (id_rows["variant"] == r.variant)]
-        b = ood_rows[(ood_rows["detector"] == r.detector) & (ood_rows["variant"] == r.variant)]
-        resid = np.concatenate([_residuals(a, depth, id_ref, source), _residuals(b, depth, ood_ref, source)])
+        a, b = by_id[(r.detector, r.variant)], by_ood[(r.detector, r.variant)]
+        resid = np.concatenate([_residuals(a["key"].to_numpy(), look_id, depth, id_ref, source),
+                                _residuals(b["key"].to_numpy(), look_ood, depth, ood_ref, source)])
         m = risk_metrics(np.concatenate([a["score"].to_numpy(float), b["score"].to_numpy(float)]), resid)
         out.append({"id": ref_text(id_ref), "ood": ref_text(ood_ref), "row": r.label, "detector": r.detector,
                     "variant": r.variant, "n_id": len(a), "n_ood": len(b), "AURC": m["AURC"], "AUGRC": m["AUGRC"],

@@ -9,6 +9,8 @@ from __future__ import annotations
 
 from typing import TYPE_CHECKING
 
+import numpy as np
+
 from dsdtool.core.errors import ScoresError
 from dsdtool.metrics.ood import ood_metrics
 from dsdtool.report.openood import (
@@ -61,13 +63,14 @@ def _split_metrics(df, cfg, ood_refs, source) -> tuple[list, list[dict]]:
                            pair=f"{ref_text(cfg.id_ref)} vs {ref_text(ref)}", source=source)
         specs = rows if specs is None else specs
         got = {}
+        by_id = {k: g["score"] for k, g in id_rows.groupby(["detector", "variant"])}
+        by_ood = {k: g["score"] for k, g in ood_rows.groupby(["detector", "variant"])}
         for r in specs:
-            a = id_rows[(id_rows["detector"] == r.detector) & (id_rows["variant"] == r.variant)]["score"]
-            b = ood_rows[(ood_rows["detector"] == r.detector) & (ood_rows["variant"] == r.variant)]["score"]
-            if a.empty or b.empty:
+            a, b = by_id.get((r.detector, r.variant), ()), by_ood.get((r.detector, r.variant), ())
+            if len(a) == 0 or len(b) == 0:
                 raise ScoresError(f"{source or 'scores'}: detector {r.detector}/{r.variant} has no scores on "
-                                  f"{ref_text(cfg.id_ref if a.empty else ref)}; --groups needs every detector on every split")
-            got[(r.detector, r.variant)] = ood_metrics(a.to_numpy(float), b.to_numpy(float), convention=cfg.convention)
+                                  f"{ref_text(cfg.id_ref if len(a) == 0 else ref)}; --groups needs every detector on every split")
+            got[(r.detector, r.variant)] = ood_metrics(np.asarray(a, float), np.asarray(b, float), convention=cfg.convention)
         per_split.append(got)
     return specs, per_split
 

@@ -73,6 +73,28 @@ def test_demo_evaluates_the_maps_at_pixel_level(demo_run):
     assert list((out / "plots").glob("sparsification__kitti-test_clear.png"))
 
 
+@pytest.mark.slow  # reads the session demo run
+def test_demo_writes_the_risk_tables_and_the_leaderboard(demo_run):
+    """Beside Tables S1 / S2: risk-coverage per split, the OpenOOD layout and leaderboard.csv."""
+    from dsdtool.report.openood import LEADERBOARD_COLUMNS
+
+    tables = demo_run.out / "tables"
+    risk = sorted(tables.glob("risk__*.csv"))
+    assert [p.name.split("__")[-1] for p in risk] == [f"kitti-test_{c}.csv" for c in ("domain", "fog", "night", "rain")]
+    for p in risk:
+        t = pd.read_csv(p)
+        assert {"AURC", "AUGRC", "spearman_abs_rel"} <= set(t.columns) and len(t) >= 5
+        assert (t[["AURC", "AUGRC"]] > 0).all().all() and (t["AUGRC"] < t["AURC"]).all()
+    groups = pd.read_csv(tables / "openood.csv")
+    assert {"near mean", "covariate mean"} <= set(groups["dataset"]) and groups["ID_AbsRel"].notna().all()
+    head = (tables / "leaderboard.csv").read_text().splitlines()[0]
+    assert head.startswith("# ") and "OOD the positive class" in head
+    board = pd.read_csv(tables / "leaderboard.csv", comment="#")
+    assert tuple(board.columns) == LEADERBOARD_COLUMNS and len(board) >= 5
+    assert board["Backbone"].eq("monodepth2-resnet18").all() and board["Far_AUROC"].isna().all()
+    assert board["Near_AUROC"].between(0, 100).all() and board["Latency_ms"].gt(0).all()
+
+
 @pytest.mark.slow  # a demo run: seconds to minutes
 def test_demo_prints_table_s1_and_s2_analogues(demo_run):
     out, first, _, _ = demo_run
