@@ -134,6 +134,8 @@ def test_demo_tiny_repeats_byte_for_byte(demo_run, tmp_path):
     assert tables
     for rel in tables:
         ta, tb = (a / rel).read_text(), (b / rel).read_text()
+        if rel.name == "leaderboard.csv":  # its Latency_ms is a timing: every other cell repeats
+            ta, tb = (pd.read_csv(run / rel, comment="#").drop(columns="Latency_ms").to_csv() for run in (a, b))
         # model folders are named in the criterion footnotes: the runs differ only there
         assert ta.replace(str(a), "OUT") == tb.replace(str(b), "OUT"), rel
 
