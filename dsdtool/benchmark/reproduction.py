@@ -26,6 +26,7 @@ import numpy as np
 import pandas as pd
 
 from dsdtool.benchmark.measurements import write_section
+from dsdtool.benchmark.repro_field import leaderboard_block, risk_block
 from dsdtool.benchmark.run_checks import (
     METHOD_LABEL,
     compare_pairs,
@@ -410,6 +411,10 @@ def generate(out: Path, seeds: list[int], size: str, doc: Path, *, run: bool = T
         measured,
         "### The demo MDE's depth per split (no scaling; mean ± std over seeds)",
         depth_table(runs),
+        "### Do the scores flag bad depth? Risk-coverage against each image's Abs Rel (mean ± std over seeds)",
+        risk_block(runs, id_ref, ood_refs, names),
+        "### Leaderboard in OpenOOD's shape (near / covariate groups; mean ± std over seeds)",
+        leaderboard_block(runs),
         "### Seed-to-seed spread against the run intervals (Table S2 AUROC, each seed held out)",
         spread,
         *machines,

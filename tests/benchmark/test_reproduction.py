@@ -62,6 +62,11 @@ def test_reproduction_report_from_finished_runs(demo_run, tmp_path):
     assert iv["cells_all_seeds_inside_all_seeds_interval"] <= iv["cells"]
     assert all(iv[f"median_width_{k}"] >= 0 for k in ("all_seeds", "heldout", "single_run"))  # AUROC points
     assert "Seed-to-seed spread against the run intervals" in text
+    # each seed's risk tables and leaderboard, folded over the seeds
+    risk = text.split("Risk-coverage against each image's Abs Rel", 1)[1].split("\n###", 1)[0]
+    assert "| AURC↓ | test_fog |" in risk and "| spearman_abs_rel↑ |" in risk and "| i2i |" in risk
+    board = text.split("Leaderboard in OpenOOD's shape", 1)[1].split("\n###", 1)[0]
+    assert "| monodepth2-resnet18 | i2i (X3-mean) |" in board and "Near_AUROC" in board
     assert (runs / "tables_heldout" / "without_seed1" / "config.json").is_file()
     assert facts["kitti:test_fog"]["best_layer_auroc"] in {f"X{i}" for i in range(5)}
     # a doc without the markers is refused with a one-line error, and left as it was
