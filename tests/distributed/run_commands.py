@@ -5,7 +5,8 @@
 JOB.json: ``{"commands": [[ARG, ...], ...], "results": PATH}``. Every rank joins the process
 group once and runs each command through the CLI inside it (the commands' own
 ``distributed.session`` leaves the group to this caller); rank 0 writes PATH after each command:
-per command its argv and, per rank, the exit code and what it printed. The job stops at the
+per command its argv and, per rank, the exit code and what it printed (the ``memtest`` dataset
+registered, as in tests/_helpers/datasets.py's runner). The job stops at the
 first command that fails on any rank (the ranks would disagree on what runs next).
 """
 
@@ -21,6 +22,11 @@ def main(job_path: str) -> int:
 
     from dsdtool.cli import app
     from dsdtool.compute import distributed
+    from tests._helpers.datasets import register
+    from tests._helpers.reference import shorten_reference_speed
+
+    register()  # the in-memory `memtest` dataset, as tests/_helpers/datasets.py's runner has it
+    shorten_reference_speed()
 
     job = json.loads(Path(job_path).read_text())
     results = []

@@ -99,56 +99,97 @@ def cache(tmp_path_factory) -> Path:
 
 # --- the same schedule as one process (slow: torchrun starts 2 interpreters) ------------------
 
+I2I = ("train-i2i", "--layer", 3, "--epochs", 2, "--decay-epochs", 1, "--batch-size", 8, *TINY_I2I)
+VAE = ("baselines", "fit", "vae", "--epochs", 2, "--batch-size", 8, "--image-size", "16x32")
+KILLED_VAE = ("baselines", "fit", "vae", "--epochs", 24, "--batch-size", 8, "--image-size", "16x32")
+SPLIT = ("train-i2i", "--layer", "2,3", "--epochs", 1, "--decay-epochs", 0, "--batch-size", 8,
+         *TINY_I2I[:-2])  # with dropout: each layer runs in one process, exactly as in a sequential run
+
+
+def mde_args(root: Path, arch: str) -> tuple:
+    return ("train-mde", "--arch", arch, "--dataset", "memtest", "--root", root, "--height", 64, "--width", 64,
+            "--epochs", 2, "--batch-size", 4, "--seed", 3)
+
+
+@pytest.fixture(scope="module")
+def jobs(cache, tmp_path_factory) -> tuple[Path, dict[str, dict]]:
+    """Every two-rank training of the tests below in ONE torchrun launch (one start of the 2 ranks,
+    tests/distributed/run_commands.py): name -> per rank its exit code and output, under ``root/two``."""
+    root = tmp_path_factory.mktemp("ddp_jobs")
+    data = mem_dataset.make_root(root / "data", 8, seed=6, hw=(64, 64))
+    archs = ["resnet"] + (["vit-dpt"] if _has_transformers() else [])
+    commands = {"i2i": (*I2I, "--cache", cache), "vae": (*VAE, "--cache", cache),
+                "killed_clean": (*KILLED_VAE, "--cache", cache),
+                "split": (*SPLIT, "--cache", cache, "--split-layers"),
+                **{f"mde-{a}": mde_args(data, a) for a in archs}}
+    argv = [["--quiet", *map(str, args), "--out", str(root / "two" / name)] for name, args in commands.items()]
+    (root / "job.json").write_text(json.dumps({"commands": argv, "results": str(root / "results.json")}))
+    proc = subprocess.run(two(root / "job.json", quiet=False, entry=(str(Path(__file__).with_name("run_commands.py")),)),
+                          env=ENV, capture_output=True, text=True, timeout=900)
+    done = json.loads((root / "results.json").read_text()) if (root / "results.json").is_file() else []
+    assert proc.returncode == 0 and len(done) == len(argv), (done[-1:] or proc.stderr[-3000:])
+    return root, {name: {"ranks": r["ranks"], "out": root / "two" / name} for name, r in zip(commands, done)}
+
+
+def _has_transformers() -> bool:
+    import importlib.util
+
+    return importlib.util.find_spec("transformers") is not None
+
+
+def stdout(job: dict) -> str:
+    """What the two ranks printed, together (each command: one summary, from rank 0)."""
+    assert [r["exit_code"] for r in job["ranks"]] == [0, 0], job["ranks"]
+    return "".join(r["output"] for r in job["ranks"])
+
 
 @pytest.mark.slow
-def test_train_i2i_two_ranks_match_one_process(cache, tmp_path):
-    args = ("train-i2i", "--cache", cache, "--layer", 3, "--epochs", 2, "--decay-epochs", 1, "--batch-size", 8, *TINY_I2I)
-    run(one(*args, "--out", tmp_path / "one"))
-    run(two(*args, "--out", tmp_path / "two"))
-    assert_same_losses(tmp_path / "one" / "X3" / "train_log.csv", tmp_path / "two" / "X3" / "train_log.csv",
+def test_train_i2i_two_ranks_match_one_process(cache, jobs, tmp_path):
+    two_out = jobs[1]["i2i"]["out"]
+    stdout(jobs[1]["i2i"])
+    run(one(*I2I, "--cache", cache, "--out", tmp_path / "one"))
+    assert_same_losses(tmp_path / "one" / "X3" / "train_log.csv", two_out / "X3" / "train_log.csv",
                        ("G_GAN", "L1_disp", "D"))
-    assert files_under(tmp_path / "two") == files_under(tmp_path / "one")  # rank 0 wrote, once; no leftovers
-    meta = json.loads((tmp_path / "two" / "X3" / "detector.json").read_text())
+    assert files_under(two_out) == files_under(tmp_path / "one")  # rank 0 wrote, once; no leftovers
+    meta = json.loads((two_out / "X3" / "detector.json").read_text())
     assert meta["fit"]["world_size"] == 2
-    wa, wb = weights(tmp_path / "one" / "X3" / "weights.pt"), weights(tmp_path / "two" / "X3" / "weights.pt")
+    wa, wb = weights(tmp_path / "one" / "X3" / "weights.pt"), weights(two_out / "X3" / "weights.pt")
     for k in wa:
         torch.testing.assert_close(wb[k], wa[k], rtol=1e-3, atol=1e-5, msg=f"X3 weights {k}")
-    run(one("score", "--cache", cache, "--detector", "i2i", "--model", tmp_path / "two", "--out", tmp_path / "s.csv"))
+    run(one("score", "--cache", cache, "--detector", "i2i", "--model", two_out, "--out", tmp_path / "s.csv"))
     assert len(log_rows(tmp_path / "s.csv")) == 16 * 3  # 16 keys x mean/median/p95
 
 
 @pytest.mark.slow
-def test_vae_two_ranks_match_one_process(cache, tmp_path):
+def test_vae_two_ranks_match_one_process(cache, jobs, tmp_path):
     """vae samples z: each sample gets the noise one process gives it (global draw, sliced per rank)."""
-    args = ("baselines", "fit", "vae", "--cache", cache, "--epochs", 2, "--batch-size", 8, "--image-size", "16x32")
-    run(one(*args, "--out", tmp_path / "one"))
-    run(two(*args, "--out", tmp_path / "two"))
-    assert_same_losses(tmp_path / "one" / "train_log.csv", tmp_path / "two" / "train_log.csv", ("mse", "kl"))
-    assert files_under(tmp_path / "two") == files_under(tmp_path / "one")
-    run(one("score", "--cache", cache, "--detector", "vae", "--model", tmp_path / "two", "--out", tmp_path / "s.csv"))
+    two_out = jobs[1]["vae"]["out"]
+    stdout(jobs[1]["vae"])
+    run(one(*VAE, "--cache", cache, "--out", tmp_path / "one"))
+    assert_same_losses(tmp_path / "one" / "train_log.csv", two_out / "train_log.csv", ("mse", "kl"))
+    assert files_under(two_out) == files_under(tmp_path / "one")
+    run(one("score", "--cache", cache, "--detector", "vae", "--model", two_out, "--out", tmp_path / "s.csv"))
     assert len(log_rows(tmp_path / "s.csv")) == 16
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("arch", ["resnet", "vit-dpt"])
-def test_train_mde_under_torchrun_writes_once(tmp_path, arch):
+def test_train_mde_under_torchrun_writes_once(jobs, tmp_path, arch):
     if arch == "vit-dpt":
         pytest.importorskip("transformers")
-    root = mem_dataset.make_root(tmp_path / "data", 8, seed=6, hw=(64, 64))
-    args = ("train-mde", "--arch", arch, "--dataset", "memtest", "--root", root, "--height", 64, "--width", 64,
-            "--epochs", 2, "--batch-size", 4, "--seed", 3)
-    run(one(*args, "--out", tmp_path / "one"))
-    proc = run(two(*args, "--out", tmp_path / "two"))
-    assert proc.stdout.count("2 epochs") == 1  # the summary line comes from rank 0 only
-    assert files_under(tmp_path / "two") == files_under(tmp_path / "one")
-    hist = [json.loads((tmp_path / r / "mde_config.json").read_text())["history"] for r in ("one", "two")]
+    root, job = jobs[0], jobs[1][f"mde-{arch}"]
+    run(one(*mde_args(root / "data", arch), "--out", tmp_path / "one"))
+    assert stdout(job).count("2 epochs") == 1  # the summary line comes from rank 0 only
+    assert files_under(job["out"]) == files_under(tmp_path / "one")
+    hist = [json.loads((d / "mde_config.json").read_text())["history"] for d in (tmp_path / "one", job["out"])]
     np.testing.assert_allclose([e["loss"] for e in hist[1]], [e["loss"] for e in hist[0]], **LOSS_TOL)
 
 
 @pytest.mark.slow
-def test_killed_torchrun_fit_resumes(cache, tmp_path):
-    args = ("baselines", "fit", "vae", "--cache", cache, "--epochs", 24, "--batch-size", 8, "--image-size", "16x32")
-    run(two(*args, "--out", tmp_path / "clean"))
+def test_killed_torchrun_fit_resumes(cache, jobs, tmp_path):
+    args = (*KILLED_VAE, "--cache", cache)
+    clean = jobs[1]["killed_clean"]["out"]  # the same fit, never killed
+    stdout(jobs[1]["killed_clean"])
     ckpt = tmp_path / "k" / "checkpoint.pt"
     proc = subprocess.Popen(two(*args, "--out", tmp_path / "k"), env=ENV, stdout=subprocess.DEVNULL,
                             stderr=subprocess.DEVNULL)
@@ -162,21 +203,20 @@ def test_killed_torchrun_fit_resumes(cache, tmp_path):
     rerun = run(two(*args, "--out", tmp_path / "k", quiet=False))  # not quiet: the log says where it resumed
     assert "resuming at epoch" in rerun.stderr
     assert not ckpt.exists()
-    wa, wb = weights(tmp_path / "clean" / "weights.pt"), weights(tmp_path / "k" / "weights.pt")
+    wa, wb = weights(clean / "weights.pt"), weights(tmp_path / "k" / "weights.pt")
     for k in wa:
         torch.testing.assert_close(wb[k], wa[k], rtol=1e-4, atol=1e-6, msg=f"vae weights {k} after kill and resume")
 
 
 @pytest.mark.slow
-def test_split_layers_equal_sequential_layers(cache, tmp_path):
-    args = ("train-i2i", "--cache", cache, "--layer", "2,3", "--epochs", 1, "--decay-epochs", 0, "--batch-size", 8,
-            *TINY_I2I[:-2])  # with dropout: each layer runs in one process, exactly as in a sequential run
-    run(one(*args, "--out", tmp_path / "seq"))
-    proc = run(two(*args, "--split-layers", "--out", tmp_path / "split"))
-    assert proc.stdout.count("X2:") == 1 and proc.stdout.count("X3:") == 1
-    assert files_under(tmp_path / "split") == files_under(tmp_path / "seq")
+def test_split_layers_equal_sequential_layers(cache, jobs, tmp_path):
+    split = jobs[1]["split"]
+    out = stdout(split)
+    run(one(*SPLIT, "--cache", cache, "--out", tmp_path / "seq"))
+    assert out.count("X2:") == 1 and out.count("X3:") == 1
+    assert files_under(split["out"]) == files_under(tmp_path / "seq")
     for layer in ("X2", "X3"):
-        wa, wb = weights(tmp_path / "seq" / layer / "weights.pt"), weights(tmp_path / "split" / layer / "weights.pt")
+        wa, wb = weights(tmp_path / "seq" / layer / "weights.pt"), weights(split["out"] / layer / "weights.pt")
         assert all(torch.equal(wa[k], wb[k]) for k in wa), f"{layer}: --split-layers differs from a sequential run"
 
 
