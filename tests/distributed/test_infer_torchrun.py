@@ -104,7 +104,7 @@ def two_ranks(job) -> list[dict]:
 
 def test_extract_two_ranks_equal_one_process(job, two_ranks):
     root = job["root"]
-    for comp, run in zip(("none", "gzip:1"), two_ranks[:2]):
+    for comp, run in zip(("none", "gzip:1"), two_ranks[:2], strict=True):
         merged = root / f"two-{comp}" / "folder" / "all.h5"
         assert [r["exit_code"] for r in run["ranks"]] == [0, 0]
         assert run["ranks"][0]["output"].split() == [str(merged)] and run["ranks"][1]["output"] == ""  # rank 0 prints

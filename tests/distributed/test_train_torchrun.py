@@ -128,7 +128,7 @@ def jobs(cache, tmp_path_factory) -> tuple[Path, dict[str, dict]]:
                           env=ENV, capture_output=True, text=True, timeout=900)
     done = json.loads((root / "results.json").read_text()) if (root / "results.json").is_file() else []
     assert proc.returncode == 0 and len(done) == len(argv), (done[-1:] or proc.stderr[-3000:])
-    return root, {name: {"ranks": r["ranks"], "out": root / "two" / name} for name, r in zip(commands, done)}
+    return root, {name: {"ranks": r["ranks"], "out": root / "two" / name} for name, r in zip(commands, done, strict=True)}
 
 
 def _has_transformers() -> bool:
