@@ -8,7 +8,7 @@ DEV    := $(VENV)/.installed-dev
 HF     := $(VENV)/.installed-hf
 OUT    ?= demo_out
 
-.PHONY: install demo test test-quick golden bench lint clean reproduction reproduction-vit reproduction-avx reproduction-avx-world reproduction-avx-aten reproduction-worlds
+.PHONY: install demo test test-quick golden bench lint clean reproduction reproduction-vit reproduction-avx reproduction-avx-world reproduction-avx-aten reproduction-worlds budgets
 
 # constraints.txt pins the exact tested versions; pyproject.toml keeps loose ranges.
 # The demo needs the package only; the tests add the dev tools (pytest, pytest-xdist, ...) and the
@@ -101,8 +101,15 @@ reproduction-worlds: $(STAMP)
 		--doc docs/reproduction-worlds.md \
 		$(if $(wildcard repro_out_avx_world/seed0/summary.json),--compare repro_out_avx_world)
 
+# docs/reproduction.md, "Budget curves": every detector of the paper's table at x1 / x3 / x10 its bench
+# preset's length (the I2I also at ngf 8 / 16 / 32) on a validation shift no table uses, on
+# reproduction's world (~4 h on 2 cores; it resumes where it stopped). A part:
+# make budgets BUDGETS_ARGS="--detectors ssd,ts --lengths 1,3"
+budgets: $(STAMP)
+	$(PY) -m dsdtool.benchmark.budgets --world-dir repro_out/world --size bench --out budgets_out --seeds 0 $(BUDGETS_ARGS)
+
 lint: $(DEV)
 	$(VENV)/bin/ruff check dsdtool tests bench
 
 clean:
-	rm -rf $(VENV) $(OUT) repro_out repro_out_avx repro_out_avx_world repro_out_avx_aten bench/out .pytest_cache
+	rm -rf $(VENV) $(OUT) repro_out repro_out_avx repro_out_avx_world repro_out_avx_aten budgets_out bench/out .pytest_cache
