@@ -82,7 +82,8 @@ def risk_cases(n: int = 1_000_000) -> None:
     print(f"risk_metrics (AURC + AUGRC + spearman, {n // 1000}k): {ours:.3f} s vs two np.argsort (scores and "
           f"residuals) {base:.3f} s -> ratio {ours / base:.2f}x (goal <= 2x)", flush=True)
     base = best_of(lambda: spearmanr(score, abs_rel))
-    print(f"risk_metrics vs scipy.stats.spearmanr alone {base:.3f} s -> ratio {ours / base:.2f}x (goal <= 1x); "
+    print(f"risk_metrics (AURC + AUGRC + spearman, {n // 1000}k): {ours:.3f} s vs scipy.stats.spearmanr alone "
+          f"{base:.3f} s -> ratio {ours / base:.2f}x (goal <= 1x); "
           f"spearman {risk_metrics(score, abs_rel)['spearman']:.6f} vs {spearmanr(score, abs_rel).statistic:.6f}")
 
 
