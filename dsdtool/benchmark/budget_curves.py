@@ -67,6 +67,7 @@ class Verdict:
     status: str  # "at", "below", "above" the justified budget; "off" when the preset is not on the curve
     rising: bool  # every smaller budget lies below the plateau's interval
     falls: bool  # a smaller budget lies above the interval
+    budgets: int = 0  # how many budgets the curve has
 
 
 def curve_verdict(values, aurocs, los, his, preset: float) -> Verdict:
@@ -94,7 +95,7 @@ def curve_verdict(values, aurocs, los, his, preset: float) -> Verdict:
         status = "at" if math.isclose(preset, justified) else ("below" if preset < justified else "above")
     return Verdict(plateau=float(a[-1]), lo=p_lo, hi=p_hi, largest=float(v[-1]), justified=justified,
                    preset=float(preset), status=status, rising=bool(v.size > 1 and (a[:-1] < p_lo).all()),
-                   falls=bool((a[:-1] > p_hi).any()))
+                   falls=bool((a[:-1] > p_hi).any()), budgets=int(v.size))
 
 
 def budget_label(knob: str, value: float) -> str:
@@ -105,7 +106,7 @@ def budget_label(knob: str, value: float) -> str:
 def verdict_sentence(detector: str, variant: str, knob: str, v: Verdict, size: str = "bench") -> str:
     """One line of the verdict, in the page's words."""
     lab = lambda x: budget_label(knob, x)  # noqa: E731 - a local shorthand
-    name = detector if detector != "i2i" else f"i2i {variant.split('-')[0]}"
+    name = f"{detector} {variant}" if detector != "i2i" else f"i2i {variant.split('-')[0]}"
     head = (f"**{name}** ({knob}): plateau {100 * v.plateau:.1f} [{100 * v.lo:.1f}, {100 * v.hi:.1f}] at "
             f"{lab(v.largest)}; justified budget {lab(v.justified)}")
     where = {"at": f"the {size} preset ({lab(v.preset)}) sits at it",
@@ -113,6 +114,8 @@ def verdict_sentence(detector: str, variant: str, knob: str, v: Verdict, size: s
              "above": f"the {size} preset ({lab(v.preset)}) trains longer than the curve asks for",
              "off": f"the {size} preset ({lab(v.preset)}) is not on this curve"}[v.status]
     notes = []
+    if v.budgets == 1:
+        notes.append("one budget only, so no curve: run more --lengths")
     if v.rising:
         notes.append(f"no plateau within {lab(v.largest)}: the curve still rises, so the plateau costs more "
                      "than the budgets run here; the largest is a lower bound")
@@ -235,7 +238,7 @@ def render_block(cfg, summary: dict, cells: list[dict], *, figure_link: str) -> 
     est = summary["estimate"]
     parts = [
         BEGIN,
-        f"Generated from `{cfg.out}` by `{cmd}`. Validation shift: ID {summary['val_images']} clear frames of the "
+        f"Generated from every done cell in `{cfg.out}` (last run: `{cmd}`). Validation shift: ID {summary['val_images']} clear frames of the "
         f"calibration world (seed {summary.get('val_seed', '?')}), OOD the same frames under `{sh['family']}` level "
         f"{sh['level']} ({sh['how']}{rise}); the tables show "
         f"{', '.join(f'`{f}`' for f in sh['table_families']) or 'no corrupt family'} and the synthetic families. "

@@ -328,16 +328,25 @@ def _fit(cell: Cell, seed: int, world: dict, folder: Path, device: str) -> list[
         return run_fit(dataclasses.replace(cfg, restart=True), quiet=True)
 
 
-def run_cell(cell: Cell, seed: int, world: dict, val: dict, shift: dict, out: Path, device: str) -> dict:
-    """Fit, score and evaluate one cell (or read it back when done); its record with one row per variant and point."""
+def context_fingerprint(world: dict, shift: dict, val: dict) -> str:
+    """What every cell of one run shares: the world's caches and MDE, the validation shift and its caches."""
+    return _fingerprint({"train": world["train"], "val": world["val"], "mde": world["mde_fingerprint"],
+                         "shift": [shift["family"], shift["level"]], "caches": val})
+
+
+def run_cell(cell: Cell, seed: int, world: dict, val: dict, context: str, size: str, out: Path, device: str) -> dict:
+    """Fit, score and evaluate one cell (or read it back when done); its record with one row per variant and point.
+
+    The record keeps ``context`` (:func:`context_fingerprint`) and the size's preset of the
+    detector, by which :func:`gather` tells the cells of this shift and these presets.
+    """
     from dsdtool.cache.reader import FeatureCache
     from dsdtool.scoring.run import load_detectors
     from dsdtool.scoring.scores_file import score_frame
 
     folder = out / "cells" / cell.detector / cell.tag / f"seed{seed}"
     marker = folder / "cell.json"
-    fp = _fingerprint({"detector": cell.detector, "options": cell.options, "seed": seed, "train": world["train"],
-                       "val": world["val"], "mde": world["mde_fingerprint"], "shift": [shift["family"], shift["level"]], "caches": val})
+    fp = _fingerprint({"detector": cell.detector, "options": cell.options, "seed": seed, "context": context})
     if marker.is_file():
         rec = json.loads(marker.read_text())
         if rec.get("fingerprint") == fp:
@@ -351,7 +360,7 @@ def run_cell(cell: Cell, seed: int, world: dict, val: dict, shift: dict, out: Pa
     summaries = _fit(cell, seed, world, folder / "model", device)
     fit_wall = time.perf_counter() - t0
     fit_s = {s.get("layer", ""): s.get("fit_seconds") for s in summaries}
-    rows, frames = [], []
+    rows, frames, score_total = [], [], 0.0
     with FeatureCache.open(val["id"]) as c_id, FeatureCache.open(val["ood"]) as c_ood:
         for det in load_detectors(folder / "model", cell.detector):
             layer = getattr(det.cfg, "layer", "") if cell.detector == "i2i" else ""
@@ -359,6 +368,7 @@ def run_cell(cell: Cell, seed: int, world: dict, val: dict, shift: dict, out: Pa
             s_id = det.score(c_id, device=device, quiet=True, seed=seed)
             s_ood = det.score(c_ood, device=device, quiet=True, seed=seed)
             score_s = time.perf_counter() - t1
+            score_total += score_s
             frames += [score_frame(c_id, cell.detector, s_id), score_frame(c_ood, cell.detector, s_ood)]
             steps = _steps(folder / "model" / layer if layer else folder / "model")
             fit_one = fit_s.get(layer) or (fit_wall / max(1, len(summaries)))
@@ -367,16 +377,30 @@ def run_cell(cell: Cell, seed: int, world: dict, val: dict, shift: dict, out: Pa
                 auroc, lo, hi = auroc_interval(s_id[var], s_ood[var], seed=int(np.random.SeedSequence([seed, tag]).generate_state(1)[0]))
                 for knob, value in cell.points:
                     rows.append({"detector": cell.detector, "variant": var, "knob": knob, "value": value, "seed": seed,
-                                 "auroc": auroc, "lo": lo, "hi": hi, "fit_s": round(float(fit_one), 2),
-                                 "score_s": round(score_s, 2), "steps": steps})
+                                 "auroc": auroc, "lo": lo, "hi": hi, "fit_s": round(float(fit_one), 3),
+                                 "score_s": round(score_s, 3), "steps": steps})
     import pandas as pd
 
     atomic_write_csv(folder / "scores.csv", pd.concat(frames, ignore_index=True), float_format="%.9g")
-    rec = {"fingerprint": fp, "detector": cell.detector, "tag": cell.tag, "seed": seed, "options": cell.options,
-           "fit_s": round(fit_wall, 2), "score_s": round(sum({r["variant"]: r["score_s"] for r in rows}.values()), 2),
+    rec = {"fingerprint": fp, "context": context, "preset": detector_preset(cell.detector, size),
+           "detector": cell.detector, "tag": cell.tag, "seed": seed, "options": cell.options, "points": cell.points,
+           "fit_s": round(fit_wall, 2), "score_s": round(score_total, 3),
            "steps": max((r["steps"] for r in rows if np.isfinite(r["steps"])), default=None), "rows": rows}
     atomic_write_text(marker, json.dumps(rec, indent=1, default=str) + "\n")
     return {**rec, "skipped": False}
+
+
+def gather(out: Path, context: str, size: str) -> list[dict]:
+    """Every done cell under ``out/cells`` of this validation shift and of the size's current presets,
+    whichever run made it (a part run with fewer ``--detectors`` or ``--lengths`` adds to the curves)."""
+    found = []
+    for marker in sorted((Path(out) / "cells").glob("*/*/seed*/cell.json")):
+        rec = json.loads(marker.read_text())
+        if rec.get("context") == context and rec.get("preset") == detector_preset(rec["detector"], size):
+            found.append(rec)
+    order = {d: i for i, d in enumerate(PAPER_TABLE)}
+    return sorted(found, key=lambda r: (order.get(r["detector"], len(order)), r["detector"], r["seed"],
+                                        r["points"][0][0] != "length", r["points"][0][1]))
 
 
 # --- the run -------------------------------------------------------------------------------------
@@ -421,13 +445,15 @@ def run_budgets(cfg: BudgetsConfig) -> dict:
     with FeatureCache.open(world["train"]) as c:
         layers = tuple(x for x in LAYER_NAMES if x in c)
     val = run_stages(validation_stages(cfg, world, shift, layers, n), cfg.out).results["val_extract"]
-    records = [run_cell(cell, s, world, val, shift, cfg.out, cfg.device) for s in cfg.seeds for cell in cells]
+    context = context_fingerprint(world, shift, val)
+    ran = [run_cell(cell, s, world, val, context, cfg.size, cfg.out, cfg.device) for s in cfg.seeds for cell in cells]
+    records = gather(cfg.out, context, cfg.size)
     df = pd.DataFrame([r for rec in records for r in rec["rows"]], columns=list(bc.CSV_COLUMNS))
     atomic_write_csv(cfg.out / "curves.csv", df, float_format="%.6g")
-    verdict = bc.verdicts(df, preset_points(cfg.detectors, cfg.size), cfg.size)
+    verdict = bc.verdicts(df, preset_points(tuple(dict.fromkeys(df["detector"])), cfg.size), cfg.size)
     data_s = sum(v for k, v in recorded_seconds(cfg.out).items() if k.startswith("val_"))
     summary = {"shift": shift, "val_images": n, "val_seed": world["val_seed"], "seeds": list(cfg.seeds), "estimate": est,
-               "cells": len(records), "skipped": sum(bool(r["skipped"]) for r in records),
+               "cells": len(ran), "skipped": sum(bool(r["skipped"]) for r in ran), "cells_read": len(records),
                "verdicts": verdict, "data_seconds": data_s}
     atomic_write_text(cfg.out / "verdict.json", json.dumps(summary, indent=1, default=str) + "\n")
     figure = bc.plot_curves(cfg.out / bc.FIGURE_NAME, df)

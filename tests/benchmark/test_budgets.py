@@ -1,0 +1,62 @@
+"""The budget curves at size tiny on the session's tiny demo world: the CSV, the verdict, the block, the resume."""
+
+from __future__ import annotations
+
+import json
+
+import pandas as pd
+import pytest
+
+from dsdtool.benchmark.budget_curves import BEGIN, CSV_COLUMNS, END, FIGURE_NAME, curve_verdict
+from dsdtool.benchmark.budgets import BudgetsConfig, main, run_budgets
+from dsdtool.core.errors import DsdError
+
+
+@pytest.mark.slow  # reads the session demo run (the call itself: about 3 s)
+def test_budgets_tiny_curves_verdict_block_and_resume(demo_run, tmp_path):
+    doc = tmp_path / "docs" / "reproduction.md"
+    doc.parent.mkdir()
+    doc.write_text(f"# page\n\nbefore\n\n{BEGIN}\nnot run yet\n{END}\n\nafter\n")
+    out = tmp_path / "budgets"
+    cfg = BudgetsConfig(world_dir=demo_run.out, out=out, size="tiny", detectors=("vae",), lengths=(1.0, 2.0),
+                        ngf=(), val_images=4, doc=doc, workers=1)
+    first = run_budgets(cfg)
+    assert first["cells"] == 2 and first["skipped"] == 0
+    assert first["shift"]["family"] == "gaussian_noise" and first["val_seed"] == 1000
+
+    df = pd.read_csv(out / "curves.csv")
+    assert list(df.columns) == list(CSV_COLUMNS)
+    assert list(zip(df["detector"], df["variant"], df["knob"], df["value"], strict=True)) == [
+        ("vae", "l2", "length", 1.0), ("vae", "l2", "length", 2.0)]
+    assert ((df["lo"] <= df["hi"]) & df["auroc"].between(0, 1) & (df["fit_s"] > 0) & (df["score_s"] >= 0)).all()
+    assert df["steps"].iloc[1] == 2 * df["steps"].iloc[0]  # x2 is twice the preset's epochs
+
+    # the verdict is the rule applied to the CSV's curve
+    (v,) = first["verdicts"]
+    want = curve_verdict(df["value"], df["auroc"], df["lo"], df["hi"], preset=1.0)
+    assert (v["justified"], v["plateau"], v["status"]) == (want.justified, want.plateau, want.status)
+    assert json.loads((out / "verdict.json").read_text())["verdicts"][0]["justified"] == want.justified
+
+    text = doc.read_text()
+    assert text.startswith("# page\n\nbefore\n\n") and text.endswith("\n\nafter\n") and "not run yet" not in text
+    assert f"figures/{FIGURE_NAME}" in text and "| vae | l2 |" in text and v["sentence"] in text
+    assert (doc.parent / "figures" / FIGURE_NAME).stat().st_size > 0
+    assert "reproduction-budgets" in (doc.parent / "measurements.md").read_text()
+
+    # a rerun skips every done cell; a cell killed before its record is redone alone
+    marker = out / "cells" / "vae" / "length1" / "seed0" / "cell.json"
+    before = marker.stat().st_mtime_ns
+    again = run_budgets(cfg)
+    assert again["skipped"] == 2 and marker.stat().st_mtime_ns == before
+    (out / "cells" / "vae" / "length2" / "seed0" / "cell.json").unlink()
+    resumed = run_budgets(cfg)
+    assert resumed["skipped"] == 1
+    cols = ["detector", "variant", "value", "auroc", "lo", "hi", "steps"]
+    assert pd.read_csv(out / "curves.csv")[cols].equals(df[cols])  # the refit loaded its finished model
+
+
+def test_budgets_refuses_a_folder_without_a_world(tmp_path, caplog):
+    with pytest.raises(DsdError, match="no finished data, mde, extract stage"):
+        run_budgets(BudgetsConfig(world_dir=tmp_path, out=tmp_path / "b", size="tiny"))
+    assert main(["--world-dir", str(tmp_path), "--size", "tiny", "--out", str(tmp_path / "b"), "--no-doc"]) == 2
+    assert main(["--world-dir", str(tmp_path), "--size", "tiny", "--lengths", "1,x"]) == 2
