@@ -103,6 +103,11 @@ def budget_label(knob: str, value: float) -> str:
     return f"x{value:g}" if knob == "length" else f"{knob} {value:g}"
 
 
+def duration(seconds: float) -> str:
+    """Seconds as hours (from one hour on) or minutes, one decimal."""
+    return f"{seconds / 3600:.1f} h" if seconds >= 3600 else f"{seconds / 60:.1f} min"
+
+
 def verdict_sentence(detector: str, variant: str, knob: str, v: Verdict, size: str = "bench") -> str:
     """One line of the verdict, in the page's words."""
     lab = lambda x: budget_label(knob, x)  # noqa: E731 - a local shorthand
@@ -145,11 +150,15 @@ def verdicts(df, presets: dict[tuple[str, str], float], size: str = "bench") -> 
         v = curve_verdict(g["value"], g["auroc"], g["lo"], g["hi"], presets[(det, knob)])
         out.append({"detector": det, "variant": var, "knob": knob, "values": g["value"].tolist(),
                     "auroc": g["auroc"].tolist(), **asdict(v), "sentence": verdict_sentence(det, var, knob, v, size)})
-    return out
+    first = {d: i for i, d in enumerate(dict.fromkeys(m["detector"]))}
+    return sorted(out, key=lambda r: (first[r["detector"]], r["knob"] != "length", r["variant"]))
 
 
-def plot_curves(path: Path, df, *, dpi: int = 120) -> Path:
-    """AUROC (%) against budget, one panel per (detector, knob), one line per shown variant, 95 % intervals as bars."""
+def plot_curves(path: Path, df, presets: dict[tuple[str, str], float] | None = None, *, dpi: int = 120) -> Path:
+    """AUROC (%) against budget, one panel per (detector, knob), one line per shown variant, 95 % intervals as bars.
+
+    ``presets``: (detector, knob) -> the preset's value, drawn as a dotted vertical line.
+    """
     from dsdtool.report.figures import colour, new_figure, save_png
 
     m = mean_over_seeds(df)
@@ -167,11 +176,14 @@ def plot_curves(path: Path, df, *, dpi: int = 120) -> Path:
             err = np.vstack([y - 100 * g["lo"].to_numpy(), 100 * g["hi"].to_numpy() - y]).clip(min=0)
             ax.errorbar(g["value"], y, yerr=err, marker="o", ms=3.5, lw=1.4, capsize=2.5, color=colour(i),
                         label=var.removesuffix(f"-{I2I_AGGREGATE}") if det == "i2i" else var)
+        if (det, knob) in (presets or {}):
+            ax.axvline(presets[(det, knob)], color="0.5", ls=":", lw=1.0)
         ax.set_xscale("log", base=2 if knob == "ngf" else 10)
+        ax.set_ylim(-3, 103)
         vals = sorted(sub["value"].unique())
         ax.set_xticks(vals, [budget_label(knob, x) for x in vals])
         ax.minorticks_off()
-        ax.set(title=f"{det}: {knob}", xlabel="length multiplier" if knob == "length" else knob, ylabel="AUROC (%)")
+        ax.set(title=f"{det}: {knob} (dotted: the preset)", xlabel="length multiplier" if knob == "length" else knob, ylabel="AUROC (%)")
         ax.title.set_fontsize(9)
         ax.grid(alpha=0.25)
         ax.legend(fontsize=6, frameon=False)
@@ -243,7 +255,7 @@ def render_block(cfg, summary: dict, cells: list[dict], *, figure_link: str) -> 
         f"{sh['level']} ({sh['how']}{rise}); the tables show "
         f"{', '.join(f'`{f}`' for f in sh['table_families']) or 'no corrupt family'} and the synthetic families. "
         f"AUROC in %, seed mean; [lo, hi] the 95 % bootstrap interval over the validation images (the seeds' "
-        f"mean bounds). Estimated before the run: {est['total'] / 3600:.1f} h ({est['source']}).",
+        f"mean bounds). Estimated before the run: {duration(est['total'])} ({est['source']}).",
         f"![AUROC against training budget on the validation shift]({figure_link})",
         curves_table(summary["verdicts"]),
         "**Verdict** (plateau = the largest budget's AUROC; justified = the smallest budget inside the plateau's "

@@ -410,19 +410,22 @@ def estimate(cfg: BudgetsConfig, cells: list[Cell], n: int) -> dict:
     """The run's cost estimate (:func:`dsdtool.benchmark.budget_curves.estimate_seconds`), with its source."""
     fit, score, source = bc.reference_costs(cfg.world_dir)
     done = (cfg.out / "stages" / "val_extract.json").is_file()
-    est = bc.estimate_seconds([{"detector": c.detector, "length": c.length, "width": c.width} for c in cells],
-                              val_images=n, seeds=len(cfg.seeds), fit_x1=fit, score_per_image=score, data_done=done)
-    return {**est, "source": source}
+    todo = [{"detector": c.detector, "length": c.length, "width": c.width} for s in cfg.seeds for c in cells
+            if not _done_before(cfg.out, c, s)]
+    est = bc.estimate_seconds(todo, val_images=n, seeds=1, fit_x1=fit, score_per_image=score, data_done=done)
+    return {**est, "source": source, "cells_left": len(todo)}
 
 
-def _duration(seconds: float) -> str:
-    return f"{seconds / 3600:.1f} h" if seconds >= 3600 else f"{seconds / 60:.1f} min"
+def _done_before(out: Path, cell: Cell, seed: int) -> bool:
+    """Whether the cell has a record of its options (the estimate leaves it out; :func:`run_cell` checks it fully)."""
+    marker = out / "cells" / cell.detector / cell.tag / f"seed{seed}" / "cell.json"
+    return marker.is_file() and json.loads(marker.read_text()).get("options") == json.loads(json.dumps(cell.options))
 
 
 def estimate_line(est: dict) -> str:
     """The estimate as the run logs it at its start."""
-    parts = ", ".join(f"{d} {_duration(s)}" for d, s in est["per_detector"].items())
-    return (f"estimated cost {_duration(est['total'])} ({parts}; validation data {_duration(est['data'])}), "
+    parts = ", ".join(f"{d} {bc.duration(s)}" for d, s in est["per_detector"].items()) or "no fit left"
+    return (f"estimated cost {bc.duration(est['total'])} ({parts}; validation data {bc.duration(est['data'])}), "
             f"scaled from {est['source']}; the I2I's wider fits at the square of ngf (an upper bound)")
 
 
@@ -439,7 +442,8 @@ def run_budgets(cfg: BudgetsConfig) -> dict:
     n = cfg.val_images or PRESETS[cfg.size]["test_frames"]
     cells = plan_cells(cfg.detectors, cfg.size, cfg.lengths, cfg.ngf)
     est = estimate(cfg, cells, n)
-    log.info("budgets: %d fits x %d seed(s); %s", len(cells), len(cfg.seeds), estimate_line(est))
+    log.info("budgets: %d fits x %d seed(s), %d to run; %s", len(cells), len(cfg.seeds), est["cells_left"],
+             estimate_line(est))
     cfg.out.mkdir(parents=True, exist_ok=True)
     write_config(cfg, cfg.out)
     with FeatureCache.open(world["train"]) as c:
@@ -450,13 +454,14 @@ def run_budgets(cfg: BudgetsConfig) -> dict:
     records = gather(cfg.out, context, cfg.size)
     df = pd.DataFrame([r for rec in records for r in rec["rows"]], columns=list(bc.CSV_COLUMNS))
     atomic_write_csv(cfg.out / "curves.csv", df, float_format="%.6g")
-    verdict = bc.verdicts(df, preset_points(tuple(dict.fromkeys(df["detector"])), cfg.size), cfg.size)
+    presets = preset_points(tuple(dict.fromkeys(df["detector"])), cfg.size)
+    verdict = bc.verdicts(df, presets, cfg.size)
     data_s = sum(v for k, v in recorded_seconds(cfg.out).items() if k.startswith("val_"))
     summary = {"shift": shift, "val_images": n, "val_seed": world["val_seed"], "seeds": list(cfg.seeds), "estimate": est,
                "cells": len(ran), "skipped": sum(bool(r["skipped"]) for r in ran), "cells_read": len(records),
                "verdicts": verdict, "data_seconds": data_s}
     atomic_write_text(cfg.out / "verdict.json", json.dumps(summary, indent=1, default=str) + "\n")
-    figure = bc.plot_curves(cfg.out / bc.FIGURE_NAME, df)
+    figure = bc.plot_curves(cfg.out / bc.FIGURE_NAME, df, presets)
     block = bc.render_block(cfg, summary, records, figure_link=bc.FIGURE_NAME)
     atomic_write_text(cfg.out / "budgets.md", block + "\n")
     if cfg.doc is not None:
@@ -503,8 +508,9 @@ def main(argv: list[str] | None = None) -> int:
             val_family=a.val_family, val_level=a.val_level, doc=None if a.no_doc else a.doc, device=a.device)
         if a.estimate_only:
             cells = plan_cells(cfg.detectors, cfg.size, cfg.lengths, cfg.ngf)
-            log.info("budgets: %d fits x %d seed(s); %s", len(cells), len(cfg.seeds),
-                     estimate_line(estimate(cfg, cells, cfg.val_images or PRESETS[cfg.size]["test_frames"])))
+            est = estimate(cfg, cells, cfg.val_images or PRESETS[cfg.size]["test_frames"])
+            log.info("budgets: %d fits x %d seed(s), %d to run; %s", len(cells), len(cfg.seeds), est["cells_left"],
+                     estimate_line(est))
             return 0
         summary = run_budgets(cfg)
     except (DsdError, ValueError) as exc:
