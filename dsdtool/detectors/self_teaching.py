@@ -10,10 +10,13 @@ mean(|mu - d_T| * exp(-log sigma) + log sigma), averaged over the scales. Adam 1
 20 epochs, LR x0.1 after 15 (Monodepth2's schedule). The student starts from random weights
 (no ImageNet weights are available offline; the paper's used them).
 
-Score: mean sigma (= exp(log sigma) at scale 0, disparity units) over the image, variant
-``sigma-mean``; ``--maps`` writes the sigma maps. mono-uncertainty min-max normalises each
-map for its sparsification plots; that would erase the between-image level OOD detection
-needs, so the raw sigma is used.
+Scores (:func:`sigma_scores`, at scale 0, over every pixel of the image): ``sigma-mean``, the
+mean sigma (= exp(log sigma), disparity units); ``sigma-rel``, the mean of sigma / max(mu,
+:data:`MU_EPS`), the student's relative uncertainty (no unit). sigma-mean falls wherever the
+predicted disparity shrinks as a whole (fog, night, another camera: docs/detectors.md, "The unit
+trap"); sigma-rel does not move under a global scale of the student's output. ``--maps`` writes
+the sigma maps. mono-uncertainty min-max normalises each map for its sparsification plots; that
+would erase the between-image level OOD detection needs, so the raw sigma is used.
 
 Any depth network: the student is always this ResNet-18 Monodepth2 (not a student of the MDE's
 own family), since it reads only X0. At a cache size the ResNet cannot take (not multiples of
@@ -59,6 +62,11 @@ TS_SIGMA_INITS = ("first_batch", "default")
 TS_MIN_SPEARMAN = 0.3
 TS_SIGMA_RATIO = 2.0
 STUDENT_MULTIPLE, STUDENT_MIN = 32, 64  # what the ResNet-18 student takes
+# sigma-rel's floor under mu, in the student's own units (its sigmoid disparity in (0, 1); a teacher that
+# is not a disparity divided by fit.target_scale): 1e-3 of the sigmoid's range, far below the ID disparities
+# (the demo's ~0.016), so only pixels at the far end of the range (Monodepth2's 0.1..100 m: beyond ~50 m) are
+# floored, and a few of them cannot outweigh the image. sigma-rel is scale-free while mu stays above it.
+MU_EPS = 1e-3
 
 
 def student_size(height: int, width: int) -> tuple[int, int]:
@@ -85,8 +93,8 @@ class TSConfig:
 
     Trained on the teacher's disparity (the cached X_N) from X0 with
     L = |mu - d_T| / sigma + log sigma at each decoder scale in ``scales`` (upsampled to the
-    full resolution); score = mean sigma over the image. Optimiser as Monodepth2: Adam 1e-4,
-    batch 12, 20 epochs, step decay x0.1 after 15. ``sigma_init``: ``first_batch`` sets the
+    full resolution); scores = mean sigma and mean sigma / mu over the image. Optimiser as
+    Monodepth2: Adam 1e-4, batch 12, 20 epochs, step decay x0.1 after 15. ``sigma_init``: ``first_batch`` sets the
     log-sigma heads' bias to log of the student's mean error on the first training batch
     (``default``: PyTorch's init, sigma ~ 1); ``calibrate_sigma`` shifts the log-sigma biases
     after training by the loss's closed-form optimum over a constant shift on the training
@@ -130,8 +138,22 @@ def self_teaching_loss(mu: torch.Tensor, log_sigma: torch.Tensor, target: torch.
     return ((mu - target).abs() * torch.exp(-log_sigma) + log_sigma).mean()
 
 
+def sigma_scores(mu: torch.Tensor, sigma: torch.Tensor, scale: float | None = None) -> dict[str, torch.Tensor]:
+    """The per-image ``ts`` scores of the student's mu and sigma (B, H, W), both in the student's own units.
+
+    ``sigma-mean``: the mean of sigma x ``scale`` (the prediction's units; ``scale`` is
+    ``fit.target_scale``, None for a disparity cache). ``sigma-rel``: the mean of
+    sigma / max(mu, :data:`MU_EPS`) over the same pixels: the relative uncertainty, in which the
+    scale cancels. Both (B,) float64.
+    """
+    s = sigma if scale is None else sigma * scale
+    rel = sigma.double() / mu.double().clamp_min(MU_EPS)
+    return {"sigma-mean": s.flatten(1).double().mean(1), "sigma-rel": rel.flatten(1).mean(1)}
+
+
 class TSDetector(Detector):
-    """Teacher-student self-teaching: score = mean predicted sigma (variant ``sigma-mean``)."""
+    """Teacher-student self-teaching: scores = mean predicted sigma (``sigma-mean``) and mean
+    sigma / mu (``sigma-rel``, :func:`sigma_scores`)."""
 
     name = "ts"
     cli_flags = TRAINING_FLAGS
@@ -298,25 +320,26 @@ class TSDetector(Detector):
             raise CheckpointError(f"{self.name}: not fitted")
         net = self.student.to(device).eval()
         s0 = min(self.cfg.scales)
-        out = []
+        out: dict[str, list[np.ndarray]] = {}
         writer = maps.child("sigma") if maps is not None else None
+        scale = self.target_scale
         with torch.no_grad(), bar("score ts", cache.n, quiet=quiet) as b:
             for rows, x in cache.iter_batches("X0", batch_size):
                 pred = self._run(net, torch.from_numpy(x).to(device))
-                ls = pred[("uncert", s0)]
+                ls, mu = pred[("uncert", s0)], pred[("disp", s0)]
                 if s0:
                     ls = F.interpolate(ls, size=x.shape[-2:], mode="bilinear", align_corners=False)
+                    mu = F.interpolate(mu, size=x.shape[-2:], mode="bilinear", align_corners=False)
                 sigma = torch.exp(ls)[:, 0]
-                if self.target_scale is not None:
-                    sigma = sigma * self.target_scale
-                out.append(sigma.flatten(1).double().mean(1).cpu().numpy())
+                for k, v in sigma_scores(mu[:, 0], sigma, scale).items():
+                    out.setdefault(k, []).append(v.cpu().numpy())
                 if writer is not None:
-                    writer.write(rows, sigma.float().cpu().numpy())
+                    writer.write(rows, (sigma if scale is None else sigma * scale).float().cpu().numpy())
                 b.advance(len(rows))
         if writer is not None:
             writer.close()
         net.cpu()
-        return {"sigma-mean": np.concatenate(out)}
+        return {k: np.concatenate(v) for k, v in out.items()}
 
     def _state(self) -> dict:
         if self.student is None:

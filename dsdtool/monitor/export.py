@@ -9,7 +9,7 @@ The module (:func:`exported_module`):
 - inside: the network's taps (``mde.features``), rounded to float16 and back as the feature
   cache stores them (so the score is the one the detector gives on a cache, and the one the
   PyTorch path of ``dsdtool monitor`` gives), then the detector's score of one variant
-  (:mod:`dsdtool.monitor.heads`: i2i, vae, ssd (both variants), ts, imgdec, post, log; drop
+  (:mod:`dsdtool.monitor.heads`: i2i, vae, ssd and ts (both variants), imgdec, post, log; drop
   with its ``passes`` fixed masks, drawn from the seed of stream row 0). ``lr`` is refused:
   it optimises per image.
 - outputs ``score`` (1,) float32 (higher = more OOD), ``depth`` (1, 1, H, W) float32 = the

@@ -184,24 +184,28 @@ class SSDHead(nn.Module):
 
 
 class TSHead(nn.Module):
-    """Self-teaching: the student's mean sigma (:meth:`TSDetector._score`)."""
+    """Self-teaching: the student's mean sigma or mean sigma / mu (:meth:`TSDetector._score`,
+    :func:`~dsdtool.detectors.self_teaching.sigma_scores`)."""
 
     def __init__(self, det, variant: str, size: tuple[int, int]):
         super().__init__()
-        self.det, self.student = det, det.student.eval()
+        self.det, self.student, self.variant = det, det.student.eval(), variant
         self.s0 = min(det.cfg.scales)
 
     def forward(self, taps: dict, pred: torch.Tensor):
         import torch.nn.functional as F
 
+        from dsdtool.detectors.self_teaching import sigma_scores
+
         x = taps["X0"]
-        ls = self.det._run(self.student, x)[("uncert", self.s0)]
+        out = self.det._run(self.student, x)
+        ls, mu = out[("uncert", self.s0)], out[("disp", self.s0)]
         if self.s0:
             ls = F.interpolate(ls, size=x.shape[-2:], mode="bilinear", align_corners=False)
-        sigma = torch.exp(ls)
-        if self.det.target_scale is not None:
-            sigma = sigma * self.det.target_scale
-        return sigma.flatten(1).double().mean(1), sigma
+            mu = F.interpolate(mu, size=x.shape[-2:], mode="bilinear", align_corners=False)
+        sigma, scale = torch.exp(ls), self.det.target_scale
+        score = sigma_scores(mu[:, 0], sigma[:, 0], scale)[self.variant]
+        return score, sigma if scale is None else sigma * scale
 
 
 class PostHead(nn.Module):

@@ -31,7 +31,7 @@ OUTLIER_KIND = {
 # elsewhere. Measured with the tiny configs (seed 0), AUROC vs ID validation, outlier / noise:
 # - ts (test_vae_ts.py): the student's sigma is trained to predict its error on ID images only;
 #   nothing makes it rise on unseen inputs (the paper's Table S2 puts TS at ~70 % AUROC).
-#   sigma-mean 0.42 / 0.00.
+#   sigma-mean 0.42 / 0.00, sigma-rel 0.25 / 0.00.
 # - drop (test_wider.py): MC-dropout variance reflects the decoder's uncertainty about its
 #   target, which nothing ties to these novelties; after 12 steps it is at chance.
 #   mean 0.40 / 0.61, minmax-mean 0.83 / 0.32.

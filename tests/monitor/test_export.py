@@ -83,9 +83,10 @@ def _pytorch_path(export_world, name):
     return FrameScorer(mde, det, want_map=True)
 
 
-# every exportable detector in both formats, and the other variants of three of them in ONNX
+# every exportable detector in both formats, and the other variants of four of them in ONNX
 CASES = ([(n, None, f) for n in EXPORTABLE for f in ("torchscript", "onnx")]
-         + [("ssd", "pooled", "onnx"), ("i2i", "X3-p95", "onnx"), ("imgdec", "minmax-mean", "onnx")])
+         + [("ssd", "pooled", "onnx"), ("i2i", "X3-p95", "onnx"), ("imgdec", "minmax-mean", "onnx"),
+            ("ts", "sigma-rel", "onnx")])
 # i2i's ONNX file through torch's default exporter (torch.export + onnxscript), the others through
 # the TorchScript-based one (several times faster to export): both are what `--onnx-exporter` offers
 DYNAMO_CASE = ("i2i", None, "onnx")
