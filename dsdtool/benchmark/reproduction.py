@@ -28,6 +28,7 @@ import pandas as pd
 from dsdtool.benchmark.measurements import write_section
 from dsdtool.benchmark.repro_field import leaderboard_block, risk_block
 from dsdtool.benchmark.run_checks import (
+    BESIDE_PAPER,
     METHOD_LABEL,
     compare_pairs,
     family,
@@ -194,14 +195,15 @@ def measured_tables(tables: Path, id_ref: str, ood_refs: list[str], *, one_run: 
                              [[float(r[m]) for m in METRICS] for _, r in lt.iterrows()], stds, _bounds(lt.iterrows())))
         rows = []
         for det in METHOD_ORDER:
-            sel = mt[(mt["detector"] == det) & ~mt["variant"].isin(["nll"])] if det == "lr" else mt[mt["detector"] == det]
+            sel = mt[(mt["detector"] == det) & (mt["variant"] != BESIDE_PAPER.get(det, ("",))[0])]
             if len(sel):
                 rows.append((det, sel.iloc[0]))
         others = mt[~mt["detector"].isin(METHOD_ORDER)]
         rows += [(f"{r['detector']} ({r['variant']})", r) for _, r in others.iterrows()]
-        nll = mt[(mt["detector"] == "lr") & (mt["variant"] == "nll")]
-        if len(nll):
-            rows.append(("lr (nll, no regret)", nll.iloc[0]))
+        for det, (variant, label) in BESIDE_PAPER.items():
+            sel = mt[(mt["detector"] == det) & (mt["variant"] == variant)]
+            if len(sel):
+                rows.append((label, sel.iloc[0]))
         labels = [_marked(METHOD_LABEL.get(k, k), r) for k, r in rows]
         parts.append(f"**Per method: ID {id_ref}, OOD {shown}** — {how}\n\n"
                      + _grid(labels, [[float(r[m]) for m in METRICS] for _, r in rows],

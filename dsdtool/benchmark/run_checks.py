@@ -25,6 +25,9 @@ from dsdtool.report.tables import pair_name
 # The paper's Table S2 methods: [29] Poggi et al. (self-teaching) = ts, [35] likelihood regret =
 # lr, [32] SSD = ssd, [33] Self-Oracle VAE = vae, Ours = i2i at X3.
 METHOD_LABEL = {"ts": "ts ([29])", "lr": "lr ([35])", "ssd": "ssd ([32])", "vae": "vae ([33])", "i2i": "i2i X3 (Ours)"}
+# Variants shown on a line of their own below the paper's rows, not as the paper's score of that
+# method: detector -> (variant, label). The paper's row is the detector's other variant.
+BESIDE_PAPER = {"lr": ("nll", "lr (nll, no regret)"), "ts": ("sigma-rel", "ts (sigma-rel, scale-free)")}
 
 
 
@@ -51,7 +54,7 @@ def _seed_table(run: Path, kind: str, id_ref: str, ood_ref: str) -> pd.DataFrame
 
 
 def _method_row(table: pd.DataFrame, det: str):
-    sel = table[(table["detector"] == det) & (table["variant"] != "nll")]
+    sel = table[(table["detector"] == det) & (table["variant"] != BESIDE_PAPER.get(det, ("",))[0])]
     return sel.iloc[0] if len(sel) else None
 
 
