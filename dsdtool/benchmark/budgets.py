@@ -120,7 +120,8 @@ def read_world(world: Path, size: str) -> dict:
     missing = [s for s in ("data", "mde", "extract") if _marker(world, s) is None]
     if missing:
         raise DsdError(f"--world-dir {world}: no finished {', '.join(missing)} stage (stages/*.json); make the world "
-                       f"with `make reproduction` (repro_out/world) or `dsdtool demo --size {size} --out DIR`")
+                       f"with `python -m dsdtool.benchmark.reproduction --out repro_out --seeds 0 --size {size} --run-only` "
+                       "(its world and seed 0; or `make reproduction`), or pass a `dsdtool demo --out` folder")
     data, extract = _marker(world, "data")["result"], _marker(world, "extract")["result"]
     want = PRESETS[size]["frames"]
     if int(data.get("frames", {}).get("train", want)) != want:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import logging
 
 import pandas as pd
 import pytest
@@ -13,14 +14,18 @@ from dsdtool.core.errors import DsdError
 
 
 @pytest.mark.slow  # reads the session demo run (the call itself: about 3 s)
-def test_budgets_tiny_curves_verdict_block_and_resume(demo_run, tmp_path):
+def test_budgets_tiny_curves_verdict_block_and_resume(demo_run, tmp_path, caplog):
     doc = tmp_path / "docs" / "reproduction.md"
     doc.parent.mkdir()
     doc.write_text(f"# page\n\nbefore\n\n{BEGIN}\nnot run yet\n{END}\n\nafter\n")
     out = tmp_path / "budgets"
     cfg = BudgetsConfig(world_dir=demo_run.out, out=out, size="tiny", detectors=("vae",), lengths=(1.0, 2.0),
                         ngf=(), val_images=4, doc=doc, workers=1)
-    first = run_budgets(cfg)
+    with caplog.at_level(logging.INFO, logger="dsdtool.benchmark.budgets"):
+        first = run_budgets(cfg)
+    msgs = [r.getMessage() for r in caplog.records]
+    est = next(i for i, m in enumerate(msgs) if "2 fits x 1 seed(s), 2 to run; estimated cost" in m)
+    assert est < next(i for i, m in enumerate(msgs) if ": fitting " in m)  # the estimate comes first
     assert first["cells"] == 2 and first["skipped"] == 0
     assert first["shift"]["family"] == "gaussian_noise" and first["val_seed"] == 1000
 
