@@ -279,15 +279,22 @@ def write_measurements(path: Path, cfg, cells: list[dict], data_seconds: float) 
                   title="Stage seconds of the budget curves in reproduction.md")
 
 
-def write_doc_block(doc: Path, block: str) -> None:
-    """Put ``block`` (markers included) between the budgets markers of ``doc``; DsdError without them."""
+def check_doc(doc: Path) -> str:
+    """The text of ``doc``; DsdError when it lacks the budgets markers."""
     from dsdtool.core.errors import DsdError
-    from dsdtool.core.outputs import atomic_write_text
 
     text = doc.read_text() if doc.is_file() else ""
     if BEGIN not in text or END not in text:
-        raise DsdError(f"{doc}: no budgets markers; add the lines {BEGIN!r} and {END!r} where the curves go")
-    head, rest = text.split(BEGIN, 1)
+        raise DsdError(f"{doc}: no budgets markers; add the lines {BEGIN!r} and {END!r} where the curves go "
+                       "(or pass --no-doc)")
+    return text
+
+
+def write_doc_block(doc: Path, block: str) -> None:
+    """Put ``block`` (markers included) between the budgets markers of ``doc``; DsdError without them."""
+    from dsdtool.core.outputs import atomic_write_text
+
+    head, rest = check_doc(doc).split(BEGIN, 1)
     atomic_write_text(doc, head + block + rest.split(END, 1)[1])
 
 

@@ -43,7 +43,7 @@ from dsdtool.benchmark import budget_curves as bc
 from dsdtool.benchmark.presets import PRESETS, detector_preset
 from dsdtool.benchmark.stages import Stage, recorded_seconds, run_stages
 from dsdtool.core.errors import ConfigError, DsdError
-from dsdtool.core.outputs import atomic_write_csv, atomic_write_text
+from dsdtool.core.outputs import atomic_write_bytes, atomic_write_csv, atomic_write_text
 
 log = logging.getLogger(__name__)
 
@@ -438,6 +438,8 @@ def run_budgets(cfg: BudgetsConfig) -> dict:
     from dsdtool.core.config import write_config
     from dsdtool.models.layers import LAYER_NAMES
 
+    if cfg.doc is not None:  # a page without the markers fails now, not after the fits
+        bc.check_doc(Path(cfg.doc))
     world = read_world(cfg.world_dir, cfg.size)
     shift = validation_shift(world["severities"], cfg.val_family, cfg.val_level)
     n = cfg.val_images or PRESETS[cfg.size]["test_frames"]
@@ -468,7 +470,7 @@ def run_budgets(cfg: BudgetsConfig) -> dict:
     if cfg.doc is not None:
         docs_fig = Path(cfg.doc).parent / "figures" / bc.FIGURE_NAME
         docs_fig.parent.mkdir(parents=True, exist_ok=True)
-        shutil.copyfile(figure, docs_fig)
+        atomic_write_bytes(docs_fig, figure.read_bytes())
         bc.write_doc_block(Path(cfg.doc), bc.render_block(cfg, summary, records, figure_link=f"figures/{bc.FIGURE_NAME}"))
         bc.write_measurements(Path(cfg.doc).with_name("measurements.md"), cfg, records, data_s)
     return summary

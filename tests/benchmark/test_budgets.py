@@ -60,8 +60,12 @@ def test_budgets_tiny_curves_verdict_block_and_resume(demo_run, tmp_path, caplog
     assert pd.read_csv(out / "curves.csv")[cols].equals(df[cols])  # the refit loaded its finished model
 
 
-def test_budgets_refuses_a_folder_without_a_world(tmp_path, caplog):
+def test_budgets_refuses_a_folder_without_a_world_or_a_page_without_markers(tmp_path):
     with pytest.raises(DsdError, match="no finished data, mde, extract stage"):
         run_budgets(BudgetsConfig(world_dir=tmp_path, out=tmp_path / "b", size="tiny"))
+    page = tmp_path / "page.md"
+    page.write_text("# a page without the markers\n")
+    with pytest.raises(DsdError, match="no budgets markers"):  # before the world is even read
+        run_budgets(BudgetsConfig(world_dir=tmp_path, out=tmp_path / "b", size="tiny", doc=page))
     assert main(["--world-dir", str(tmp_path), "--size", "tiny", "--out", str(tmp_path / "b"), "--no-doc"]) == 2
     assert main(["--world-dir", str(tmp_path), "--size", "tiny", "--lengths", "1,x"]) == 2
