@@ -349,8 +349,9 @@ def generate_arch(out: Path, seeds: list[int], size: str, doc: Path, arch: str, 
     labels = {v: k for k, v in METHOD_LABEL.items()}
     stages = stage_table(worlds + runs, world_labels + [r.name for r in runs])
     cmp = second_family.write_block(doc, arch, out=out, runs=runs, seeds_txt=",".join(map(str, seeds)), size=size,
-                                    measured=measured, vit_facts=facts, depth=depth_table(runs), stages=stages,
-                                    machine=machine, main_markers=(BEGIN, END), labels=labels)
+                                    measured=measured, vit_facts=facts, depth=depth_table(runs),
+                                    risk=risk_block(runs, id_ref, ood_refs, names), leaderboard=leaderboard_block(runs),
+                                    stages=stages, machine=machine, main_markers=(BEGIN, END), labels=labels)
     write_section(doc.with_name("measurements.md"), f"{doc.stem}-{arch}", stages,
                   reference="bare ResNet-18 at 320x96 before / after each run's stages, images/s: " + "; ".join(refs),
                   source=f"`python -m dsdtool.benchmark.reproduction --out {out} --mde-arch {arch}`",

@@ -10,6 +10,8 @@ questions the issue asks from the tables alone: which tap carries the shift on a
 layer by AUROC, per shift family, beside the ResNet's from the ResNet block's facts), and do the
 detectors rank the same (the paper's detectors ordered by AUROC on each network, with Kendall's
 tau). Shifts are matched by family: each network's calibration grades its own severities.
+Under the ViT's depth table come its risk-coverage tables and leaderboard, folded over the seeds
+as in the ResNet block (:mod:`dsdtool.benchmark.repro_field`).
 """
 
 from __future__ import annotations
@@ -123,9 +125,13 @@ def comparison(resnet_facts: dict, resnet_aurocs: dict, vit_facts: dict, vit_aur
 
 
 def write_block(doc: Path, arch: str, *, out: Path, runs: list[Path], seeds_txt: str, size: str, measured: str,
-                vit_facts: dict, depth: str, stages: str, machine: str, main_markers: tuple[str, str],
-                labels: dict[str, str]) -> dict:
-    """Rewrite the ``arch`` block of ``doc`` (appended before the page's end when absent); returns its facts."""
+                vit_facts: dict, depth: str, risk: str, leaderboard: str, stages: str, machine: str,
+                main_markers: tuple[str, str], labels: dict[str, str]) -> dict:
+    """Rewrite the ``arch`` block of ``doc`` (appended before the page's end when absent); returns its facts.
+
+    ``risk`` and ``leaderboard``: the runs' risk-coverage and leaderboard blocks
+    (:mod:`dsdtool.benchmark.repro_field`), shown under the depth table as in the ResNet block.
+    """
     text = doc.read_text() if doc.is_file() else "# Reproduction report\n"
     resnet_facts = facts_of(text, *main_markers)
     main = text.split(main_markers[0], 1)[1].split(main_markers[1], 1)[0] if main_markers[0] in text else ""
@@ -147,6 +153,10 @@ def write_block(doc: Path, arch: str, *, out: Path, runs: list[Path], seeds_txt:
         measured,
         "### The ViT's depth per split (no scaling; mean ± std over seeds)",
         depth,
+        "### Do the ViT's scores flag bad depth? Risk-coverage against each image's Abs Rel",
+        risk,
+        "### The ViT's leaderboard in OpenOOD's shape (near / covariate groups)",
+        leaderboard,
         "### Stage seconds",
         stages,
         "### Facts (computed from the tables above)",

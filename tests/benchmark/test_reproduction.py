@@ -67,13 +67,69 @@ def test_reproduction_report_from_finished_runs(demo_run, tmp_path):
     assert "| AURC↓ | test_fog |" in risk and "| spearman_abs_rel↑ |" in risk and "| i2i |" in risk
     board = text.split("Leaderboard in OpenOOD's shape", 1)[1].split("\n###", 1)[0]
     assert "| monodepth2-resnet18 | i2i (X3-mean) |" in board and "Near_AUROC" in board
+    # the seeds share the depth errors: a constant score's AURC, the same in each, has std 0 and no mark
+    const = next(r for r in _grids(risk)["AURC↓"] if r["AURC↓"] == "constant score (reference)")
+    assert const["test_fog"].endswith(" ± 0.000") and "**" not in str(const) and "Mean ± sample std over 3 seeds" in risk
     assert (runs / "tables_heldout" / "without_seed1" / "config.json").is_file()
     assert facts["kitti:test_fog"]["best_layer_auroc"] in {f"X{i}" for i in range(5)}
+    _check_vit_block(runs / "seed0", tmp_path / "vit", doc)
     # a doc without the markers is refused with a one-line error, and left as it was
     bad = tmp_path / "bad.md"
     bad.write_text("# no markers\n")
     assert main(["--out", str(runs), "--seeds", "0,1", "--doc", str(bad), "--no-run"]) == 2
     assert bad.read_text() == "# no markers\n"
+
+
+def _grids(section: str) -> dict[str, list[dict[str, str]]]:
+    """The Markdown grids of ``section`` by their first header cell: each row as {column: cell}."""
+    out = {}
+    for grid in (g for g in section.split("\n\n") if g.startswith("|")):
+        cells = [[c.strip() for c in x.strip().strip("|").split("|")] for x in grid.splitlines()]
+        out[cells[0][0]] = [dict(zip(cells[0], c, strict=True)) for c in cells[2:]]
+    return out
+
+
+def _plain(cell: str) -> float:
+    return float(cell.replace("**", "").replace("<ins>", "").replace("</ins>", ""))
+
+
+def _check_vit_block(seed_run, vit, doc):
+    """The ViT block (second_family) shows one seed's risk tables and leaderboard, the cells as that seed's
+    CSVs hold them, with the constant score's AURC beside; the ResNet block stays byte for byte; a run
+    whose report stage predates the tables says so."""
+    from dsdtool.benchmark.reproduction import BEGIN, END, generate_arch
+    from dsdtool.benchmark.second_family import markers
+
+    _copy_run(seed_run, vit / "seed0")
+    cfg = json.loads((vit / "seed0" / "config.json").read_text())
+    (vit / "seed0" / "config.json").write_text(json.dumps({**cfg, "mde_arch": "vit-dpt"}))
+    before = doc.read_text()
+    generate_arch(vit, [0], "tiny", doc, "vit-dpt", run=False)
+    text = doc.read_text()
+    assert text.split(BEGIN, 1)[1].split(END, 1)[0] == before.split(BEGIN, 1)[1].split(END, 1)[0]
+    block = text.split(markers("vit-dpt")[0], 1)[1].split(markers("vit-dpt")[1], 1)[0]
+    risk = block.split("Risk-coverage against each image's Abs Rel", 1)[1].split("\n###", 1)[0]
+    fog = pd.read_csv(vit / "seed0" / "tables" / "risk__kitti-test_clear__kitti-test_fog.csv").set_index("row")
+    grids = {head: {r[head]: r for r in rows} for head, rows in _grids(risk).items()}
+    assert list(grids) == ["AURC↓", "AUGRC↓", "spearman_abs_rel↑"]
+    for head, rows in grids.items():
+        col = head.rstrip("↓↑")
+        got = {row: _plain(r["test_fog"]) for row, r in rows.items() if row in fog.index}
+        assert got == pytest.approx(fog[col].to_dict(), abs=5e-4 + 1e-9), col  # one seed: its values to 3 digits, no ± std
+    const = {h.rstrip("↓"): _plain(grids[h]["constant score (reference)"]["test_fog"]) for h in ("AURC↓", "AUGRC↓")}
+    mean = fog["abs_rel_mean"].iloc[0]
+    assert const == pytest.approx({"AURC": mean, "AUGRC": mean / 2}, abs=5e-4 + 1e-9)
+    assert "constant score (reference)" not in grids["spearman_abs_rel↑"] and "One seed's `tables/risk__*.csv`" in risk
+    board = block.split("leaderboard in OpenOOD's shape", 1)[1].split("\n###", 1)[0]
+    lb = pd.read_csv(vit / "seed0" / "tables" / "leaderboard.csv", comment="#")
+    assert [r["Detector"] for r in _grids(board)["Backbone"]] == list(lb["Detector"])
+    assert "One seed's `tables/leaderboard.csv`" in board and " ± " not in board
+    for path in (vit / "seed0" / "tables").glob("risk__*"):
+        path.unlink()
+    (vit / "seed0" / "tables" / "leaderboard.csv").unlink()
+    generate_arch(vit, [0], "tiny", doc, "vit-dpt", run=False)
+    block = doc.read_text().split(markers("vit-dpt")[0], 1)[1]
+    assert block.count("their report stage predates the table") == 2
 
 
 def _machine_section(text: str, name: str) -> str:
