@@ -1,7 +1,8 @@
 """`dsdtool extract`: run the depth network over a dataset split and cache its tensors.
 
 Writes ``<out>/<dataset>/<split>.h5`` (schema in :mod:`dsdtool.cache.reader`). Samples are decoded
-by a torch DataLoader (``workers`` processes), resized to the model input with PIL LANCZOS
+by a torch DataLoader (``workers`` processes: by default this machine's,
+:func:`~dsdtool.compute.devices.default_workers`; read once, so not persistent), resized to the model input with PIL LANCZOS
 (as Monodepth2), pushed through the network in batches, and written by a background thread
 while the next batch runs, so memory is bounded by a few batches whatever the split size.
 Killed at any moment, the same command resumes where the last committed batch ended; the
@@ -38,6 +39,7 @@ from dsdtool.compute.devices import (
     channels_last,
     check_amp,
     check_device,
+    default_workers,
     pin_memory,
     setup_backends,
     to_device,
@@ -72,7 +74,7 @@ class ExtractConfig:
     layers: tuple[str, ...] = ("X0", "X1", "X2", "X3", "X4")
     dtype: str = "float16"
     batch_size: int = 8
-    workers: int = 0
+    workers: int = dataclasses.field(default_factory=default_workers)  # this machine's (compute.devices)
     device: str = "cpu"
     shard: tuple[int, int] | None = None
     merge: bool = False

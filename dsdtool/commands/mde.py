@@ -22,7 +22,6 @@ from dsdtool.commands.common import (
     SEED_HELP,
     TAPS_HELP,
     TRAIN_BATCH_HELP,
-    WORKERS_HELP,
     Amp,
     DatasetOption,
     Quiet,
@@ -45,6 +44,9 @@ from dsdtool.models.train_mde import (
     train_mde,
 )
 
+LOADER_WORKERS_HELP = ("Decoding worker processes; the default is this machine's: min(8, CPUs per rank - 1), "
+                       "0 with 2 CPUs or fewer per rank.")
+
 app = typer.Typer()  # joined into the root app: its commands are top-level
 
 Arch = choice("Arch", MDE_ARCHS)
@@ -61,6 +63,7 @@ def train_mde_command(
     root: Annotated[Path, option("--root", help="Dataset root folder.")],
     split: Annotated[str | None, option("--split", help="Training split name or file (default: every sample).")] = None,
     val_split: Annotated[str | None, opt(TrainMDEConfig, "val_split", "--val-split", help="Validation split (Abs Rel per epoch).")] = None,
+    val_images: Annotated[int | None, opt(TrainMDEConfig, "val_images", "--val-images", help="Validate on at most this many images of --val-split, evenly spread (0 = all).")] = None,
     arch: Annotated[Arch | None, opt(TrainMDEConfig, "arch", "--arch", help='resnet (Monodepth2: ResNet encoder + depth decoder) or vit-dpt (a small ViT + DPT as transformers\' Depth Anything, patch 8, metric depth; needs the hf extra: pip install "dsdtool\\[hf]").')] = None,
     supervision: Annotated[Supervision | None, opt(TrainMDEConfig, "supervision", "--supervision", help="depth (GT) or stereo (photometric, rectified pairs).")] = None,
     depth_loss: Annotated[DepthLoss | None, opt(TrainMDEConfig, "depth_loss", "--depth-loss", help="Loss with --supervision depth.")] = None,
@@ -79,7 +82,7 @@ def train_mde_command(
     device: Annotated[str | None, opt(TrainMDEConfig, "device", "--device", help=DEVICE_HELP)] = None,
     seed: Annotated[int | None, opt(TrainMDEConfig, "seed", "--seed", help=SEED_HELP)] = None,
     batch_size: Annotated[int | None, opt(TrainMDEConfig, "batch_size", "--batch-size", help=TRAIN_BATCH_HELP)] = None,
-    workers: Annotated[int | None, opt(TrainMDEConfig, "workers", "--workers", help=WORKERS_HELP)] = None,
+    workers: Annotated[int | None, opt(TrainMDEConfig, "workers", "--workers", help=LOADER_WORKERS_HELP)] = None,
     amp: Annotated[Amp | None, opt(TrainMDEConfig, "amp", "--amp", help=AMP_HELP)] = None,
     cudnn_benchmark: Annotated[bool | None, opt(TrainMDEConfig, "cudnn_benchmark", "--cudnn-benchmark", help=CUDNN_HELP)] = None,
     quiet_: Quiet = False,
@@ -91,7 +94,7 @@ def train_mde_command(
     every batch (DDP; --batch-size is the global batch) and rank 0 writes --out.
     """
     cfg = build(TrainMDEConfig, data=DatasetRef.parse(dataset, root, split, option or []), out=out,
-                val_split=val_split, arch=arch, supervision=supervision, depth_loss=depth_loss, epochs=epochs, lr=lr,
+                val_split=val_split, val_images=val_images, arch=arch, supervision=supervision, depth_loss=depth_loss, epochs=epochs, lr=lr,
                 schedule=schedule, warmup=warmup, crop_width=crop_width, height=height, width=width,
                 batch_size=batch_size, num_layers=num_layers, augment=augment, max_samples=max_samples,
                 device=device, seed=seed, workers=workers, amp=amp, cudnn_benchmark=cudnn_benchmark)
@@ -127,7 +130,7 @@ def extract_command(
     out: Annotated[Path | None, opt(ExtractConfig, "out", "--out", help="Cache folder (writes OUT/DATASET/SPLIT.h5).")] = None,
     device: Annotated[str | None, opt(ExtractConfig, "device", "--device", help=DEVICE_HELP)] = None,
     batch_size: Annotated[int | None, opt(ExtractConfig, "batch_size", "--batch-size", help=BATCH_HELP)] = None,
-    workers: Annotated[int | None, opt(ExtractConfig, "workers", "--workers", help=WORKERS_HELP)] = None,
+    workers: Annotated[int | None, opt(ExtractConfig, "workers", "--workers", help=LOADER_WORKERS_HELP)] = None,
     quiet_: Quiet = False,
 ):
     """Run the depth network over a split and cache X0..X4 and its prediction to HDF5.

@@ -129,6 +129,21 @@ def deterministic(device, strict: bool = False):
             cudnn.deterministic, cudnn.benchmark = was_cudnn
 
 
+MAX_DEFAULT_WORKERS = 8
+
+
+def default_workers() -> int:
+    """DataLoader worker processes for this machine: the CPUs this process may run on, shared by
+    the ranks of the node, less one for the main process, at most :data:`MAX_DEFAULT_WORKERS`;
+    0 (decoding in the main process, on a read-ahead thread) with 2 CPUs or fewer per rank,
+    where one worker measured no faster than none (docs/scale_out.md, "Feeding a GPU")."""
+    import os
+
+    cpus = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    per_rank = cpus // distributed.context().local_world_size
+    return 0 if per_rank <= 2 else min(MAX_DEFAULT_WORKERS, per_rank - 1)
+
+
 def pin_memory(device) -> bool:
     """Whether DataLoaders feeding ``device`` should pin their batches (CUDA only)."""
     return is_cuda(device)

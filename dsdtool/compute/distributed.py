@@ -44,6 +44,7 @@ class Dist:
     rank: int = 0
     world_size: int = 1
     local_rank: int = 0
+    local_world_size: int = 1  # the ranks on this node (they share its CPUs)
 
     @property
     def active(self) -> bool:
@@ -79,7 +80,7 @@ def context() -> Dist:
     if world < 1 or not 0 <= rank < world:
         raise ConfigError(f"torchrun environment: RANK={rank} WORLD_SIZE={world} is not a rank of the world; "
                           "start the command with torchrun, or unset RANK and WORLD_SIZE")
-    return Dist(rank, world, local)
+    return Dist(rank, world, local, max(1, _env_int("LOCAL_WORLD_SIZE", world)))
 
 
 def rank_device(device: str, dist: Dist | None = None) -> str:

@@ -259,3 +259,31 @@ class RankBatches:
         per = size // self.world
         for b in range(len(self)):
             yield perm[b * size + self.rank * per:b * size + (self.rank + 1) * per]
+
+
+class EpochBatches:
+    """The batches of every epoch for one DataLoader kept over the epochs (persistent workers).
+
+    Epoch e's batches are the ones a fresh shuffled DataLoader with a generator seeded
+    ``seed_of(e)`` draws (:class:`RankBatches` after the loader's worker-seed draw: the same
+    rows in the same order), each index given as ``(e, i)``: a persistent worker's copy of the
+    dataset cannot see an epoch counter set in the main process, the keys carry it. Set
+    :attr:`epoch` before iterating the loader.
+    """
+
+    def __init__(self, n: int, batch_size: int, rank: int, world: int, seed_of):
+        self.n, self.batch_size, self.rank, self.world, self.seed_of = n, batch_size, rank, world, seed_of
+        self.epoch = 0
+
+    def __len__(self) -> int:
+        return max(1, self.n // self.batch_size)
+
+    def __iter__(self):
+        import torch
+
+        epoch = self.epoch
+        gen = torch.Generator()
+        gen.manual_seed(int(self.seed_of(epoch)))
+        torch.empty((), dtype=torch.int64).random_(generator=gen)  # where a fresh loader draws its worker seed
+        for batch in RankBatches(self.n, self.batch_size, self.rank, self.world, gen):
+            yield [(epoch, i) for i in batch]

@@ -40,7 +40,7 @@ import numpy as np
 
 from dsdtool import __version__
 from dsdtool.compute import distributed
-from dsdtool.compute.devices import check_amp, require_device
+from dsdtool.compute.devices import check_amp, default_workers, pin_memory, require_device
 from dsdtool.core.config import to_dict, write_config
 from dsdtool.core.errors import CheckpointError, ConfigError, DatasetError
 from dsdtool.core.outputs import atomic_path
@@ -110,7 +110,8 @@ class TrainMDEConfig:
     crop_width: int | None = None  # train on random full-height crops this wide (multiple of 32)
     device: str = "cpu"
     seed: int = 0
-    workers: int = 0
+    workers: int = dataclasses.field(default_factory=default_workers)  # this machine's (compute.devices)
+    val_images: int = 500  # validated per epoch, evenly spread over the split; 0 = all
     amp: str = "off"
     cudnn_benchmark: bool = False
 
@@ -139,6 +140,8 @@ class TrainMDEConfig:
             raise ConfigError(f"--lr: expected > 0, got {self.lr}")
         if self.workers < 0:
             raise ConfigError(f"--workers: expected >= 0, got {self.workers}")
+        if self.val_images < 0:
+            raise ConfigError(f"--val-images: expected >= 0 (0 = the whole validation split), got {self.val_images}")
         if not 0 < self.min_depth < self.max_depth:
             raise ConfigError(f"--min-depth/--max-depth: need 0 < min < max, got {self.min_depth}, {self.max_depth}")
         if self.max_samples is not None and self.max_samples < 1:
@@ -162,7 +165,7 @@ STATE_FILE = "train_state.pt"
 DEFAULT_PRIOR_DEPTH_M = 10.0  # initial prediction without ground truth (a typical street scene)
 # config fields that may change between a run and its resumption (epochs too, but only with a
 # constant learning rate: the one-cycle and step schedules are laid out over the epoch count)
-RESUMABLE_FIELDS = ("device", "workers", "cudnn_benchmark")
+RESUMABLE_FIELDS = ("device", "workers", "cudnn_benchmark", "val_images")
 
 
 # --- data ---------------------------------------------------------------------------------
@@ -183,16 +186,19 @@ class _TrainRows:
     def __len__(self) -> int:
         return len(self.indices)
 
-    def __getitem__(self, j: int) -> dict:
+    def __getitem__(self, key: int | tuple[int, int]) -> dict:
+        """Row ``j`` of ``key = j`` or ``(epoch, j)`` (:class:`~dsdtool.compute.parallel.EpochBatches`:
+        a persistent worker's copy does not see :attr:`epoch` change)."""
         import torch
 
         from dsdtool.models.monodepth2 import image_to_input, resize_gt
 
         cfg = self.cfg
+        epoch, j = key if isinstance(key, tuple) else (self.epoch, key)
         i = self.indices[j]
         s = self.ds[i]
         h, w = cfg.height, cfg.width
-        rng = np.random.default_rng([cfg.seed, self.epoch, i])
+        rng = np.random.default_rng([cfg.seed, epoch, i])
         left = torch.from_numpy(image_to_input(s.image, h, w))
         item = {"index": i}
         if cfg.supervision == "stereo":
@@ -262,8 +268,21 @@ def _save_state(path: Path, payload: dict) -> None:
         torch.save(payload, tmp)
 
 
-def validate(net: Monodepth2 | ViTDPT, ds, cfg: TrainMDEConfig, *, device, batch_size: int = 8, max_images: int | None = None) -> dict:
-    """Abs Rel etc. on the model-resolution ground truth of ``ds``, unscaled and median-scaled."""
+def validation_loader(ds, cfg: TrainMDEConfig, *, batch_size: int = 8, device="cpu"):
+    """The validation images of ``ds`` in order: at most ``cfg.val_images`` (0 = all), evenly
+    spread over the split; ``cfg.workers`` persistent workers (it is read every epoch)."""
+    import torch
+
+    n = len(ds) if not cfg.val_images else min(len(ds), cfg.val_images)
+    rows = _TrainRows(ds, np.unique(np.linspace(0, len(ds) - 1, n).round().astype(np.int64)).tolist(),
+                      dataclasses.replace(cfg, supervision="depth"), augment=False)
+    return torch.utils.data.DataLoader(rows, batch_size=batch_size, shuffle=False, num_workers=cfg.workers,
+                                       persistent_workers=cfg.workers > 0, pin_memory=pin_memory(device))
+
+
+def validate(net: Monodepth2 | ViTDPT, loader, cfg: TrainMDEConfig, *, device) -> dict:
+    """Abs Rel etc. on the model-resolution ground truth of the :func:`validation_loader`
+    ``loader``, unscaled and median-scaled."""
     import torch
 
     from dsdtool.metrics.depth import DepthAccumulator
@@ -271,13 +290,10 @@ def validate(net: Monodepth2 | ViTDPT, ds, cfg: TrainMDEConfig, *, device, batch
 
     with torch.no_grad():  # the whole body, as @torch.no_grad() had it
         net.eval()
-        rows = _TrainRows(ds, range(len(ds) if max_images is None else min(len(ds), max_images)),
-                          dataclasses.replace(cfg, supervision="depth"), augment=False)
-        loader = torch.utils.data.DataLoader(rows, batch_size=batch_size, shuffle=False, num_workers=0)
         acc_none = DepthAccumulator(options={"min_depth": MIN_DEPTH_M, "max_depth": MAX_DEPTH_M})
         acc_med = DepthAccumulator(options={"min_depth": MIN_DEPTH_M, "max_depth": MAX_DEPTH_M, "median_scaling": True})
         for batch in loader:
-            out = net(batch["color"].to(device))
+            out = net(batch["color"].to(device, non_blocking=True))
             depth = out["depth"] if "depth" in out else disp_to_depth(out[("disp", 0)], cfg.min_depth, cfg.max_depth)[1]
             depth = depth.cpu().numpy()
             for gt, pred in zip(batch["gt"].numpy(), depth, strict=True):
@@ -374,18 +390,20 @@ def fit_mde(train_ds, val_ds, cfg: TrainMDEConfig, *, quiet: bool = False,
     if dist.is_main:
         write_config(cfg, out, CONFIG_ASIDE if cfg.arch == "vit-dpt" else "config.json")
     ssim = SSIM().to(device)
+    loader = _loader(rows, cfg, par)  # one for every epoch: its workers persist
+    val_loader = validation_loader(val_ds, cfg, device=device) if dist.is_main and val_ds is not None and len(val_ds) else None
     t_start = time.perf_counter()
     with par.backend_flags():
         for epoch in range(start_epoch, cfg.epochs):
             t0 = time.perf_counter()
-            losses = _train_epoch(net_w, rows, opt, sched, ssim, cfg, epoch, device, quiet or not dist.is_main, par)
+            losses = _train_epoch(net_w, loader, opt, sched, ssim, cfg, epoch, device, quiet or not dist.is_main, par)
             if cfg.schedule == "step":
                 sched.step()
             entry = {"epoch": epoch + 1, "loss": float(np.mean(losses)) if losses else math.nan,
                      "seconds": time.perf_counter() - t0, "lr": opt.param_groups[0]["lr"]}
             if dist.is_main:  # the others go on to the next epoch and wait for rank 0 in its first step
-                if val_ds is not None and len(val_ds):
-                    entry["val"] = validate(net, val_ds, cfg, device=device)
+                if val_loader is not None:
+                    entry["val"] = validate(net, val_loader, cfg, device=device)
                 log.info("epoch %d: loss %.4f%s", epoch + 1, entry["loss"],
                          f", val abs_rel {entry['val'].get('abs_rel', math.nan):.4f} (median-scaled {entry['val'].get('abs_rel_median', math.nan):.4f})" if entry.get("val") else "")
                 _save_epoch(out, state_path, cfg, net, opt, sched, epoch, history + [entry], par)
@@ -458,23 +476,26 @@ def _resume(state_path: Path, cfg: TrainMDEConfig, net: Monodepth2 | ViTDPT, opt
     return start_epoch, history
 
 
-def _loader(rows: _TrainRows, cfg: TrainMDEConfig, gen, par: Parallel | None):
-    """The epoch's DataLoader: one process's shuffled drop_last batches, or this rank's slices of them."""
+def _loader(rows: _TrainRows, cfg: TrainMDEConfig, par: Parallel | None):
+    """The training DataLoader of every epoch (``cfg.workers`` persistent workers): epoch e's
+    batches are one process's shuffled drop_last batches of a generator seeded (cfg.seed, e),
+    or this rank's slices of them; set ``loader.batch_sampler.epoch`` before each epoch."""
     import torch
 
-    from dsdtool.compute.parallel import RankBatches
+    from dsdtool.compute.parallel import EpochBatches
 
+    rank, world = (par.dist.rank, par.dist.world_size) if par is not None and par.active else (0, 1)
+    batches = EpochBatches(len(rows), cfg.batch_size, rank, world, lambda epoch: cfg.seed * 1000003 + epoch)
     pin = par.loader_kwargs if par is not None else {}
-    if par is not None and par.active:
-        sampler = RankBatches(len(rows), cfg.batch_size, par.dist.rank, par.dist.world_size, gen)
-        return torch.utils.data.DataLoader(rows, batch_sampler=sampler, num_workers=cfg.workers, generator=gen, **pin)
-    return torch.utils.data.DataLoader(rows, batch_size=cfg.batch_size, shuffle=True, drop_last=len(rows) >= cfg.batch_size,
-                                       num_workers=cfg.workers, generator=gen, **pin)
+    workers_gen = torch.Generator()  # the workers' seeds (unused by the rows), not torch's global generator
+    workers_gen.manual_seed(cfg.seed)
+    return torch.utils.data.DataLoader(rows, batch_sampler=batches, num_workers=cfg.workers,
+                                       persistent_workers=cfg.workers > 0, generator=workers_gen, **pin)
 
 
-def _train_epoch(net: Monodepth2 | ViTDPT, rows: _TrainRows, opt, sched, ssim, cfg: TrainMDEConfig, epoch: int, device,
+def _train_epoch(net: Monodepth2 | ViTDPT, loader, opt, sched, ssim, cfg: TrainMDEConfig, epoch: int, device,
                  quiet: bool, par: Parallel | None = None) -> list[float]:
-    """One pass over ``rows`` (shuffled and cropped from seeds of (cfg.seed, epoch)); the batch losses.
+    """One pass over the :func:`_loader` ``loader`` (shuffled and cropped from seeds of (cfg.seed, epoch)); the batch losses.
 
     ``par`` under torchrun: this rank's slice of each global batch, the loss averaged over ranks.
     """
@@ -482,11 +503,8 @@ def _train_epoch(net: Monodepth2 | ViTDPT, rows: _TrainRows, opt, sched, ssim, c
 
     from dsdtool.models.losses import depth_supervised_loss, stereo_photometric_loss
 
-    rows.epoch = epoch
-    gen = torch.Generator()
-    gen.manual_seed(cfg.seed * 1000003 + epoch)
+    loader.batch_sampler.epoch = epoch
     crop_rng = np.random.default_rng([cfg.seed, epoch, 17])
-    loader = _loader(rows, cfg, gen, par)
     use_stereo = cfg.supervision == "stereo"
     net.train()
     losses = []

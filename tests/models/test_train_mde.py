@@ -164,3 +164,36 @@ def test_depth_prior_initialisation():
         net.depth.conv("dispconv", 0).conv.weight.zero_()
         depth = disp_to_depth(net(torch.rand(1, 3, 64, 64))[("disp", 0)])[1]
     torch.testing.assert_close(depth, torch.full_like(depth, 12.0), rtol=1e-4, atol=0)
+
+
+def test_persistent_workers_load_the_main_process_batches_epoch_by_epoch(tmp_path):
+    # augmented: a worker that missed the epoch would draw epoch 0's flips and jitter again
+    from dsdtool.models.train_mde import _loader, _TrainRows
+
+    ds = StereoWorld(4)
+    epochs = {}
+    for workers in (0, 1):
+        cfg = cfg_for(tmp_path, workers=workers)
+        loader = _loader(_TrainRows(ds, range(4), cfg, augment=True), cfg, None)
+        assert loader.persistent_workers == (workers > 0)
+        epochs[workers] = []
+        for epoch in (0, 1, 2):
+            loader.batch_sampler.epoch = epoch
+            epochs[workers].append([(b["index"].tolist(), b["color_aug"]) for b in loader])
+    for e0, e1 in zip(epochs[0], epochs[1], strict=True):
+        assert [i for i, _ in e0] == [i for i, _ in e1]
+        assert all(torch.equal(a, b) for (_, a), (_, b) in zip(e0, e1, strict=True))
+    first = {i: x for e in epochs[0][:1] for idx, xs in e for i, x in zip(idx, xs, strict=True)}
+    later = {i: x for e in epochs[0][1:2] for idx, xs in e for i, x in zip(idx, xs, strict=True)}
+    assert any(not torch.equal(first[i], later[i]) for i in first)  # each epoch augments anew
+
+
+def test_validation_reads_at_most_val_images_evenly_spread(tmp_path):
+    from dsdtool.models.train_mde import validation_loader
+
+    val = StereoWorld(10, seed=1)
+    assert validation_loader(val, cfg_for(tmp_path, val_images=3, workers=0)).dataset.indices == [0, 4, 9]
+    assert validation_loader(val, cfg_for(tmp_path, val_images=0, workers=0)).dataset.indices == list(range(10))
+    assert validation_loader(val, cfg_for(tmp_path, val_images=50, workers=0)).dataset.indices == list(range(10))
+    with pytest.raises(ConfigError, match="--val-images"):
+        cfg_for(tmp_path, val_images=-1)
