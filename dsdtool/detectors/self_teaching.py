@@ -12,11 +12,12 @@ mean(|mu - d_T| * exp(-log sigma) + log sigma), averaged over the scales. Adam 1
 
 Scores (:func:`sigma_scores`, at scale 0, over every pixel of the image): ``sigma-mean``, the
 mean sigma (= exp(log sigma), disparity units); ``sigma-rel``, the mean of sigma / max(mu,
-:data:`MU_EPS`), the student's relative uncertainty (no unit). sigma-mean falls wherever the
-predicted disparity shrinks as a whole (fog, night, another camera: docs/detectors.md, "The unit
-trap"); sigma-rel does not move under a global scale of the student's output. ``--maps`` writes
-the sigma maps. mono-uncertainty min-max normalises each map for its sparsification plots; that
-would erase the between-image level OOD detection needs, so the raw sigma is used.
+:data:`MU_EPS`), the student's relative uncertainty (no unit). sigma-mean follows the level of
+the student's predicted disparity and falls where a shift shrinks it as a whole
+(docs/detectors.md, "The unit trap"); sigma-rel does not move under a global scale of the
+student's output. ``--maps`` writes the sigma maps. mono-uncertainty min-max normalises each map
+for its sparsification plots; that would erase the between-image level OOD detection needs, so
+the raw sigma is used.
 
 Any depth network: the student is always this ResNet-18 Monodepth2 (not a student of the MDE's
 own family), since it reads only X0. At a cache size the ResNet cannot take (not multiples of
