@@ -195,7 +195,7 @@ def test_targets_of_other_output_kinds_are_scaled_and_the_scale_is_kept(world, n
     doubled = det.score(world["test"], batch_size=3)
     power = 2 if name == "drop" else 1  # a variance scales with s^2
     for v in base:
-        if v == "minmax-mean":
+        if v in ("minmax-mean", "sigma-rel"):  # scale-free variants (docs/detectors.md, "The unit trap")
             np.testing.assert_allclose(doubled[v], base[v], rtol=1e-6)
         else:
             np.testing.assert_allclose(doubled[v], base[v] * 2 ** power, rtol=1e-6)
