@@ -14,30 +14,20 @@ OUT    ?= demo_out
 # The demo needs the package only; the tests add the dev tools (pytest, pytest-xdist, ...) and the
 # hf extra (transformers), whose depth networks the tests build as tiny random models, and the
 # deploy extra (onnx, onnxruntime, onnxscript), which the export tests run.
-#
-# pip byte-compiles what it installs one file at a time (about 50 s of a fresh install here);
-# INSTALL leaves that out and COMPILE does it afterwards on every core (about 30 s), so the
-# processes the tests start find their .pyc files (compileall's few failures on files no
-# Python 3 imports are pip's too, which ignores them).
-INSTALL := $(PIP) install -q --no-compile -c constraints.txt
-COMPILE := $(PY) -m compileall -q -j 0 $$($(PY) -c 'import sysconfig; print(sysconfig.get_paths()["purelib"])') > /dev/null || true
 $(STAMP): pyproject.toml constraints.txt
 	$(PYTHON) -m venv $(VENV)
 	# CPU build of torch from the local wheel cache first, so nothing pulls a CUDA build.
-	$(INSTALL) torch
-	$(INSTALL) -e .
-	$(COMPILE)
+	$(PIP) install -q -c constraints.txt torch
+	$(PIP) install -q -c constraints.txt -e .
 	touch $(STAMP)
 
 $(DEV): $(STAMP)
-	$(INSTALL) -e ".[dev,hf,deploy]"
-	$(COMPILE)
+	$(PIP) install -q -c constraints.txt -e ".[dev,hf,deploy]"
 	touch $(DEV)
 
 # the hf extra alone (transformers): what --mde-arch vit-dpt and the transformers family need
 $(HF): $(STAMP)
-	$(INSTALL) -e ".[hf]"
-	$(COMPILE)
+	$(PIP) install -q -c constraints.txt -e ".[hf]"
 	touch $(HF)
 
 install: $(STAMP)
