@@ -20,8 +20,8 @@ from dsdtool.report.rows import pair_name
 
 CONSTANT_ROW = "constant score (reference)"
 CONSTANT_SHARE = {"AURC": 1.0, "AUGRC": 0.5}  # a constant score's AURC / AUGRC as shares of the mean Abs Rel (docs/metrics.md)
-MISSING = ("(not in these runs: their report stage predates the table; rerun `make reproduction`, which reruns "
-           "only each seed's report stage)")
+MISSING = ("(not in these runs: their report stage predates the table; rerun the block's target, `make reproduction` "
+           "or `make reproduction-vit`, which reruns only each seed's report stage)")
 
 
 def _pm(values: list[float], digits: int) -> tuple[float, str]:
