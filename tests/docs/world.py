@@ -143,7 +143,8 @@ def _stereo_inputs(page: Path, world: Path) -> None:
 def _scores_inputs(page: Path, world: Path) -> None:
     """docs/report.md: a demo run's scores.csv (ID kitti:test_clear; OOD kitti:test_fog, test_night),
     stood in for by the report's golden scores under the demo's dataset name, and three runs of it
-    (scores_seed0..2.csv: the same rows, each score moved by its own small noise)."""
+    (scores_seed0..2.csv: the same rows, each score moved by its own small noise), and per-image
+    depth CSVs of the three splits (depth/SPLIT.csv) for --risk."""
     import numpy as np
     import pandas as pd
 
@@ -157,6 +158,15 @@ def _scores_inputs(page: Path, world: Path) -> None:
     for world_dir, fog in (("w0", "test_fog_s0.32"), ("w1", "test_fog_s0.26")):  # worlds of their own
         (page / world_dir).mkdir()
         golden.replace({"split": {"test_fog": fog}}).to_csv(page / world_dir / "scores.csv", index=False)
+    # `eval depth`'s per-image CSVs of the three splits (one row per image, then the mean row): --risk's Abs Rel
+    (page / "depth").mkdir()
+    rng = np.random.default_rng(7)
+    for split, keys in golden.groupby("split")["key"]:
+        keys = sorted(set(keys))
+        abs_rel = rng.uniform(0.05, 0.4, len(keys))
+        rows = pd.DataFrame({"dataset": "kitti", "split": split, "key": [*keys, "mean"],
+                             "abs_rel": [*abs_rel, float(abs_rel.mean())]})
+        rows.to_csv(page / "depth" / f"{split}.csv", index=False)
 
 
 def _uav_inputs(page: Path, world: Path) -> None:
