@@ -18,26 +18,15 @@ from tests._helpers.processes import ENV, cli_cmd
 pytestmark = pytest.mark.slow  # child processes stopped mid-stream: deselected by `make test-quick`
 
 LONG = 120  # frames: the world's 34 over and over, so that the signal lands mid-stream
-# Ctrl-C's stream, which is never run to its end: long enough that a test process descheduled for
-# seconds on a loaded machine still signals mid-stream (120 frames can end first under xdist)
-VERY_LONG = 3000
-
-
-def _repeat(monitor_world, folder: Path, n: int) -> Path:
-    frames = sorted(monitor_world["stream"].iterdir())
-    for i in range(n):
-        (folder / f"{i:05d}.png").symlink_to(frames[i % len(frames)])
-    return folder
 
 
 @pytest.fixture(scope="module")
 def long_stream(monitor_world, tmp_path_factory) -> Path:
-    return _repeat(monitor_world, tmp_path_factory.mktemp("long"), LONG)
-
-
-@pytest.fixture(scope="module")
-def very_long_stream(monitor_world, tmp_path_factory) -> Path:
-    return _repeat(monitor_world, tmp_path_factory.mktemp("very_long"), VERY_LONG)
+    folder = tmp_path_factory.mktemp("long")
+    frames = sorted(monitor_world["stream"].iterdir())
+    for i in range(LONG):
+        (folder / f"{i:05d}.png").symlink_to(frames[i % len(frames)])
+    return folder
 
 
 def _args(w, source: Path, out: Path) -> list:
@@ -64,15 +53,15 @@ def _start_and_wait(args, out: Path, rows: int) -> subprocess.Popen:
     pytest.fail("monitor wrote no frames in 120 s")
 
 
-def test_ctrl_c_ends_cleanly_with_everything_written(monitor_world, very_long_stream, tmp_path):
+def test_ctrl_c_ends_cleanly_with_everything_written(monitor_world, long_stream, tmp_path):
     out = tmp_path / "run"
-    proc = _start_and_wait(_args(monitor_world, very_long_stream, out), out, 5)
+    proc = _start_and_wait(_args(monitor_world, long_stream, out), out, 5)
     proc.send_signal(signal.SIGINT)
     _, err = proc.communicate(timeout=60)
     assert proc.returncode == 130, err
     assert "interrupted" in err and "Traceback" not in err
     rows = _rows(out)
-    assert 5 <= len(rows) < VERY_LONG and [int(r["frame"]) for r in rows] == list(range(len(rows)))
+    assert 5 <= len(rows) < LONG and [int(r["frame"]) for r in rows] == list(range(len(rows)))
     s = json.loads((out / "summary.json").read_text())
     assert s["interrupted"] is True and s["frames"] == len(rows)
     assert (out / "events.csv").is_file()
