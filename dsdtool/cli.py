@@ -53,9 +53,9 @@ def handled(fn):
                 traceback.print_exc()
             typer.echo(f"error: {exc}", err=True)
             raise typer.Exit(exc.exit_code) from None
-        except KeyboardInterrupt:
+        except KeyboardInterrupt as exc:  # Ctrl-C, or a command's own stop signal (128 + its number)
             typer.echo("interrupted: rerun the same command to resume", err=True)
-            raise typer.Exit(130) from None
+            raise typer.Exit(128 + int(getattr(exc, "signum", 2))) from None
         except Exception as exc:  # noqa: BLE001 - the last line of defence, by design
             if ROOT["debug"]:
                 traceback.print_exc()

@@ -120,7 +120,8 @@ class FrameWriter:
         return {"abs_rel": f"{m['abs_rel']:.6g}", "hazardous": int(self.hazard(m)),
                 "depth_metric": f"{m[self.hazard.metric]:.6g}"}
 
-    def loop(self, source, start: int, rule, check, *, quiet: bool) -> None:
+    def loop(self, source, start: int, rule, check, *, quiet: bool, should_stop=lambda: False) -> None:
+        """Score the frames from ``start`` on; ``should_stop()`` true after a frame ends the loop there."""
         from dsdtool.core.progress import bar
 
         cfg, engine, thr = self.cfg, self.engine, self.engine.op.threshold
@@ -158,6 +159,8 @@ class FrameWriter:
                 info = (f"score {rec['score'] or '-'} / {thr:.4g} {'ALARM' if rule.on else 'ok'} "
                         f"{rec['latency_ms'] or '-'} ms")
                 b.advance(1, info=info)
+                if should_stop():
+                    break
 
     def close(self) -> None:
         self.frames.close()

@@ -18,14 +18,19 @@ alarm state (:mod:`dsdtool.monitor.alarms`). Outputs under ``--out``:
   strips (image | depth | the detector's map | the alarm state).
 
 A rerun with the same config continues after the last row of ``frames.csv`` (the alarm state is
-replayed from its scores); another config needs ``--overwrite``. Ctrl-C stops after the frame
-in progress with every file written (``summary.json`` says ``"interrupted": true``).
+replayed from its scores); another config needs ``--overwrite``. Ctrl-C (SIGINT) or SIGTERM (``kill``,
+``docker stop``, systemd) stops after the frame in progress with every file written
+(``summary.json`` says ``"interrupted": true`` and which signal; exit code 130 or 143); a second
+signal stops at once, dropping the frame in progress (:class:`StopSignals`). A signal the parent
+process ignores stays ignored, as POSIX has it: a job started with ``&`` from a script or under
+``nohup`` ignores SIGINT, so stop it with SIGTERM.
 """
 
 from __future__ import annotations
 
 import json
 import logging
+import signal
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -86,6 +91,51 @@ class MonitorConfig:
             raise ConfigError("--mde and --detector: the PyTorch path needs the depth network and the detector's name "
                               "(or pass an exported --model FILE.onnx)")
         return spec, hazard, onsets
+
+
+class Interrupted(KeyboardInterrupt):
+    """The monitor stopped by a signal; ``signum`` makes the CLI's exit code (128 + it)."""
+
+    def __init__(self, signum: int):
+        super().__init__(signal.Signals(signum).name)
+        self.signum = signum
+
+
+class StopSignals:
+    """SIGINT and SIGTERM as a request to stop after the frame in progress; a second one stops at once.
+
+    A context manager; inside it ``requested`` holds the first signal's number (or None). A
+    signal whose handler is not the default one when entering (ignored by the parent, or
+    another handler) is left alone. Only in the main thread (Python delivers signals there).
+    """
+
+    SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+    def __init__(self):
+        self.requested: int | None = None
+        self._before: dict = {}
+
+    def _handler(self, signum, frame):
+        if self.requested is not None:
+            raise Interrupted(signum)
+        self.requested = signum
+        log.warning("monitor: %s; stopping after the frame in progress (again to stop now)", signal.Signals(signum).name)
+
+    def __enter__(self):
+        import threading
+
+        if threading.current_thread() is not threading.main_thread():
+            return self
+        for sig in self.SIGNALS:
+            now = signal.getsignal(sig)
+            if now in (signal.SIG_DFL, signal.default_int_handler):
+                self._before[sig] = signal.signal(sig, self._handler)
+        return self
+
+    def __exit__(self, *exc):
+        for sig, before in self._before.items():
+            signal.signal(sig, before)
+        return False
 
 
 def _percentiles(values) -> dict:
@@ -151,22 +201,29 @@ def run_monitor(cfg: MonitorConfig, *, quiet: bool = False) -> dict:
                 rule.update(to_float(r.get("score")))
             start = int(done[-1]["frame"]) + 1 if done else 0
             writer = FrameWriter(out, cfg, engine, hazard, with_gt=cfg.gt is not None)
-            interrupted = False
+            stop_sig = None
             t_run = time.perf_counter()
-            try:
-                writer.loop(source, start, rule, FrameCheck(cfg.strict), quiet=quiet)
-            except KeyboardInterrupt:
-                interrupted = True
-                log.warning("monitor: interrupted; every finished frame is in %s", out / "frames.csv")
-            finally:
-                writer.close()
-            summary = summarize(out, cfg, engine, spec, onsets, seconds=time.perf_counter() - t_run,
-                                interrupted=interrupted)
-            atomic_write_text(out / "summary.json", json.dumps(summary, indent=2, default=str) + "\n")
+            with StopSignals() as stop:
+                try:
+                    writer.loop(source, start, rule, FrameCheck(cfg.strict), quiet=quiet,
+                                should_stop=lambda: stop.requested is not None)
+                    stop_sig = stop.requested
+                except KeyboardInterrupt as exc:
+                    stop_sig = getattr(exc, "signum", signal.SIGINT)
+                finally:
+                    writer.close()
+                if stop_sig is not None:
+                    log.warning("monitor: stopped by %s; every finished frame is in %s",
+                                signal.Signals(stop_sig).name, out / "frames.csv")
+                summary = summarize(out, cfg, engine, spec, onsets, seconds=time.perf_counter() - t_run,
+                                    interrupted=stop_sig is not None)
+                if stop_sig is not None:
+                    summary["stopped_by"] = signal.Signals(stop_sig).name
+                atomic_write_text(out / "summary.json", json.dumps(summary, indent=2, default=str) + "\n")
     finally:
         source.close()
-    if interrupted:
-        raise KeyboardInterrupt
+    if stop_sig is not None:
+        raise Interrupted(stop_sig)
     return summary
 
 

@@ -1,4 +1,4 @@
-"""`dsdtool monitor` stopped mid-stream: Ctrl-C (SIGINT) ends with every file written; kill -9
+"""`dsdtool monitor` stopped mid-stream: Ctrl-C (SIGINT) or SIGTERM ends with every file written; kill -9
 leaves a valid frames.csv of the frames done, and a rerun finishes the stream with every
 frame once and the scores and alarm states of a straight run."""
 
@@ -39,8 +39,16 @@ def _rows(out: Path) -> list[dict]:
         return list(csv.DictReader(f))
 
 
+def _default_signals() -> None:
+    """In the child: SIGINT and SIGTERM at their defaults. A job started with `&` from a script
+    (as a CI runner may start the suite) inherits SIGINT ignored, and Python then keeps it so."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+
+
 def _start_and_wait(args, out: Path, rows: int) -> subprocess.Popen:
-    proc = subprocess.Popen(cli_cmd(*args), env=ENV, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(cli_cmd(*args), env=ENV, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=_default_signals)
     deadline = time.monotonic() + 120
     while time.monotonic() < deadline:
         f = out / "frames.csv"
@@ -53,18 +61,42 @@ def _start_and_wait(args, out: Path, rows: int) -> subprocess.Popen:
     pytest.fail("monitor wrote no frames in 120 s")
 
 
-def test_ctrl_c_ends_cleanly_with_everything_written(monitor_world, long_stream, tmp_path):
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["ctrl-c", "sigterm"])
+def test_a_stop_signal_ends_cleanly_with_everything_written(monitor_world, long_stream, tmp_path, sig):
     out = tmp_path / "run"
     proc = _start_and_wait(_args(monitor_world, long_stream, out), out, 5)
-    proc.send_signal(signal.SIGINT)
+    proc.send_signal(sig)
     _, err = proc.communicate(timeout=60)
-    assert proc.returncode == 130, err
-    assert "interrupted" in err and "Traceback" not in err
+    assert proc.returncode == 128 + sig, err  # 130 for Ctrl-C, 143 for SIGTERM
+    assert f"stopped by {sig.name}" in err and "interrupted" in err and "Traceback" not in err
     rows = _rows(out)
     assert 5 <= len(rows) < LONG and [int(r["frame"]) for r in rows] == list(range(len(rows)))
+    assert all(r["score"] for r in rows)  # the frame in progress was finished, not cut
     s = json.loads((out / "summary.json").read_text())
-    assert s["interrupted"] is True and s["frames"] == len(rows)
+    assert s["interrupted"] is True and s["stopped_by"] == sig.name and s["frames"] == len(rows)
     assert (out / "events.csv").is_file()
+
+
+def test_stop_signals_first_asks_second_stops_and_an_ignored_signal_stays_ignored():
+    from dsdtool.monitor.run import Interrupted, StopSignals
+
+    before = {s: signal.signal(s, signal.SIG_DFL) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        with StopSignals() as stop:
+            signal.raise_signal(signal.SIGTERM)
+            assert stop.requested == signal.SIGTERM
+            with pytest.raises(Interrupted) as exc:
+                signal.raise_signal(signal.SIGINT)
+            assert exc.value.signum == signal.SIGINT
+        assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL  # handlers restored
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+        with StopSignals() as stop:
+            assert signal.getsignal(signal.SIGINT) is signal.SIG_IGN
+            signal.raise_signal(signal.SIGINT)
+            assert stop.requested is None
+    finally:
+        for s, h in before.items():
+            signal.signal(s, h)
 
 
 def test_kill_9_leaves_a_valid_frames_csv_and_a_rerun_finishes_the_stream(monitor_world, long_stream, tmp_path):
