@@ -261,6 +261,10 @@ def render_block(cfg, summary: dict, cells: list[dict], *, figure_link: str) -> 
         "**Verdict** (plateau = the largest budget's AUROC; justified = the smallest budget inside the plateau's "
         "interval):",
         "\n".join(v["sentence"] for v in summary["verdicts"]),
+        *([f"**Not run yet** ({len(summary['not_run'])} of the full plan's fits): "
+           f"{', '.join(summary['not_run'])}. `make budgets` runs them (done cells are kept), or a part at a time "
+           "with `BUDGETS_ARGS=\"--detectors ...\"`; until then those detectors' presets are not justified by a "
+           "curve."] if summary.get("not_run") else []),
         "### Stage seconds of the budget curves",
         stage_table(cells, summary["data_seconds"]),
         END,

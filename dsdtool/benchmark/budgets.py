@@ -451,7 +451,7 @@ def run_budgets(cfg: BudgetsConfig) -> dict:
     write_config(cfg, cfg.out)
     with FeatureCache.open(world["train"]) as c:
         layers = tuple(x for x in LAYER_NAMES if x in c)
-    val = run_stages(validation_stages(cfg, world, shift, layers, n), cfg.out).results["val_extract"]
+    val = run_stages(validation_stages(cfg, world, shift, layers, n), cfg.out, label="budgets").results["val_extract"]
     context = context_fingerprint(world, shift, val)
     ran = [run_cell(cell, s, world, val, context, cfg.size, cfg.out, cfg.device) for s in cfg.seeds for cell in cells]
     records = gather(cfg.out, context, cfg.size)
@@ -459,10 +459,11 @@ def run_budgets(cfg: BudgetsConfig) -> dict:
     atomic_write_csv(cfg.out / "curves.csv", df, float_format="%.6g")
     presets = preset_points(tuple(dict.fromkeys(df["detector"])), cfg.size)
     verdict = bc.verdicts(df, presets, cfg.size)
+    not_run = not_run_yet(records, cfg.size)
     data_s = sum(v for k, v in recorded_seconds(cfg.out).items() if k.startswith("val_"))
     summary = {"shift": shift, "val_images": n, "val_seed": world["val_seed"], "seeds": list(cfg.seeds), "estimate": est,
                "cells": len(ran), "skipped": sum(bool(r["skipped"]) for r in ran), "cells_read": len(records),
-               "verdicts": verdict, "data_seconds": data_s}
+               "verdicts": verdict, "data_seconds": data_s, "not_run": not_run}
     atomic_write_text(cfg.out / "verdict.json", json.dumps(summary, indent=1, default=str) + "\n")
     figure = bc.plot_curves(cfg.out / bc.FIGURE_NAME, df, presets)
     block = bc.render_block(cfg, summary, records, figure_link=bc.FIGURE_NAME)
@@ -474,6 +475,19 @@ def run_budgets(cfg: BudgetsConfig) -> dict:
         bc.write_doc_block(Path(cfg.doc), bc.render_block(cfg, summary, records, figure_link=f"figures/{bc.FIGURE_NAME}"))
         bc.write_measurements(Path(cfg.doc).with_name("measurements.md"), cfg, records, data_s)
     return summary
+
+
+def not_run_yet(records: list[dict], size: str) -> list[str]:
+    """The cells of the full plan (the paper's table at the default lengths and widths) that no
+    record covers, as ``"ts x10"`` / ``"i2i ngf 32"``: what the curves still lack."""
+    full = BudgetsConfig.__dataclass_fields__
+    have = {(r["detector"], r["tag"]) for r in records}
+    missing = []
+    for cell in plan_cells(PAPER_TABLE, size, full["lengths"].default, full["ngf"].default):
+        if (cell.detector, cell.tag) not in have:
+            knob, value = cell.points[-1] if cell.tag.startswith("ngf") else cell.points[0]
+            missing.append(f"{cell.detector} {bc.budget_label(knob, value)}")
+    return missing
 
 
 def _csv(text: str, kind, flag: str) -> tuple:

@@ -104,8 +104,10 @@ def _reusable(marker: Path, fp: str, stage: Stage, tag: str) -> dict | None:
     return None
 
 
-def run_stages(stages: list[Stage], out: Path) -> StageRun:
+def run_stages(stages: list[Stage], out: Path, *, label: str = "demo") -> StageRun:
     """Run ``stages`` in order with markers under ``out/stages/``; numbers, resumes and times them.
+
+    ``label`` names the run in the log lines ("demo stage 3/12 extract ...").
 
     A stage's fingerprint covers its options and the fingerprints of the stages it reads, so a
     changed option reruns that stage and every stage downstream of it, and nothing else. A stage
@@ -115,7 +117,7 @@ def run_stages(stages: list[Stage], out: Path) -> StageRun:
     run = StageRun()
     for index, stage in enumerate(stages, 1):
         fp = run.fingerprints[stage.name] = stage.fingerprint(run.fingerprints)
-        tag = f"demo stage {index}/{len(stages)} {stage.name}"
+        tag = f"{label} stage {index}/{len(stages)} {stage.name}"
         marker_dir = Path(stage.home if stage.home is not None else out) / "stages"
         marker_dir.mkdir(parents=True, exist_ok=True)
         marker = marker_dir / f"{stage.name}.json"

@@ -28,6 +28,9 @@ def test_budgets_tiny_curves_verdict_block_and_resume(demo_run, tmp_path, caplog
     assert est < next(i for i, m in enumerate(msgs) if ": fitting " in m)  # the estimate comes first
     assert first["cells"] == 2 and first["skipped"] == 0
     assert first["shift"]["family"] == "gaussian_noise" and first["val_seed"] == 1000
+    # what the full plan (the paper's table, x1/x3/x10, ngf 8/16/32) still lacks is listed: vae's x2 is not on it
+    assert {"vae x3", "vae x10", "i2i x1", "i2i ngf 16", "i2i ngf 32", "ts x10"} <= set(first["not_run"])
+    assert "vae x1" not in first["not_run"] and not any(c.startswith("i2i ngf 8") for c in first["not_run"])
 
     df = pd.read_csv(out / "curves.csv")
     assert list(df.columns) == list(CSV_COLUMNS)
@@ -45,6 +48,7 @@ def test_budgets_tiny_curves_verdict_block_and_resume(demo_run, tmp_path, caplog
     text = doc.read_text()
     assert text.startswith("# page\n\nbefore\n\n") and text.endswith("\n\nafter\n") and "not run yet" not in text
     assert f"figures/{FIGURE_NAME}" in text and "| vae | l2 |" in text and v["sentence"] in text
+    assert "**Not run yet** (" in text and "ts x10" in text
     assert (doc.parent / "figures" / FIGURE_NAME).stat().st_size > 0
     assert "reproduction-budgets" in (doc.parent / "measurements.md").read_text()
 
