@@ -196,7 +196,7 @@ def test_datasets_synth_and_corrupt(tmp_path):
 
 
 def test_demo(tmp_path):
-    args = ("demo", "--size", "tiny", "--detectors", "vae")
+    args = ("demo", "--size", "tiny", "--detectors", "vae", "--no-plots")  # the figures are tested in test_demo.py
     t = run(cli(*args, "--out", tmp_path / "clean"), timeout=600)
     assert killed_then_finished(cli(*args, "--out", tmp_path / "k"), t, seed=8, kills=1) == 1
     pd.testing.assert_frame_equal(score_rows(tmp_path / "clean" / "scores.csv"), score_rows(tmp_path / "k" / "scores.csv"))
