@@ -27,6 +27,7 @@ from __future__ import annotations
 import copy
 import logging
 from dataclasses import dataclass
+from functools import partial
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -156,19 +157,25 @@ def _order_statistic(flat: torch.Tensor, k: int) -> torch.Tensor:
     return torch.kthvalue(flat, k + 1, dim=1).values
 
 
-def _percentile(flat: torch.Tensor, q: float) -> torch.Tensor:
-    """numpy's ``percentile(flat, 100 q, axis=1)`` ('linear') in float32 on ``flat``'s device:
-    the same two order statistics and numpy's two-sided lerp, so equal bit for bit on CPU
+def percentile_of(order_statistic, n: int, q: float):
+    """numpy's ``percentile(x, 100 q)`` ('linear') of n values from their order statistics:
+    ``order_statistic(k)`` the k-th smallest (0-based), any array type. The same two order
+    statistics and numpy's two-sided lerp, so equal bit for bit to numpy in the same dtype
     (torch.quantile is not used: it refuses inputs over 2**24 elements, a batch of 16 at 375x1242)."""
-    pos = q * (flat.shape[1] - 1)
+    pos = q * (n - 1)
     lo = int(pos // 1)
     t = pos - lo
-    a = _order_statistic(flat, lo)
+    a = order_statistic(lo)
     if t == 0.0:
         return a
-    b = _order_statistic(flat, lo + 1)
+    b = order_statistic(lo + 1)
     d = b - a
     return b - d * (1.0 - t) if t >= 0.5 else a + d * t
+
+
+def median_of(order_statistic, n: int):
+    """numpy's ``median`` of n values from their order statistics (the middle one, or the mean of the two)."""
+    return order_statistic(n // 2) if n % 2 else (order_statistic(n // 2 - 1) + order_statistic(n // 2)) / 2
 
 
 def aggregate_on_device(err: torch.Tensor, aggregations) -> dict[str, np.ndarray]:
@@ -185,11 +192,9 @@ def aggregate_on_device(err: torch.Tensor, aggregations) -> dict[str, np.ndarray
         if a == "mean":
             cols.append(flat.sum(dim=1, dtype=torch.float64) / n)
         elif a == "median":
-            med = (_order_statistic(flat, n // 2) if n % 2 else
-                   (_order_statistic(flat, n // 2 - 1) + _order_statistic(flat, n // 2)) / 2)
-            cols.append(med.double())
+            cols.append(median_of(partial(_order_statistic, flat), n).double())
         elif a == "p95":
-            cols.append(_percentile(flat, 0.95).double())
+            cols.append(percentile_of(partial(_order_statistic, flat), n, 0.95).double())
         else:
             raise ValueError(f"unknown aggregation {a!r}")
     if not cols:

@@ -21,7 +21,6 @@ image (gradient steps on each frame): no forward pass, refused (:data:`REFUSED`)
 from __future__ import annotations
 
 import copy
-import math
 import types
 
 import torch
@@ -40,26 +39,20 @@ def no_map(like: torch.Tensor) -> torch.Tensor:
     return like.new_zeros(NO_MAP)
 
 
-def quantile(flat: torch.Tensor, q: float) -> torch.Tensor:
-    """numpy's ``percentile(flat, 100 q, axis=1)`` (linear interpolation) for (b, P) -> (b,)."""
-    n = int(flat.shape[1])
-    pos = q * (n - 1)
-    lo, hi = int(math.floor(pos)), int(math.ceil(pos))
-    s = torch.sort(flat, dim=1).values
-    frac = pos - lo
-    return s[:, lo] if hi == lo or frac == 0.0 else s[:, lo] + (s[:, hi] - s[:, lo]) * frac
-
-
 def pixel_aggregate(err: torch.Tensor, how: str) -> torch.Tensor:
     """The i2i aggregation (:func:`dsdtool.detectors.i2i.aggregate`) of maps (b, H, W) -> (b,) float64."""
+    from dsdtool.detectors.i2i import median_of, percentile_of
+
     flat = err.flatten(1)
     if how == "mean":
         return flat.double().mean(1)
+    if how not in ("median", "p95"):
+        raise ValueError(f"unknown aggregation {how!r}")
+    s = torch.sort(flat, dim=1).values  # a sort, not kthvalue: what the ONNX exporters take (TopK)
+    n = int(flat.shape[1])
     if how == "median":
-        return quantile(flat, 0.5).double()
-    if how == "p95":
-        return quantile(flat, 0.95).double()
-    raise ValueError(f"unknown aggregation {how!r}")
+        return median_of(lambda k: s[:, k], n).double()
+    return percentile_of(lambda k: s[:, k], n, 0.95).double()
 
 
 def map_aggregate(maps: torch.Tensor, how: str) -> torch.Tensor:

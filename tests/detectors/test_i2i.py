@@ -140,3 +140,19 @@ def test_generator_any_input_to_target_size(in_shape, out_hw):
     assert y.shape == (2, 1, *out_hw)
     assert y.abs().max() <= 1.0
     assert g.adapter.identity == (in_shape == (3, *out_hw))
+
+
+@pytest.mark.parametrize("n", [1, 2, 7, 20, 96 * 320 + 1])
+def test_the_monitors_exported_aggregation_equals_numpy(n):
+    # the monitor's head (a sort, which the ONNX exporters take) and scoring's kthvalue share one
+    # percentile and median: the same values as numpy's, bit for bit on CPU
+    from dsdtool.monitor.heads import pixel_aggregate
+
+    rng = np.random.default_rng(n)
+    err = (rng.random((3, n)) * np.array([[1e-3], [1.0], [40.0]])).astype(np.float32)
+    err[2, : n // 2] = 0.25
+    want = aggregate(err, ("mean", "median", "p95"))
+    for how in ("median", "p95"):
+        got = pixel_aggregate(torch.from_numpy(err).reshape(3, 1, n), how).numpy().astype(np.float32)
+        np.testing.assert_array_equal(got, want[how])
+    np.testing.assert_allclose(pixel_aggregate(torch.from_numpy(err), "mean").numpy(), want["mean"], rtol=1e-12)
