@@ -248,6 +248,11 @@ def render_block(cfg, summary: dict, cells: list[dict], *, figure_link: str) -> 
            f"--lengths {','.join(f'{x:g}' for x in cfg.lengths)} --ngf {','.join(map(str, cfg.ngf))} "
            f"--val-images {summary['val_images']}")
     est = summary["estimate"]
+    cost = f"Estimated before the run: {duration(est['total'])} ({est['source']})."
+    if getattr(cfg, "report_only", False):
+        cmd = f"python -m dsdtool.benchmark.budgets --world-dir {cfg.world_dir} --size {cfg.size} --out {cfg.out} --report-only"
+        cost = (f"The fits left of the plan would cost about {duration(est['total'])} ({est['cells_left']} fits; "
+                f"{est['source']}).")
     parts = [
         BEGIN,
         f"Generated from every done cell in `{cfg.out}` (last run: `{cmd}`). Validation shift: ID {summary['val_images']} clear frames of the "
@@ -255,7 +260,7 @@ def render_block(cfg, summary: dict, cells: list[dict], *, figure_link: str) -> 
         f"{sh['level']} ({sh['how']}{rise}); the tables show "
         f"{', '.join(f'`{f}`' for f in sh['table_families']) or 'no corrupt family'} and the synthetic families. "
         f"AUROC in %, seed mean; [lo, hi] the 95 % bootstrap interval over the validation images (the seeds' "
-        f"mean bounds). Estimated before the run: {duration(est['total'])} ({est['source']}).",
+        f"mean bounds). {cost}",
         f"![AUROC against training budget on the validation shift]({figure_link})",
         curves_table(summary["verdicts"]),
         "**Verdict** (plateau = the largest budget's AUROC; justified = the smallest budget inside the plateau's "
@@ -361,16 +366,18 @@ def _scored_images(world_dir: Path) -> int:
 
 def estimate_seconds(cells: list[dict], *, val_images: int, seeds: int, fit_x1: dict[str, float],
                      score_per_image: dict[str, float], data_done: bool = False) -> dict:
-    """The run's cost in seconds: per cell ``fit_x1 x length x (ngf / preset ngf)^2`` (the I2I's
-    convolutions grow with the square of its width: an upper bound), plus the scoring of the
-    2 x ``val_images`` validation images at the same width factor, times ``seeds``, plus the
-    validation data (render, corrupt and extract) unless ``data_done``.
+    """The run's cost in seconds: per cell ``fit_x1 x length x ngf / preset ngf`` (the I2I's
+    wider fits at the width ratio: its generator's convolutions grow with the square of the
+    width, but on CPU at these sizes the time does not, as the fixed-width adapter and
+    discriminator and the data do not grow; docs/reproduction.md gives the measured ratios), plus
+    the scoring of the 2 x ``val_images`` validation images at the same width factor, times
+    ``seeds``, plus the validation data (render, corrupt and extract) unless ``data_done``.
 
     ``cells``: dicts with ``detector``, ``length`` (multiplier) and ``width`` (ngf / preset ngf).
     """
     per = {}
     for c in cells:
-        det, factor = c["detector"], c["width"] ** 2
+        det, factor = c["detector"], c["width"]
         cost = fit_x1.get(det, 0.0) * c["length"] * factor + score_per_image.get(det, 0.0) * 2 * val_images * factor
         per[det] = per.get(det, 0.0) + cost * seeds
     data = 0.0 if data_done else val_images * (RENDER_S_PER_FRAME + 2 * EXTRACT_S_PER_IMAGE)

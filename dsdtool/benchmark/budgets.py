@@ -68,7 +68,8 @@ class BudgetsConfig:
     the bench size). lengths: multipliers of the preset's training length. ngf: I2I widths,
     each at length x1. val_images: frames of the validation world (None: the size's test
     frames). val_family / val_level: the OOD-val corruption (None: :func:`validation_shift`
-    chooses). doc: the page whose budgets markers get the block (None: none).
+    chooses). doc: the page whose budgets markers get the block (None: none). report_only: fit
+    nothing; the curves, verdict and block of the cells done so far (a part run still going).
     """
 
     world_dir: Path
@@ -84,6 +85,7 @@ class BudgetsConfig:
     doc: Path | None = None
     device: str = "cpu"
     workers: int = 2
+    report_only: bool = False
 
     def __post_init__(self):
         from dsdtool.detectors.registry import DETECTORS
@@ -427,7 +429,7 @@ def estimate_line(est: dict) -> str:
     """The estimate as the run logs it at its start."""
     parts = ", ".join(f"{d} {bc.duration(s)}" for d, s in est["per_detector"].items()) or "no fit left"
     return (f"estimated cost {bc.duration(est['total'])} ({parts}; validation data {bc.duration(est['data'])}), "
-            f"scaled from {est['source']}; the I2I's wider fits at the square of ngf (an upper bound)")
+            f"scaled from {est['source']}; the I2I's wider fits at the ngf ratio")
 
 
 def run_budgets(cfg: BudgetsConfig) -> dict:
@@ -447,14 +449,20 @@ def run_budgets(cfg: BudgetsConfig) -> dict:
     est = estimate(cfg, cells, n)
     log.info("budgets: %d fits x %d seed(s), %d to run; %s", len(cells), len(cfg.seeds), est["cells_left"],
              estimate_line(est))
+    if cfg.report_only and not any((cfg.out / "cells").glob("*/*/seed*/cell.json")):
+        raise DsdError(f"--out {cfg.out}: no done cell to report; run the fits first (drop --report-only)")
     cfg.out.mkdir(parents=True, exist_ok=True)
     write_config(cfg, cfg.out)
     with FeatureCache.open(world["train"]) as c:
         layers = tuple(x for x in LAYER_NAMES if x in c)
     val = run_stages(validation_stages(cfg, world, shift, layers, n), cfg.out, label="budgets").results["val_extract"]
     context = context_fingerprint(world, shift, val)
-    ran = [run_cell(cell, s, world, val, context, cfg.size, cfg.out, cfg.device) for s in cfg.seeds for cell in cells]
+    ran = [] if cfg.report_only else [run_cell(cell, s, world, val, context, cfg.size, cfg.out, cfg.device)
+                                      for s in cfg.seeds for cell in cells]
     records = gather(cfg.out, context, cfg.size)
+    if not records:
+        raise DsdError(f"--out {cfg.out}: no done cell of this validation shift and these presets to report; "
+                       "run the fits first (drop --report-only)")
     df = pd.DataFrame([r for rec in records for r in rec["rows"]], columns=list(bc.CSV_COLUMNS))
     atomic_write_csv(cfg.out / "curves.csv", df, float_format="%.6g")
     presets = preset_points(tuple(dict.fromkeys(df["detector"])), cfg.size)
@@ -514,6 +522,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--doc", type=Path, default=Path("docs/reproduction.md"), help="page whose budgets markers get the block")
     p.add_argument("--no-doc", action="store_true", help="write the block to OUT/budgets.md only")
     p.add_argument("--estimate-only", action="store_true", help="log the cost estimate and stop")
+    p.add_argument("--report-only", action="store_true",
+                   help="fit nothing: write the curves, verdict, figure and block of the cells done so far "
+                        "(while a part run goes on, or after one)")
     p.add_argument("--device", default="cpu")
     a = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
@@ -522,7 +533,8 @@ def main(argv: list[str] | None = None) -> int:
             world_dir=a.world_dir, out=a.out, size=a.size, seeds=_csv(a.seeds, int, "--seeds"),
             detectors=tuple(d.strip() for d in a.detectors.split(",") if d.strip()),
             lengths=_csv(a.lengths, float, "--lengths"), ngf=_csv(a.ngf, int, "--ngf"), val_images=a.val_images,
-            val_family=a.val_family, val_level=a.val_level, doc=None if a.no_doc else a.doc, device=a.device)
+            val_family=a.val_family, val_level=a.val_level, doc=None if a.no_doc else a.doc, device=a.device,
+            report_only=a.report_only)
         if a.estimate_only:
             cells = plan_cells(cfg.detectors, cfg.size, cfg.lengths, cfg.ngf)
             est = estimate(cfg, cells, cfg.val_images or PRESETS[cfg.size]["test_frames"])

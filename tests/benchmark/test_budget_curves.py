@@ -85,11 +85,11 @@ def test_validation_shift_avoids_the_tables_families_and_groups():
         validation_shift(None, family="fog_typo")
 
 
-def test_estimate_scales_fits_by_length_and_the_square_of_the_width():
+def test_estimate_scales_fits_by_length_and_the_width():
     cells = [{"detector": "i2i", "length": 1.0, "width": 1.0}, {"detector": "i2i", "length": 3.0, "width": 1.0},
              {"detector": "i2i", "length": 1.0, "width": 2.0}, {"detector": "vae", "length": 10.0, "width": 1.0}]
     est = estimate_seconds(cells, val_images=10, seeds=2, fit_x1={"i2i": 100.0, "vae": 5.0},
                            score_per_image={"i2i": 0.5, "vae": 0.0}, data_done=True)
-    # i2i: fits 100 + 300 + 400, scoring 20 images x 0.5 s at widths 1, 1, 4 -> 10 + 10 + 40; x 2 seeds
-    assert est["per_detector"] == {"i2i": 2 * 860.0, "vae": 2 * 50.0}
-    assert est["data"] == 0.0 and est["total"] == 1820.0
+    # i2i: fits 100 + 300 + 200, scoring 20 images x 0.5 s at widths 1, 1, 2 -> 10 + 10 + 20; x 2 seeds
+    assert est["per_detector"] == {"i2i": 2 * 640.0, "vae": 2 * 50.0}
+    assert est["data"] == 0.0 and est["total"] == 1380.0

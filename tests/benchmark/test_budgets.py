@@ -52,6 +52,16 @@ def test_budgets_tiny_curves_verdict_block_and_resume(demo_run, tmp_path, caplog
     assert (doc.parent / "figures" / FIGURE_NAME).stat().st_size > 0
     assert "reproduction-budgets" in (doc.parent / "measurements.md").read_text()
 
+    # --report-only fits nothing: the block of the done cells, and the fits left named
+    import dataclasses
+
+    report = run_budgets(dataclasses.replace(cfg, lengths=(1.0, 2.0, 5.0), report_only=True))
+    assert report["cells"] == 0 and report["cells_read"] == 2
+    assert not (out / "cells" / "vae" / "length5").exists() and "--report-only" in doc.read_text()
+    with pytest.raises(DsdError, match="no done cell to report"):  # before any validation data is made
+        run_budgets(dataclasses.replace(cfg, out=tmp_path / "empty", report_only=True))
+    assert not (tmp_path / "empty").exists()
+
     # a rerun skips every done cell; a cell killed before its record is redone alone
     marker = out / "cells" / "vae" / "length1" / "seed0" / "cell.json"
     before = marker.stat().st_mtime_ns
