@@ -55,6 +55,8 @@ LENGTH_FIELDS = {"i2i": ("epochs", "decay_epochs"), "ts": ("epochs", "step_epoch
 # RoboDepth group the tables do not use where there is one.
 VAL_FAMILIES = ("gaussian_noise", "motion_blur", "zoom_blur", "pixelate", "jpeg_compression", "shot_noise")
 VAL_LEVEL_DEFAULT = 3  # the middle level, where the world has no calibration (sizes tiny, small)
+FULL_LENGTHS = (1.0, 3.0, 10.0)  # the full plan: each preset's length at x1 / x3 / x10 ...
+FULL_NGF = (8, 16, 32)  # ... and the I2I's width at ngf 8 / 16 / 32
 CALIB_SEED_OFFSET = 1000  # the calibration world's seed: the world seed + this (severities.py)
 N_BOOT = 1000
 CI = 0.95
@@ -77,8 +79,8 @@ class BudgetsConfig:
     size: str = "bench"
     seeds: tuple[int, ...] = (0,)
     detectors: tuple[str, ...] = PAPER_TABLE
-    lengths: tuple[float, ...] = (1.0, 3.0, 10.0)
-    ngf: tuple[int, ...] = (8, 16, 32)
+    lengths: tuple[float, ...] = FULL_LENGTHS
+    ngf: tuple[int, ...] = FULL_NGF
     val_images: int | None = None
     val_family: str | None = None
     val_level: int | None = None
@@ -488,14 +490,9 @@ def run_budgets(cfg: BudgetsConfig) -> dict:
 def not_run_yet(records: list[dict], size: str) -> list[str]:
     """The cells of the full plan (the paper's table at the default lengths and widths) that no
     record covers, as ``"ts x10"`` / ``"i2i ngf 32"``: what the curves still lack."""
-    full = BudgetsConfig.__dataclass_fields__
     have = {(r["detector"], r["tag"]) for r in records}
-    missing = []
-    for cell in plan_cells(PAPER_TABLE, size, full["lengths"].default, full["ngf"].default):
-        if (cell.detector, cell.tag) not in have:
-            knob, value = cell.points[-1] if cell.tag.startswith("ngf") else cell.points[0]
-            missing.append(f"{cell.detector} {bc.budget_label(knob, value)}")
-    return missing
+    return [f"{c.detector} {bc.budget_label(*c.points[0])}" for c in plan_cells(PAPER_TABLE, size, FULL_LENGTHS, FULL_NGF)
+            if (c.detector, c.tag) not in have]
 
 
 def _csv(text: str, kind, flag: str) -> tuple:
