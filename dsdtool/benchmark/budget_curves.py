@@ -63,15 +63,16 @@ class Verdict:
     hi: float
     largest: float
     justified: float
-    preset: float
+    preset: float  # NaN when the curve does not pass through the preset
     status: str  # "at", "below", "above" the justified budget; "off" when the preset is not on the curve
     rising: bool  # every smaller budget lies below the plateau's interval
     falls: bool  # a smaller budget lies above the interval
     budgets: int = 0  # how many budgets the curve has
 
 
-def curve_verdict(values, aurocs, los, his, preset: float) -> Verdict:
-    """The verdict of one curve: AUROC ``aurocs`` with intervals [``los``, ``his``] at budgets ``values``.
+def curve_verdict(values, aurocs, los, his, preset: float | None) -> Verdict:
+    """The verdict of one curve: AUROC ``aurocs`` with intervals [``los``, ``his``] at budgets ``values``;
+    ``preset`` is where the preset lies on it (None: the curve does not pass through the preset).
 
     ValueError for an empty curve, a NaN, or a budget given twice.
     """
@@ -89,12 +90,12 @@ def curve_verdict(values, aurocs, los, his, preset: float) -> Verdict:
     inside = (a >= p_lo) & (a <= p_hi)
     inside[-1] = True
     justified = float(v[np.argmax(inside)])
-    if not np.isclose(v, preset).any():
+    if preset is None or not np.isclose(v, preset).any():
         status = "off"
     else:
         status = "at" if math.isclose(preset, justified) else ("below" if preset < justified else "above")
     return Verdict(plateau=float(a[-1]), lo=p_lo, hi=p_hi, largest=float(v[-1]), justified=justified,
-                   preset=float(preset), status=status, rising=bool(v.size > 1 and (a[:-1] < p_lo).all()),
+                   preset=float("nan") if preset is None else float(preset), status=status, rising=bool(v.size > 1 and (a[:-1] < p_lo).all()),
                    falls=bool((a[:-1] > p_hi).any()), budgets=int(v.size))
 
 
@@ -117,7 +118,8 @@ def verdict_sentence(detector: str, variant: str, knob: str, v: Verdict, size: s
     where = {"at": f"the {size} preset ({lab(v.preset)}) sits at it",
              "below": f"the {size} preset ({lab(v.preset)}) stops short of the plateau",
              "above": f"the {size} preset ({lab(v.preset)}) trains longer than the curve asks for",
-             "off": f"the {size} preset ({lab(v.preset)}) is not on this curve"}[v.status]
+             "off": f"the {size} preset is not on this curve" if math.isnan(v.preset)
+                    else f"the {size} preset ({lab(v.preset)}) is not on this curve"}[v.status]
     notes = []
     if v.budgets == 1:
         notes.append("one budget only, so no curve: run more --lengths")
@@ -139,7 +141,8 @@ def mean_over_seeds(df):
 def verdicts(df, presets: dict[tuple[str, str], float], size: str = "bench") -> list[dict]:
     """One record per shown (detector, variant, knob) curve: its points and :class:`Verdict`.
 
-    ``presets``: (detector, knob) -> the bench preset's value on that knob (length: 1).
+    ``presets``: (detector, knob) -> the bench preset's value on that knob (length: 1), None
+    where the curve does not pass through the preset (a record's ``preset`` is then None).
     """
     out = []
     m = mean_over_seeds(df)
@@ -148,8 +151,9 @@ def verdicts(df, presets: dict[tuple[str, str], float], size: str = "bench") -> 
             continue
         g = g.sort_values("value")
         v = curve_verdict(g["value"], g["auroc"], g["lo"], g["hi"], presets[(det, knob)])
+        rec = {**asdict(v), "preset": None if math.isnan(v.preset) else v.preset}  # JSON has no NaN
         out.append({"detector": det, "variant": var, "knob": knob, "values": g["value"].tolist(),
-                    "auroc": g["auroc"].tolist(), **asdict(v), "sentence": verdict_sentence(det, var, knob, v, size)})
+                    "auroc": g["auroc"].tolist(), **rec, "sentence": verdict_sentence(det, var, knob, v, size)})
     first = {d: i for i, d in enumerate(dict.fromkeys(m["detector"]))}
     return sorted(out, key=lambda r: (first[r["detector"]], r["knob"] != "length", r["variant"]))
 
@@ -176,7 +180,7 @@ def plot_curves(path: Path, df, presets: dict[tuple[str, str], float] | None = N
             err = np.vstack([y - 100 * g["lo"].to_numpy(), 100 * g["hi"].to_numpy() - y]).clip(min=0)
             ax.errorbar(g["value"], y, yerr=err, marker="o", ms=3.5, lw=1.4, capsize=2.5, color=colour(i),
                         label=var.removesuffix(f"-{I2I_AGGREGATE}") if det == "i2i" else var)
-        if (det, knob) in (presets or {}):
+        if (presets or {}).get((det, knob)) is not None:
             ax.axvline(presets[(det, knob)], color="0.5", ls=":", lw=1.0)
         ax.set_xscale("log", base=2 if knob == "ngf" else 10)
         ax.set_ylim(-3, 103)
@@ -212,7 +216,8 @@ def curves_table(records: list[dict]) -> str:
             lines.append("| " + " | ".join([r["detector"], r["variant"], *(_cell_text(r, x) for x in values),
                                             f"{100 * r['plateau']:.1f} [{100 * r['lo']:.1f}, {100 * r['hi']:.1f}]",
                                             budget_label(knob, r["justified"]),
-                                            f"{budget_label(knob, r['preset'])} ({r['status']})"]) + " |")
+                                            "not on it" if r["preset"] is None
+                                            else f"{budget_label(knob, r['preset'])} ({r['status']})"]) + " |")
         lines.append("")
     return "\n".join(lines).strip()
 

@@ -57,6 +57,10 @@ VAL_FAMILIES = ("gaussian_noise", "motion_blur", "zoom_blur", "pixelate", "jpeg_
 VAL_LEVEL_DEFAULT = 3  # the middle level, where the world has no calibration (sizes tiny, small)
 FULL_LENGTHS = (1.0, 3.0, 10.0)  # the full plan: each preset's length at x1 / x3 / x10 ...
 FULL_NGF = (8, 16, 32)  # ... and the I2I's width at ngf 8 / 16 / 32
+# The preset a detector's curves were run around, per size, where the preset has since moved
+# along one of them (the move its curve justified; docs/reproduction.md, "Budget curves"): the
+# curves keep that base and their cells, and the moved preset is marked where it lies on them.
+CURVE_BASES: dict[str, dict[str, dict]] = {"bench": {"i2i": {"ngf": 8}}}
 CALIB_SEED_OFFSET = 1000  # the calibration world's seed: the world seed + this (severities.py)
 N_BOOT = 1000
 CI = 0.95
@@ -251,13 +255,19 @@ def _scaled(value: int, mult: float, *, allow_zero: bool) -> int:
     return max(0 if allow_zero else 1, int(round(value * mult)))
 
 
+def curve_base(detector: str, size: str) -> dict:
+    """The config fields the detector's curves run around at ``size``: its preset, or where the
+    preset stood before its curve moved it (:data:`CURVE_BASES`)."""
+    return {**detector_preset(detector, size), **CURVE_BASES.get(size, {}).get(detector, {})}
+
+
 def plan_cells(detectors, size: str, lengths, ngfs) -> list[Cell]:
-    """The fits to run: per detector its preset at each length and, for the I2I, at each width."""
+    """The fits to run: per detector its curve base at each length and, for the I2I, at each width."""
     from dsdtool.detectors.flags import detector_config
 
     cells = []
     for det in detectors:
-        preset = detector_preset(det, size)
+        preset = curve_base(det, size)
         base = detector_config(det, preset)
         fields = LENGTH_FIELDS.get(det, ("epochs",))
         if not all(hasattr(base, f) for f in fields):
@@ -278,13 +288,19 @@ def plan_cells(detectors, size: str, lengths, ngfs) -> list[Cell]:
     return cells
 
 
-def preset_points(detectors, size: str) -> dict[tuple[str, str], float]:
-    """(detector, knob) -> the bench preset's value on that knob: length x1; the I2I's preset ngf."""
+def preset_points(detectors, size: str) -> dict[tuple[str, str], float | None]:
+    """(detector, knob) -> where the size's preset lies on that curve: length x1 and the I2I's
+    ngf when the curves run around the preset; None on a curve that does not pass through it
+    (the length curve of a base the preset has moved from along the ngf curve)."""
     from dsdtool.detectors.flags import detector_config
 
-    out = {(d, "length"): 1.0 for d in detectors}
-    if "i2i" in detectors:
-        out[("i2i", "ngf")] = float(detector_config("i2i", detector_preset("i2i", size)).ngf)
+    out: dict[tuple[str, str], float | None] = {}
+    for d in detectors:
+        preset, base = detector_preset(d, size), curve_base(d, size)
+        out[(d, "length")] = 1.0 if preset == base else None
+        if d == "i2i":
+            ngf = float(detector_config("i2i", preset).ngf)
+            out[(d, "ngf")] = ngf if preset == {**base, "ngf": int(ngf)} else None
     return out
 
 
@@ -387,7 +403,7 @@ def run_cell(cell: Cell, seed: int, world: dict, val: dict, context: str, size: 
     import pandas as pd
 
     atomic_write_csv(folder / "scores.csv", pd.concat(frames, ignore_index=True), float_format="%.9g")
-    rec = {"fingerprint": fp, "context": context, "preset": detector_preset(cell.detector, size),
+    rec = {"fingerprint": fp, "context": context, "preset": curve_base(cell.detector, size),
            "detector": cell.detector, "tag": cell.tag, "seed": seed, "options": cell.options, "points": cell.points,
            "fit_s": round(fit_wall, 2), "score_s": round(score_total, 3),
            "steps": max((r["steps"] for r in rows if np.isfinite(r["steps"])), default=None), "rows": rows}
@@ -396,12 +412,13 @@ def run_cell(cell: Cell, seed: int, world: dict, val: dict, context: str, size: 
 
 
 def gather(out: Path, context: str, size: str) -> list[dict]:
-    """Every done cell under ``out/cells`` of this validation shift and of the size's current presets,
-    whichever run made it (a part run with fewer ``--detectors`` or ``--lengths`` adds to the curves)."""
+    """Every done cell under ``out/cells`` of this validation shift and of the size's curve bases
+    (:func:`curve_base`), whichever run made it (a part run with fewer ``--detectors`` or
+    ``--lengths`` adds to the curves)."""
     found = []
     for marker in sorted((Path(out) / "cells").glob("*/*/seed*/cell.json")):
         rec = json.loads(marker.read_text())
-        if rec.get("context") == context and rec.get("preset") == detector_preset(rec["detector"], size):
+        if rec.get("context") == context and rec.get("preset") == curve_base(rec["detector"], size):
             found.append(rec)
     order = {d: i for i, d in enumerate(PAPER_TABLE)}
     return sorted(found, key=lambda r: (order.get(r["detector"], len(order)), r["detector"], r["seed"],

@@ -56,8 +56,10 @@ DETECTOR_PRESETS: dict[str, dict[str, dict]] = {
         # I2I leaves the start of training (docs/demo.md, measured)
         "small": {"epochs": 2, "decay_epochs": 1, "lr": 1e-3, "ngf": 8, "ndf": 8, "adapter_channels": 8,
                   "batch_size": 8, "disp_scale": "auto"},
-        # bench: 640 training frames, 240 steps per layer
-        "bench": {"epochs": 3, "decay_epochs": 1, "lr": 1e-3, "ngf": 8, "ndf": 8, "adapter_channels": 8,
+        # bench: 640 training frames, 225 steps per layer; ngf 32, where the budget curves on the
+        # validation shift put X1/X2 at their largest AUROC (ngf 8 stopped short; the curves run
+        # around ngf 8: benchmark/budgets.py CURVE_BASES; docs/reproduction.md, "Budget curves")
+        "bench": {"epochs": 3, "decay_epochs": 1, "lr": 1e-3, "ngf": 32, "ndf": 8, "adapter_channels": 8,
                   "batch_size": 8, "disp_scale": "auto"},
         "paper": {"epochs": 200, "decay_epochs": 100, "disp_scale": "auto"},
     },

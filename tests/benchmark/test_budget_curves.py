@@ -2,10 +2,21 @@
 
 from __future__ import annotations
 
+import json
+
+import pandas as pd
 import pytest
 
-from dsdtool.benchmark.budget_curves import curve_verdict, estimate_seconds, shown
-from dsdtool.benchmark.budgets import plan_cells, preset_points, validation_shift
+from dsdtool.benchmark.budget_curves import (
+    curve_verdict,
+    curves_table,
+    estimate_seconds,
+    shown,
+    verdict_sentence,
+    verdicts,
+)
+from dsdtool.benchmark.budgets import curve_base, plan_cells, preset_points, validation_shift
+from dsdtool.benchmark.presets import detector_preset
 from dsdtool.core.errors import ConfigError
 
 
@@ -63,7 +74,22 @@ def test_plan_scales_the_length_fields_and_widens_the_i2i_at_x1():
     assert cells["i2i", "ngf16"].width == 2.0
     assert (cells["ts", "length3"].options["epochs"], cells["ts", "length3"].options["step_epochs"]) == (6, 6)
     assert cells["vae", "length3"].options["epochs"] == 24
-    assert preset_points(("i2i", "vae"), "bench") == {("i2i", "length"): 1.0, ("vae", "length"): 1.0, ("i2i", "ngf"): 8.0}
+    # the bench I2I moved to ngf 32 along its curve: the curves keep their base (ngf 8), the
+    # preset lies on the ngf curve and not on the length curve at ngf 8
+    assert curve_base("i2i", "bench") == {**detector_preset("i2i", "bench"), "ngf": 8}
+    assert preset_points(("i2i", "vae"), "bench") == {("i2i", "length"): None, ("vae", "length"): 1.0, ("i2i", "ngf"): 32.0}
+    assert cells["i2i", "length1"].options == curve_base("i2i", "bench")
+
+
+def test_a_curve_that_misses_the_preset_says_so():
+    v = curve_verdict([1, 3], [0.6, 0.7], [0.55, 0.65], [0.65, 0.75], preset=None)
+    assert v.status == "off" and v.justified == 3.0
+    assert "the bench preset is not on this curve" in verdict_sentence("i2i", "X0-mean", "length", v)
+    df = pd.DataFrame({"detector": "i2i", "variant": "X0-mean", "knob": "length", "value": [1.0, 3.0], "seed": 0,
+                       "auroc": [0.6, 0.7], "lo": [0.55, 0.65], "hi": [0.65, 0.75], "fit_s": 1.0, "score_s": 0.1, "steps": [10, 30]})
+    rec = verdicts(df, {("i2i", "length"): None})[0]
+    assert rec["preset"] is None and "not on it" in curves_table([rec])
+    json.dumps(rec, allow_nan=False)  # verdict.json stays strict JSON
 
 
 def _severities(picked):
