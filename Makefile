@@ -10,24 +10,26 @@ OUT    ?= demo_out
 
 .PHONY: install demo test test-quick golden bench lint clean reproduction reproduction-vit reproduction-avx reproduction-avx-world reproduction-avx-aten reproduction-worlds budgets
 
-# constraints.txt pins the exact tested versions; pyproject.toml keeps loose ranges.
+# constraints.txt pins the exact tested versions; pyproject.toml keeps loose ranges. --no-compile:
+# pip would byte-compile every file it installs (torch's thousands: half of a fresh install's
+# time); Python compiles the modules it imports, on first use, instead.
 # The demo needs the package only; the tests add the dev tools (pytest, pytest-xdist, ...) and the
 # hf extra (transformers), whose depth networks the tests build as tiny random models, and the
 # deploy extra (onnx, onnxruntime, onnxscript), which the export tests run.
 $(STAMP): pyproject.toml constraints.txt
 	$(PYTHON) -m venv $(VENV)
 	# CPU build of torch from the local wheel cache first, so nothing pulls a CUDA build.
-	$(PIP) install -q -c constraints.txt torch
-	$(PIP) install -q -c constraints.txt -e .
+	$(PIP) install -q --no-compile -c constraints.txt torch
+	$(PIP) install -q --no-compile -c constraints.txt -e .
 	touch $(STAMP)
 
 $(DEV): $(STAMP)
-	$(PIP) install -q -c constraints.txt -e ".[dev,hf,deploy]"
+	$(PIP) install -q --no-compile -c constraints.txt -e ".[dev,hf,deploy]"
 	touch $(DEV)
 
 # the hf extra alone (transformers): what --mde-arch vit-dpt and the transformers family need
 $(HF): $(STAMP)
-	$(PIP) install -q -c constraints.txt -e ".[hf]"
+	$(PIP) install -q --no-compile -c constraints.txt -e ".[hf]"
 	touch $(HF)
 
 install: $(STAMP)

@@ -240,6 +240,7 @@ def test_batch_size_not_divisible_by_world_exits_2(cache, tmp_path, command):
     assert len(proc.stderr.strip().splitlines()) == 1 and not out.exists()
 
 
+@pytest.mark.slow  # a fresh interpreter per case; tests/reliability/test_device_flags.py checks the flags in-process
 @pytest.mark.skipif(torch.cuda.is_available(), reason="checks the message of a machine without CUDA")
 @pytest.mark.parametrize("args", [("train-i2i",), ("baselines", "fit", "vae")], ids=["train-i2i", "baselines-fit"])
 @pytest.mark.parametrize("flags", [("--device", "cuda"), ("--amp", "fp16")], ids=["cuda", "fp16"])
