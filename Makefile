@@ -10,26 +10,27 @@ OUT    ?= demo_out
 
 .PHONY: install demo test test-quick golden bench lint clean reproduction reproduction-vit reproduction-avx reproduction-avx-world reproduction-avx-aten reproduction-worlds budgets
 
-# constraints.txt pins the exact tested versions; pyproject.toml keeps loose ranges. --no-compile:
-# pip would byte-compile every file it installs (torch's thousands: half of a fresh install's
-# time); Python compiles the modules it imports, on first use, instead.
+# constraints.txt pins the exact tested versions; pyproject.toml keeps loose ranges. pip
+# byte-compiles what it installs (about half of a fresh install's time): kept, since a shell with
+# PYTHONDONTWRITEBYTECODE=1 (this one's) never writes the .pyc files later, and then every test
+# process compiles torch again (measured: the suite 705 -> 887 s without them).
 # The demo needs the package only; the tests add the dev tools (pytest, pytest-xdist, ...) and the
 # hf extra (transformers), whose depth networks the tests build as tiny random models, and the
 # deploy extra (onnx, onnxruntime, onnxscript), which the export tests run.
 $(STAMP): pyproject.toml constraints.txt
 	$(PYTHON) -m venv $(VENV)
 	# CPU build of torch from the local wheel cache first, so nothing pulls a CUDA build.
-	$(PIP) install -q --no-compile -c constraints.txt torch
-	$(PIP) install -q --no-compile -c constraints.txt -e .
+	$(PIP) install -q -c constraints.txt torch
+	$(PIP) install -q -c constraints.txt -e .
 	touch $(STAMP)
 
 $(DEV): $(STAMP)
-	$(PIP) install -q --no-compile -c constraints.txt -e ".[dev,hf,deploy]"
+	$(PIP) install -q -c constraints.txt -e ".[dev,hf,deploy]"
 	touch $(DEV)
 
 # the hf extra alone (transformers): what --mde-arch vit-dpt and the transformers family need
 $(HF): $(STAMP)
-	$(PIP) install -q --no-compile -c constraints.txt -e ".[hf]"
+	$(PIP) install -q -c constraints.txt -e ".[hf]"
 	touch $(HF)
 
 install: $(STAMP)
@@ -46,13 +47,16 @@ demo:
 # once for both); modules are handed out longest first (tests/conftest.py: LONGEST_FIRST), and
 # the 25 slowest tests are listed at the end. The suite keeps every library single-threaded.
 PYTEST_XDIST := -n auto --dist loadscope --no-loadscope-reorder
+# The suite's own processes write .pyc files where the shell says not to (PYTHONDONTWRITEBYTECODE=1,
+# as this machine's): its CLI subprocesses then compile dsdtool and the tests' helpers once, not each.
+TEST_ENV := PYTHONDONTWRITEBYTECODE=
 
 test: $(DEV)
-	$(PY) -m pytest tests $(PYTEST_XDIST) --durations=25
+	$(TEST_ENV) $(PY) -m pytest tests $(PYTEST_XDIST) --durations=25
 
 # The inner loop: everything but the tests marked slow.
 test-quick: $(DEV)
-	$(PY) -m pytest tests $(PYTEST_XDIST) -m "not slow" --durations=10
+	$(TEST_ENV) $(PY) -m pytest tests $(PYTEST_XDIST) -m "not slow" --durations=10
 
 # Rewrite the golden AUROCs of tests/detectors after an intended change (review the diff).
 golden: $(DEV)

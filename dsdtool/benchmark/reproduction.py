@@ -301,6 +301,17 @@ def stage_table(runs: list[Path], labels: list[str] | None = None) -> str:
     return "\n".join(lines)
 
 
+def i2i_preset_text(run: Path) -> str:
+    """``", the I2I at ngf 32, 3 epochs (1 decaying)"`` from a run's ``preset.json`` ('' without one)."""
+    path = Path(run) / "preset.json"
+    i2i = json.loads(path.read_text()).get("i2i", {}) if path.is_file() else {}
+    if "ngf" not in i2i:
+        return ""
+    epochs = i2i.get("epochs", "?")
+    decay = f" ({i2i['decay_epochs']} decaying)" if i2i.get("decay_epochs") else ""
+    return f", the I2I at ngf {i2i['ngf']}, {epochs} epoch{'' if epochs == 1 else 's'}{decay}"
+
+
 def check_finished(runs: list[Path], out: Path, seeds: list[int], size: str, extra: str = "") -> None:
     """DsdError naming the first run without a summary.json and the command that finishes it."""
     unfinished = [r for r in runs if not (r / "summary.json").is_file()]
@@ -406,7 +417,7 @@ def generate(out: Path, seeds: list[int], size: str, doc: Path, *, run: bool = T
         f"--seeds {seeds_txt} --size {size}{' --own-worlds' if own_worlds else ''}"
         f"{''.join(f' --compare {folder_label(c)}' for c in compare)}` "
         f"(`make reproduction{'-worlds' if own_worlds else ''}`); demo config of seed {seeds[0]}: detectors "
-        f"{', '.join(cfg['detectors'])}, layers {', '.join(cfg['layers'])}. {varied}",
+        f"{', '.join(cfg['detectors'])}, layers {', '.join(cfg['layers'])}{i2i_preset_text(runs[0])}. {varied}",
         machine,
         "### Published (the paper)",
         published_tables(),

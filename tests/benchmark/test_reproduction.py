@@ -19,7 +19,7 @@ def _copy_run(src, dst):
     import shutil
 
     dst.mkdir(parents=True)
-    for name in ("summary.json", "config.json", "scores.csv", "scores.csv.runs.jsonl"):  # (its models: the run's)
+    for name in ("summary.json", "config.json", "preset.json", "scores.csv", "scores.csv.runs.jsonl"):  # (its models: the run's)
         shutil.copy(src / name, dst / name)
     shutil.copytree(src / "stages", dst / "stages")
     shutil.copytree(src / "tables", dst / "tables")
@@ -49,6 +49,7 @@ def test_reproduction_report_from_finished_runs(demo_run, tmp_path):
     facts = generate(runs, [0, 1, 2], "tiny", doc, run=False)
     text = doc.read_text()
     assert "reading before" in text and "reading after" in text and "\nold\n" not in text
+    assert "layers X0, X1, X2, X3, X4, the I2I at ngf 8, 1 epoch. " in text  # the tiny preset, from preset.json
     assert "| X3 | **36.01** | **13.34** | **93.90** | **94.65** | **92.13** |" in text  # the paper, DDAD
     assert "Per layer (i2i, mean aggregate): ID kitti:test_clear, OOD kitti:test_domain" in text
     assert " ± " in text and "n/a" in text  # mean ± std cells; the illegible published row
