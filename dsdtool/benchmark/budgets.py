@@ -289,17 +289,22 @@ def plan_cells(detectors, size: str, lengths, ngfs) -> list[Cell]:
 
 
 def preset_points(detectors, size: str) -> dict[tuple[str, str], float | None]:
-    """(detector, knob) -> where the size's preset lies on that curve: length x1 and the I2I's
-    ngf when the curves run around the preset; None on a curve that does not pass through it
-    (the length curve of a base the preset has moved from along the ngf curve)."""
+    """(detector, knob) -> where the size's preset lies on that curve: its length multiplier of
+    the curve base (1 when the curves run around the preset) and the I2I's ngf; None on a curve
+    that does not pass through it (the length curve of a base the preset has left along the ngf
+    curve)."""
     from dsdtool.detectors.flags import detector_config
 
     out: dict[tuple[str, str], float | None] = {}
     for d in detectors:
         preset, base = detector_preset(d, size), curve_base(d, size)
-        out[(d, "length")] = 1.0 if preset == base else None
+        fields = LENGTH_FIELDS.get(d, ("epochs",))
+        b, p = detector_config(d, base), detector_config(d, preset)
+        mult = getattr(p, fields[0]) / getattr(b, fields[0])
+        scaled = {f: _scaled(getattr(b, f), mult, allow_zero=f != "epochs") for f in fields}
+        out[(d, "length")] = float(mult) if preset == {**base, **scaled} or preset == base else None
         if d == "i2i":
-            ngf = float(detector_config("i2i", preset).ngf)
+            ngf = float(p.ngf)
             out[(d, "ngf")] = ngf if preset == {**base, "ngf": int(ngf)} else None
     return out
 

@@ -119,3 +119,17 @@ def test_estimate_scales_fits_by_length_and_the_width():
     # i2i: fits 100 + 300 + 200, scoring 20 images x 0.5 s at widths 1, 1, 2 -> 10 + 10 + 20; x 2 seeds
     assert est["per_detector"] == {"i2i": 2 * 640.0, "vae": 2 * 50.0}
     assert est["data"] == 0.0 and est["total"] == 1380.0
+
+
+def test_a_preset_moved_along_its_length_curve_lies_at_its_multiplier(monkeypatch):
+    from dsdtool.benchmark import budgets, presets
+
+    base = presets.DETECTOR_PRESETS["ts"]["bench"]
+    monkeypatch.setitem(presets.DETECTOR_PRESETS["ts"], "bench", {**base, "epochs": 3 * base["epochs"],
+                                                                  "step_epochs": 3 * base["step_epochs"]})
+    monkeypatch.setitem(budgets.CURVE_BASES, "bench", {**budgets.CURVE_BASES["bench"],
+                                                       "ts": {"epochs": base["epochs"], "step_epochs": base["step_epochs"]}})
+    assert curve_base("ts", "bench") == base
+    assert preset_points(("ts",), "bench") == {("ts", "length"): 3.0}
+    monkeypatch.setitem(presets.DETECTOR_PRESETS["ts"], "bench", {**base, "epochs": 3 * base["epochs"]})
+    assert preset_points(("ts",), "bench") == {("ts", "length"): None}  # the LR step left behind: off the curve
