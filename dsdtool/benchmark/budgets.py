@@ -60,7 +60,7 @@ FULL_NGF = (8, 16, 32)  # ... and the I2I's width at ngf 8 / 16 / 32
 # The preset a detector's curves were run around, per size, where the preset has since moved
 # along one of them (the move its curve justified; docs/reproduction.md, "Budget curves"): the
 # curves keep that base and their cells, and the moved preset is marked where it lies on them.
-CURVE_BASES: dict[str, dict[str, dict]] = {"bench": {"i2i": {"ngf": 8}}}
+CURVE_BASES: dict[str, dict[str, dict]] = {"bench": {"i2i": {"ngf": 8}, "ts": {"epochs": 2, "step_epochs": 2}}}
 CALIB_SEED_OFFSET = 1000  # the calibration world's seed: the world seed + this (severities.py)
 N_BOOT = 1000
 CI = 0.95

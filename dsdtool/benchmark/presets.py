@@ -94,9 +94,11 @@ DETECTOR_PRESETS: dict[str, dict[str, dict]] = {
         # the student leaves the start of training (docs/demo.md, measured), and the gradient
         # norm clipped so that the raised rate cannot diverge
         "small": {"epochs": 1, "step_epochs": 1, "batch_size": 8, "lr": 1e-3, "grad_clip": 1.0},
-        # bench: a lower rate for two epochs, clipped: lr 1e-3 for one epoch could diverge or miss
-        # the criterion (docs/detectors.md)
-        "bench": {"epochs": 2, "step_epochs": 2, "batch_size": 8, "lr": 3e-4, "grad_clip": 1.0},
+        # bench: a lower rate, clipped: lr 1e-3 for one epoch could diverge or miss the criterion
+        # (docs/detectors.md); six epochs (x3 of the two it had), where the budget curve on the
+        # validation shift puts sigma-rel within its plateau's interval (x1 stopped short; the
+        # curves run around two: benchmark/budgets.py CURVE_BASES; docs/reproduction.md)
+        "bench": {"epochs": 6, "step_epochs": 6, "batch_size": 8, "lr": 3e-4, "grad_clip": 1.0},
         "paper": {},
     },
     "imgdec": {  # paper: the config's defaults
