@@ -7,6 +7,7 @@ hide a cycle or an arrow pointing from the library back to the command line.
 from __future__ import annotations
 
 import ast
+import functools
 from pathlib import Path
 
 import pytest
@@ -51,7 +52,11 @@ def _imports(name: str) -> set[str]:
     return found
 
 
-GRAPH = {m: _imports(m) for m in MODULES}
+@functools.cache
+def import_graph() -> dict[str, set[str]]:
+    """Module -> the dsdtool modules it imports; parsed on first use, not at collection (each
+    xdist worker collects every test module)."""
+    return {m: _imports(m) for m in MODULES}
 
 
 def _is_package_init(name: str) -> bool:
@@ -61,7 +66,7 @@ def _is_package_init(name: str) -> bool:
 def test_no_import_cycle():
     # A package __init__ re-exporting its submodules is not an arrow back into the package.
     graph = {m: {t for t in deps if not (_is_package_init(t) and m.startswith(t + "."))}
-             for m, deps in GRAPH.items()}
+             for m, deps in import_graph().items()}
     state: dict[str, int] = {}
     stack: list[str] = []
 
@@ -83,7 +88,7 @@ def test_no_import_cycle():
 
 
 def test_library_never_imports_a_command_module():
-    bad = sorted(f"{m} -> {t}" for m, deps in GRAPH.items() if not m.startswith(COMMAND_MODULES)
+    bad = sorted(f"{m} -> {t}" for m, deps in import_graph().items() if not m.startswith(COMMAND_MODULES)
                  for t in deps if t.startswith(COMMAND_MODULES))
     assert not bad, "the library imports the command line: " + "; ".join(bad)
 
@@ -157,7 +162,7 @@ def _room(module: str) -> str | None:
 
 def test_rooms_import_only_lower_layers():
     bad = []
-    for m, deps in GRAPH.items():
+    for m, deps in import_graph().items():
         a = _room(m)
         for d in deps:
             b = _room(d)

@@ -257,7 +257,7 @@ def render_block(cfg, summary: dict, cells: list[dict], *, figure_link: str) -> 
     if getattr(cfg, "report_only", False):
         cmd = f"python -m dsdtool.benchmark.budgets --world-dir {cfg.world_dir} --size {cfg.size} --out {cfg.out} --report-only"
         cost = (f"The fits left of the plan would cost about {duration(est['total'])} ({est['cells_left']} fits; "
-                f"{est['source']}).")
+                f"{est['source']}).") if est["cells_left"] else "Every fit of the plan's seeds is done."
     parts = [
         BEGIN,
         f"Generated from every done cell in `{cfg.out}` (last run: `{cmd}`). Validation shift: ID {summary['val_images']} clear frames of the "
