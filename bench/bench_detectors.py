@@ -5,7 +5,8 @@ Lines (each measured side by side in this run, same device):
 - i2i train X<i>: samples/s of one pix2pix step (G + D) with dsdtool's U-Net depth chosen from
   the size vs the released unet_256 on the input padded to 256-multiples (what pix2pix needs).
 - score <detector>: images/s of ``Detector.score`` on a cache (HDF5 reads, aggregation, all
-  variants) vs the bare network forward on tensors already in memory (goal: overhead <= 1.25x).
+  variants) vs the bare network forward on tensors already in memory (goal: overhead <= 1.25x);
+  the two warmed up, then run alternately, the faster of each kept.
 - lr regret: seconds per image with ``parallel_images`` encoder copies at once vs the
   reference's one-image-at-a-time loop, and the cost per image for K = 0, 10, 100.
 
@@ -28,6 +29,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from dsdtool.benchmark.reference import interleaved  # noqa: E402
 from dsdtool.detectors import get_detector  # noqa: E402
 from dsdtool.detectors.i2i import I2IConfig
 from dsdtool.detectors.likelihood_regret import LRConfig
@@ -164,8 +166,10 @@ def bench_scoring(folder: Path):
     bs = 16
     for name, cfg in configs.items():
         det = get_detector(name)(cfg).fit(cache, device=DEVICE)
-        ours = timed(lambda d=det: d.score(cache, device=DEVICE, batch_size=bs), 1 if QUICK else 2)
-        t_base = timed(lambda name=name, d=det: bare_batches(name, d, data, n, bs), 1 if QUICK else 2)
+        # side by side: each warmed up once, then the two alternately, the faster of each kept
+        t_base, ours = interleaved(lambda name=name, d=det: bare_batches(name, d, data, n, bs),
+                                   lambda d=det: d.score(cache, device=DEVICE, batch_size=bs),
+                                   1 if QUICK else 3, warmup=True, sync=sync)
         print(f"score {name} (defaults, {W}x{H}, {DEVICE}): {n / ours:.1f} images/s vs bare forward "
               f"{n / t_base:.1f} images/s -> ratio {ours / t_base:.2f}x (goal <= 1.25x)", flush=True)
 

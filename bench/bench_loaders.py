@@ -35,6 +35,7 @@ import numpy as np  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from dsdtool.benchmark.reference import interleaved  # noqa: E402
 from dsdtool.data import open_dataset  # noqa: E402
 from dsdtool.data.kitti import project_velodyne  # noqa: E402
 
@@ -65,17 +66,6 @@ def best_of(fn, repeat: int = 3) -> float:
         fn()
         times.append(time.perf_counter() - t0)
     return min(times)
-
-
-def interleaved(base, ours, repeat: int = 5) -> tuple[float, float]:
-    """Best-of timings of two functions run alternately (so load changes hit both alike)."""
-    tb, to = [], []
-    for _ in range(repeat):
-        for fn, acc in ((base, tb), (ours, to)):
-            t0 = time.perf_counter()
-            fn()
-            acc.append(time.perf_counter() - t0)
-    return min(tb), min(to)
 
 
 # --- writers (the real layouts, minimal content) ---------------------------------------------

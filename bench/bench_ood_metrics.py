@@ -14,6 +14,7 @@ import time
 import numpy as np
 from sklearn.metrics import roc_auc_score
 
+from dsdtool.benchmark.reference import interleaved
 from dsdtool.metrics import ood_metrics, risk_coverage, risk_metrics
 
 QUICK = os.environ.get("DSD_BENCH_QUICK") == "1"
@@ -27,17 +28,6 @@ def best_of(fn, repeat: int = 3) -> float:
         fn()
         times.append(time.perf_counter() - t0)
     return min(times)
-
-
-def interleaved(base, ours, repeat: int = REPEAT) -> tuple[float, float]:
-    """Best-of timings of two functions run alternately (so load changes hit both alike)."""
-    tb, to = [], []
-    for _ in range(repeat):
-        for fn, acc in ((base, tb), (ours, to)):
-            t0 = time.perf_counter()
-            fn()
-            acc.append(time.perf_counter() - t0)
-    return min(tb), min(to)
 
 
 def main() -> None:
@@ -55,7 +45,7 @@ def main() -> None:
     ]
     for convention, a, b, what in cases:
         merged = np.r_[a, b].astype(np.float64)  # ood_metrics works in float64 too
-        base, ours = interleaved(lambda m=merged: np.sort(m), lambda a=a, b=b, c=convention: ood_metrics(a, b, convention=c))
+        base, ours = interleaved(lambda m=merged: np.sort(m), lambda a=a, b=b, c=convention: ood_metrics(a, b, convention=c), REPEAT)
         print(f"ood_metrics {convention} (5 metrics, 1M+1M, {what}): {ours:.3f} s vs np.sort of the same 2M "
               f"{base:.3f} s -> ratio {ours / base:.2f}x (goal <= 3x)", flush=True)
     ours = best_of(lambda: ood_metrics(id_s, ood_s))
@@ -75,10 +65,10 @@ def risk_cases(n: int = 1_000_000) -> None:
     score = rng.normal(0.0, 1.0, n)
     abs_rel = np.abs(0.1 + 0.05 * score + rng.normal(0.0, 0.05, n))
     for what, s in (("no ties", score), ("rounded to 1e-3: heavy ties", np.round(score, 3))):
-        base, ours = interleaved(lambda s=s: np.argsort(s), lambda s=s: risk_coverage(s, abs_rel))
+        base, ours = interleaved(lambda s=s: np.argsort(s), lambda s=s: risk_coverage(s, abs_rel), REPEAT)
         print(f"risk_coverage (AURC + AUGRC, {n // 1000}k images, {what}): {ours:.3f} s vs one np.argsort "
               f"{base:.3f} s -> ratio {ours / base:.2f}x (goal <= 2x)", flush=True)
-    base, ours = interleaved(lambda: (np.argsort(score), np.argsort(abs_rel)), lambda: risk_metrics(score, abs_rel))
+    base, ours = interleaved(lambda: (np.argsort(score), np.argsort(abs_rel)), lambda: risk_metrics(score, abs_rel), REPEAT)
     print(f"risk_metrics (AURC + AUGRC + spearman, {n // 1000}k): {ours:.3f} s vs two np.argsort (scores and "
           f"residuals) {base:.3f} s -> ratio {ours / base:.2f}x (goal <= 2x)", flush=True)
     base = best_of(lambda: spearmanr(score, abs_rel))

@@ -40,3 +40,25 @@ def reference_text(rate: float) -> str:
 
     return (f"machine reference: bare ResNet-18 forward at 320x96, batch 8: {rate:.1f} images/s "
             f"({torch.get_num_threads()} torch threads, {cpu_model()})")
+
+
+def interleaved(base, ours, repeat: int = 5, *, warmup: bool = False, sync=None) -> tuple[float, float]:
+    """Best-of wall times (s) of two functions run alternately, so that a change of the host's
+    speed between minutes hits both alike (a ratio measured side by side); ``warmup`` runs each
+    once untimed first, ``sync`` (e.g. ``torch.cuda.synchronize``) after every call."""
+    import time
+
+    calls = ((base, []), (ours, []))
+    if warmup:
+        for fn, _ in calls:
+            fn()
+            if sync is not None:
+                sync()
+    for _ in range(repeat):
+        for fn, acc in calls:
+            t0 = time.perf_counter()
+            fn()
+            if sync is not None:
+                sync()
+            acc.append(time.perf_counter() - t0)
+    return min(calls[0][1]), min(calls[1][1])

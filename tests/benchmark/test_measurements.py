@@ -109,3 +109,26 @@ def test_run_all_writes_what_the_scripts_printed_into_the_bench_section(tmp_path
     (bench / "bench_toy.py").write_text('print("toy: changed")\n')
     assert run_all.main() == 0
     assert (tmp_path / "docs" / "measurements.md").read_text() == text
+
+
+def test_interleaved_alternates_the_two_and_keeps_the_faster_run_of_each(monkeypatch):
+    import dsdtool.benchmark.reference as reference
+
+    clock = iter(range(100))
+    monkeypatch.setattr("time.perf_counter", lambda: next(clock))
+    calls = []
+    durations = {"base": iter([5, 2, 7]), "ours": iter([3, 9, 4])}
+
+    def run(name):
+        def fn():
+            calls.append(name)
+            for _ in range(next(durations[name]) - 1):  # each tick of the fake clock is one call
+                next(clock)
+        return fn
+
+    synced = []
+    base, ours = reference.interleaved(run("base"), run("ours"), 2, warmup=True, sync=lambda: synced.append(1))
+    # warm-up once each (untimed: 5 and 3), then base, ours, base, ours
+    assert calls == ["base", "ours", "base", "ours", "base", "ours"]
+    assert (base, ours) == (2, 4)
+    assert len(synced) == 6
