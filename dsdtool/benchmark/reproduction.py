@@ -449,7 +449,8 @@ def generate(out: Path, seeds: list[int], size: str, doc: Path, *, run: bool = T
     return facts
 
 
-def main(argv: list[str] | None = None) -> int:
+def parser() -> argparse.ArgumentParser:
+    """The command line of ``python -m dsdtool.benchmark.reproduction`` (what :func:`main` parses)."""
     p = argparse.ArgumentParser(prog="python -m dsdtool.benchmark.reproduction", description=__doc__.split("\n\n")[0])
     p.add_argument("--out", type=Path, default=Path("repro_out"), help="folder of the per-seed demo runs")
     p.add_argument("--seeds", default="0,1,2", help="comma list of seeds")
@@ -480,7 +481,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--world-dir", type=Path, default=None,
                    help="with --run-only at the bench size: run the seeds on this finished world (another run's "
                         "OUT/world) instead of making one in OUT/world, so that only the detectors' arithmetic differs")
-    a = p.parse_args(argv)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    a = parser().parse_args(argv)
     caps = ARITHMETICS[a.arithmetic]
     if any(os.environ.get(k) != v for k, v in caps.items()):  # before torch and numpy load their kernels
         args = sys.argv[1:] if argv is None else list(argv)

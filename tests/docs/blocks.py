@@ -3,8 +3,9 @@
 An annotation is an HTML comment on its own line directly above a block's fence (several lines
 may stack; each applies to that block only):
 
-    <!-- doc-test: skip (REASON) -->       not run; REASON is required (an install, a download,
-                                           a GPU or cluster, real data nothing can stand in for)
+    <!-- doc-test: check (REASON) -->      not run, its commands checked against the project
+                                           instead (tests/docs/commands.py); REASON is required (an
+                                           install, a download, a GPU or cluster, hours of compute)
     <!-- doc-test: replace "OLD" "NEW" --> run with OLD replaced by NEW (OLD must occur)
     <!-- doc-test: exit N -->              the block shows a failure: it must exit with N
     <!-- doc-test: slow -->                a longer block (its test is marked slow)
@@ -26,7 +27,8 @@ SHELL = ("bash", "sh", "shell", "console")
 
 _FENCE = re.compile(r"^(\s*)(`{3,}|~{3,})\s*([^\s`]*)")
 _NOTE = re.compile(r"^\s*<!--\s*doc-test:\s*(.*?)\s*-->\s*$")
-_SKIP = re.compile(r"^skip\s*\((.+)\)$")
+_CHECK = re.compile(r"^check\s*\((.+)\)$")
+_SKIP = re.compile(r"^skip\b")
 _REPLACE = re.compile(r'^replace\s+"((?:[^"\\]|\\.)*)"\s+"((?:[^"\\]|\\.)*)"$')
 _EXIT = re.compile(r"^exit\s+(\d+)$")
 
@@ -39,7 +41,7 @@ class Block:
     line: int
     info: str
     code: str
-    skip: str | None = None
+    check: str | None = None
     replace: list[tuple[str, str]] = field(default_factory=list)
     exit_code: int = 0
     slow: bool = False
@@ -70,8 +72,12 @@ def _unescape(s: str) -> str:
 
 def _annotate(block: Block, notes: list[str]) -> None:
     for note in notes:
-        if m := _SKIP.match(note):
-            block.skip = m.group(1).strip()
+        if m := _CHECK.match(note):
+            block.check = m.group(1).strip()
+            if block.kind != "shell":
+                block.problems.append("check (REASON) is for shell blocks: a Python block runs (replace what it reaches)")
+        elif _SKIP.match(note):
+            block.problems.append("skip: a block runs, or its commands are checked: check (REASON)")
         elif m := _REPLACE.match(note):
             old, new = _unescape(m.group(1)), _unescape(m.group(2))
             if old not in block.code:
@@ -82,7 +88,7 @@ def _annotate(block: Block, notes: list[str]) -> None:
         elif note == "slow":
             block.slow = True
         else:
-            block.problems.append(f"unknown doc-test annotation {note!r} (skip (REASON), replace \"OLD\" \"NEW\", exit N, slow)")
+            block.problems.append(f"unknown doc-test annotation {note!r} (check (REASON), replace \"OLD\" \"NEW\", exit N, slow)")
 
 
 def _page_name(path: Path) -> str:

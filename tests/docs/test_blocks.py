@@ -6,7 +6,7 @@ from tests.docs.blocks import indented_commands, page_blocks
 
 PAGE = '''# A page
 
-<!-- doc-test: skip (downloads the weights) -->
+<!-- doc-test: check (downloads the weights) -->
 ```bash
 curl -LO https://example.org/w.zip
 ```
@@ -25,6 +25,7 @@ error: unknown dataset 'nope'
 
 <!-- doc-test: replace "absent" "x" -->
 <!-- doc-test: sometimes -->
+<!-- doc-test: skip (no longer an annotation) -->
 ```py
 x = 1
 ```
@@ -46,11 +47,11 @@ nested = "a fence inside a longer fence is text"
 def test_fences_info_strings_and_annotations(tmp_path):
     page = tmp_path / "page.md"
     page.write_text(PAGE)
-    skip, demo, failure, bad, text, nested = page_blocks(page)
-    assert (skip.id, skip.kind, skip.skip) == ("page.md:4", "shell", "downloads the weights")
+    checked, demo, failure, bad, text, nested = page_blocks(page)
+    assert (checked.id, checked.kind, checked.check) == ("page.md:4", "shell", "downloads the weights")
     assert demo.slow and demo.replace == [("--size bench", "--size tiny")]
     assert demo.source() == "dsdtool demo --size tiny --out o\n" and not demo.problems
     assert failure.exit_code == 2 and failure.source() == "dsdtool extract --dataset nope"
-    assert bad.kind == "python" and len(bad.problems) == 2  # OLD not in the block; an unknown annotation
+    assert bad.kind == "python" and len(bad.problems) == 3  # OLD not in the block; an unknown annotation; skip
     assert text.kind is None and nested.kind is None and "nested" in nested.code
-    assert indented_commands(page) == ["page.md:36"]
+    assert indented_commands(page) == ["page.md:37"]

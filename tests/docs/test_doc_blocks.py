@@ -19,12 +19,14 @@ How (the annotations themselves: ``tests/docs/blocks.py``):
   from a server that imported the CLI once (``tests/docs/forkserver.py``): the same process a
   fresh ``dsdtool`` is, without two seconds of imports per call.
 - What would run long or cannot run here says so on the line above its block, visibly in the
-  page's source: ``replace "OLD" "NEW"`` (e.g. a smaller size), ``skip (REASON)`` (installs,
-  downloads, GPUs and clusters, real data), ``slow`` (marked ``pytest.mark.slow``; a block after
-  a slow one on its page is slow too, since it may use its outputs).
+  page's source: ``replace "OLD" "NEW"`` (e.g. a smaller size, or the model hub's name by a
+  local folder), ``check (REASON)`` (installs, downloads, GPUs and clusters, hours of compute:
+  the block is not run, its commands are checked against the CLI, the Makefile, pyproject.toml
+  and constraints.txt by ``tests/docs/commands.py``), ``slow`` (marked ``pytest.mark.slow``; a
+  block after a slow one on its page is slow too, since it may use its outputs).
 - Blocks that only show output or a format use a non-executed info string (text, json, ...);
   every block names one, and a command in an indented (unfenced) block is refused, since it
-  would escape these tests. The skips are listed by ``test_skips_are_few_and_each_says_why``.
+  would escape these tests. The checked blocks are listed by ``test_checked_blocks_are_few_and_each_says_why``.
 """
 
 from __future__ import annotations
@@ -39,9 +41,10 @@ from pathlib import Path
 import pytest
 
 from tests.docs.blocks import REPO, Block, all_blocks, doc_pages, indented_commands, page_blocks
+from tests.docs.commands import check_block
 from tests.docs.world import build_world, bundled_splits_here, cli_server, prepare_page
 
-MAX_SKIPS = 16
+MAX_CHECKED = 15
 SHELL_TIMEOUT_S = 900
 VENV_BIN = Path(sys.executable).parent
 
@@ -50,7 +53,7 @@ def _executed(page: str) -> list[Block]:
     blocks = [b for b in page_blocks(REPO / page) if b.kind]
     slow = False
     for b in blocks:  # a block after a slow one may use its outputs: it is slow too
-        slow = slow or (b.slow and not b.skip)
+        slow = slow or (b.slow and not b.check)
         b.slow = slow
     return blocks
 
@@ -66,7 +69,7 @@ class PageState:
     def __init__(self, page: str, work: Path, world: Path):
         self.page, self.work, self.world = page, work, world
         self.blocks = _executed(page)
-        self.done = 0  # blocks[:done] have run (or were skipped)
+        self.done = 0  # blocks[:done] have run (or were checked: they do not run)
         self.failed: str | None = None
         self.module = types.ModuleType("doc_" + re.sub(r"\W", "_", Path(page).stem))
 
@@ -78,7 +81,7 @@ class PageState:
         stop = next(i for i, b in enumerate(self.blocks) if b.line == target.line) + 1
         while self.done < stop:
             block = self.blocks[self.done]
-            if not block.skip:
+            if not block.check:
                 if self.failed:
                     pytest.fail(f"{block.id}: not run, the earlier block {self.failed} of its page failed")
                 try:
@@ -129,8 +132,10 @@ class _Page:
 
     def test_block(self, block: Block, page_state: PageState):
         assert not block.problems, f"{block.id}: " + "; ".join(block.problems)
-        if block.skip:
-            pytest.skip(f"{block.id}: doc-test skip ({block.skip})")
+        if block.check:  # not run here (its reason is on the page): its commands checked instead
+            problems = check_block(block.source())
+            assert not problems, f"{block.id} (check: {block.check}):\n" + "\n".join(problems)
+            return
         page_state.run_through(block)
 
 
@@ -157,16 +162,16 @@ def test_every_block_names_its_language_and_its_annotations_parse():
     bad += [f"{i}: a command in an indented block; fence it (```bash) so that it runs here"
             for page in doc_pages() for i in indented_commands(page)]
     bad += [f"{b.id}: a doc-test annotation on a block that is not run ({b.info})"
-            for b in all_blocks() if not b.kind and (b.skip or b.replace or b.exit_code or b.slow)]
+            for b in all_blocks() if not b.kind and (b.check or b.replace or b.exit_code or b.slow)]
     assert not bad, "\n".join(bad)
 
 
-def test_skips_are_few_and_each_says_why():
-    skips = [(b.id, b.skip) for b in all_blocks() if b.kind and b.skip is not None]
-    listing = "\n".join(f"  {i}: {why}" for i, why in skips)
-    assert all(why.strip() for _, why in skips), listing
-    assert len(skips) <= MAX_SKIPS, f"{len(skips)} doc blocks skipped (at most {MAX_SKIPS}):\n{listing}"
-    print(f"doc blocks skipped ({len(skips)}):\n{listing}")
+def test_checked_blocks_are_few_and_each_says_why():
+    checked = [(b.id, b.check) for b in all_blocks() if b.kind and b.check is not None]
+    listing = "\n".join(f"  {i}: {why}" for i, why in checked)
+    assert all(why.strip() for _, why in checked), listing
+    assert len(checked) <= MAX_CHECKED, f"{len(checked)} doc blocks checked, not run (at most {MAX_CHECKED}):\n{listing}"
+    print(f"doc blocks checked, not run ({len(checked)}):\n{listing}")
 
 
 def test_the_world_has_what_the_docs_name(doc_world):

@@ -178,16 +178,17 @@ def _uav_inputs(page: Path, world: Path) -> None:
 
 def _network_inputs(page: Path, world: Path) -> None:
     """docs/mde_and_cache.md: Depth Anything V2 in the two forms a user has (random, tiny):
-    a transformers save_pretrained folder at weights/Depth-Anything-V2-Small-hf (with its
-    preprocessor config) and a released-layout checkpoint at weights/depth_anything_v2_vits.pth;
-    and the reader's own module of the plug-in recipe, mynets/litemono.py."""
+    the model hub's folder, at hub/depth-anything/Depth-Anything-V2-Small-hf (the page's first
+    block saves it to weights/Depth-Anything-V2-Small-hf as a user would from the hub), and a
+    released-layout checkpoint at weights/depth_anything_v2_vits.pth; and the reader's own module
+    of the plug-in recipe, mynets/litemono.py."""
     import json
 
     import torch
 
     from tests._helpers.networks import DEPTH_TAPS, released_layout, tiny_depth_anything
 
-    folder = page / "weights" / "Depth-Anything-V2-Small-hf"
+    folder = page / "hub" / "depth-anything" / "Depth-Anything-V2-Small-hf"
     tiny_depth_anything(seed=0).save_pretrained(folder)
     (folder / "preprocessor_config.json").write_text(json.dumps({
         "image_processor_type": "DPTImageProcessor", "do_normalize": True, "image_mean": [0.485, 0.456, 0.406],
