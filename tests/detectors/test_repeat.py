@@ -76,7 +76,7 @@ def test_train_i2i_repeats(caches, tmp_path):
     assert s[0] == s[1]
 
 
-@pytest.mark.parametrize("name", ["lr", "drop"])
+@pytest.mark.parametrize("name", [pytest.param("lr", marks=pytest.mark.slow), "drop"])  # lr: importance samples, long
 def test_stochastic_score_repeats(name, fitted, caches, tmp_path):
     a = _score_bytes(caches["test_fog"], name, fitted(name), tmp_path / "a.csv", seed=7)
     b = _score_bytes(caches["test_fog"], name, fitted(name), tmp_path / "b.csv", seed=7)

@@ -227,7 +227,8 @@ def _as_rank0_of_2() -> dict:
     return {**ENV, "WORLD_SIZE": "2", "RANK": "0", "LOCAL_RANK": "0"}
 
 
-@pytest.mark.parametrize("command", ["train-i2i", "vae", "train-mde"])
+@pytest.mark.parametrize("command", ["train-i2i", pytest.param("vae", marks=pytest.mark.slow),  # a fresh interpreter each
+                                     pytest.param("train-mde", marks=pytest.mark.slow)])
 def test_batch_size_not_divisible_by_world_exits_2(cache, tmp_path, command):
     out = tmp_path / "out"
     args = {"train-i2i": ("train-i2i", "--cache", cache, "--batch-size", 5),

@@ -130,12 +130,13 @@ def page_state(request, doc_world, tmp_path_factory):
 class _Page:
     page = ""
 
-    def test_block(self, block: Block, page_state: PageState):
+    def test_block(self, block: Block, request):
         assert not block.problems, f"{block.id}: " + "; ".join(block.problems)
-        if block.check:  # not run here (its reason is on the page): its commands checked instead
+        if block.check:  # not run here (its reason is on the page): its commands checked, no world needed
             problems = check_block(block.source())
             assert not problems, f"{block.id} (check: {block.check}):\n" + "\n".join(problems)
             return
+        page_state: PageState = request.getfixturevalue("page_state")
         page_state.run_through(block)
 
 

@@ -143,8 +143,14 @@ def _fill(template: list[str], inputs: dict, out) -> list[str]:
     return [a.format(**names) for a in template]
 
 
+@pytest.fixture(scope="module")
+def inputs_digest(inputs) -> dict[str, str]:
+    """The inputs as written (each case's are compared with it after its run)."""
+    return tree_digest(inputs["root"])
+
+
 @pytest.mark.parametrize(("case", "argv", "pattern"), CASES, ids=[c[0] for c in CASES])
-def test_bad_input_exits_2_with_one_line(case, argv, pattern, inputs, out_dir, request):
+def test_bad_input_exits_2_with_one_line(case, argv, pattern, inputs, inputs_digest, out_dir, request):
     if case in XFAIL:
         request.applymarker(pytest.mark.xfail(strict=True, reason=XFAIL[case]))
     if case.endswith("-device-cuda"):
@@ -153,11 +159,10 @@ def test_bad_input_exits_2_with_one_line(case, argv, pattern, inputs, out_dir, r
         if torch.cuda.is_available():  # then the bad input is a device index this machine lacks
             argv = ["cuda:999" if a == "cuda" else a for a in argv]
             pattern = r"--device cuda:999: this machine has \d+ CUDA device"
-    before = tree_digest(inputs["root"])
     res = CliRunner().invoke(app, ["--quiet", *_fill(argv, inputs, out_dir)])
     err = res.stderr if res.stderr_bytes is not None else res.output
     lines = [ln for ln in err.splitlines() if ln.strip()]
-    assert tree_digest(inputs["root"]) == before, "an input file changed"
+    assert tree_digest(inputs["root"]) == inputs_digest, "an input file changed"
     assert res.exit_code == 2, f"exit {res.exit_code}: {err}"
     assert "Traceback" not in res.output and "Traceback" not in err
     assert len(lines) == 1, err
