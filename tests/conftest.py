@@ -48,23 +48,16 @@ def pytest_collection_modifyitems(config, items):
 
 
 @pytest.fixture(scope="session", autouse=True)
-def _cli_built_once():
-    """CliRunner builds the click command once per app and registry state (tests/_helpers/cli_command.py)."""
+def _session_shortcuts():
+    """What only saves the suite time: demo runs time the machine's reference speed in one
+    forward instead of ten (tests/_helpers/reference.py), and CliRunner builds the click command
+    once per app and registry state instead of at every invoke (tests/_helpers/cli_command.py)."""
     from tests._helpers.cli_command import build_once
-
-    mp = pytest.MonkeyPatch()
-    build_once(mp)
-    yield
-    mp.undo()
-
-
-@pytest.fixture(scope="session", autouse=True)
-def _brief_reference_speed():
-    """Demo runs time the machine's reference speed in one forward instead of ten (tests/_helpers/reference.py)."""
     from tests._helpers.reference import shorten_reference_speed
 
     mp = pytest.MonkeyPatch()
     shorten_reference_speed(mp)
+    build_once(mp)
     yield
     mp.undo()
 
