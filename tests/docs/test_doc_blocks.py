@@ -179,3 +179,8 @@ def test_the_world_has_what_the_docs_name(doc_world):
     for rel in ("data/kitti_raw", "data/ddad", "data/kitti2015", "weights/mono_640x192/encoder.pth",
                 "splits/kitti/eigen/test_files.txt"):
         assert (doc_world / rel).exists(), rel
+
+
+def test_the_readme_stays_a_five_minute_read():
+    words = len((REPO / "README.md").read_text(encoding="utf-8").split())
+    assert words <= 1600, f"README.md has {words} words (at most 1,600: the rest belongs in docs/)"
