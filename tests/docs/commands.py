@@ -26,7 +26,7 @@ REPO = Path(__file__).resolve().parents[2]
 EXTERNAL = frozenset({"curl", "unzip", "md5sum", "echo", "source", "scontrol", "head", "export", "cd", "mkdir"})
 WRAPPERS = frozenset({"srun"})  # run the command that follows
 _ASSIGNMENT = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*=")
-_SEPARATORS = frozenset({"&&", "||", "|", ";", "&", "(", ")", "$(", "`"})
+_SEPARATOR_CHARS = set("&|;()`$")  # &&, ||, |, ;, &, $( and ) of a substitution, backquotes
 
 
 def commands(code: str) -> list[list[str]]:
@@ -38,7 +38,7 @@ def commands(code: str) -> list[list[str]]:
         lexer.whitespace_split = True
         current: list[str] = []
         for tok in lexer:
-            if tok in _SEPARATORS or set(tok) <= set("&|;()`$"):
+            if set(tok) <= _SEPARATOR_CHARS:
                 out.append(current)
                 current = []
             elif not current and _ASSIGNMENT.match(tok):
@@ -68,12 +68,12 @@ def check_command(argv: list[str]) -> list[str]:
         return check_dsdtool(args)
     if tool == "torchrun":
         return check_torchrun(args)
+    if tool == "pip" or (tool in ("python", "python3") and args[:2] == ["-m", "pip"]):
+        return check_pip(args if tool == "pip" else args[2:])
     if tool in ("python", "python3") and args[:1] == ["-m"] and len(args) > 1:
         return check_module(args[1], args[2:])
     if tool == "make":
         return check_make(args)
-    if tool == "pip" or (tool in ("python", "python3") and args[:2] == ["-m", "pip"]):
-        return check_pip(args[2:] if tool != "pip" else args)
     if tool in EXTERNAL:
         return []
     return [f"no check for {tool!r} (tests/docs/commands.py): add one, or let the block run"]

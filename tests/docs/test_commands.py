@@ -45,6 +45,7 @@ def test_a_sound_block_passes():
     ("make reproducton", "no target 'reproducton'"),
     ('pip install -e ".[gpu]"', "no extra 'gpu'"),
     ("pip install torch==2.12.0", "constraints.txt pins torch==2.13.0"),
+    ("python -m pip install 'dsdtool[gpu]'", "no extra 'gpu'"),
     ("frobnicate --all", "no check for 'frobnicate'"),
 ])
 def test_a_broken_command_is_named_with_what_is_wrong(line, wanted):
