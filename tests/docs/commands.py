@@ -3,7 +3,8 @@ against the project instead of run, so that such a block rots no more than a run
 
 - ``dsdtool ...`` (also as ``python -m dsdtool`` and under ``torchrun ... -m dsdtool``): the
   subcommand exists, every option is one of its options, every value converts to the option's
-  type (a choice, an int, ...; paths are not looked up), no required option is missing;
+  type (a choice, an int, ...; paths are not looked up), no required option is missing, and a
+  detector's own flag is given to that detector only (as the command checks when it runs);
 - ``torchrun``'s own options parse with torch's launcher parser;
 - ``python -m dsdtool.benchmark.reproduction``: its options parse with the command's parser;
 - ``make TARGET``: the Makefile has the target;
@@ -186,4 +187,24 @@ def check_dsdtool(args: list[str]) -> list[str]:
             problems.append(f"{ctx.command_path} {p.opts[0] if p.opts else p.name}: {e.format_message()}")
     problems += [f"{ctx.command_path}: missing {p.opts[0] if p.opts else p.name}" for p in cmd.params
                  if p.required and p.name not in opts]
-    return problems
+    return problems + _detector_flags(ctx.command_path.split()[1:], opts)
+
+
+def _detector_flags(path: list[str], opts: dict) -> list[str]:
+    """A detector's own flag given to another detector (``fit vae --decay-epochs 2``) is refused
+    when the command runs: refused here too, with the command's own message."""
+    from dsdtool.core.errors import ConfigError
+    from dsdtool.detectors.flags import detector_options, registry_flags
+    from dsdtool.detectors.registry import DETECTORS
+
+    when = path[-1] if path and path[-1] in ("fit", "score") else "fit" if path == ["train-i2i"] else None
+    name = opts.get("name") or ("i2i" if path == ["train-i2i"] else None)
+    if when is None or name is None:
+        return []
+    among = tuple(DETECTORS)
+    params = {f.param for entries in registry_flags(among, when).values() for _, f in entries}
+    try:
+        detector_options(str(name), {k: v for k, v in opts.items() if k in params}, when, among)
+    except ConfigError as e:
+        return [f"dsdtool {' '.join(path)} {name}: {e}"]
+    return []

@@ -39,6 +39,7 @@ def test_a_sound_block_passes():
     ("dsdtool fit i2i --cache c.h5 --amp bf17", "'bf17' is not one of"),
     ("dsdtool fit i2i --cache c.h5 --batch-size many", "--batch-size"),
     ("dsdtool extract --root r", "missing --dataset"),
+    ("dsdtool fit vae --cache c.h5 --decay-epochs 2", "--decay-epochs: does not apply to vae"),
     ("torchrun --standalone --nproc-per-node 4 -m dsdtool fit i2i --cache c.h5 --lr x", "--lr"),
     ("torchrun --nproc-per-node 4 --no-such-launcher-flag -m dsdtool doctor", "unrecognized arguments"),
     ("python -m dsdtool.benchmark.reproduction --seedz 0", "unrecognized arguments: --seedz"),
