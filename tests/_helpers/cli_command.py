@@ -14,10 +14,11 @@ _BUILT: dict[tuple, tuple[object, object]] = {}
 
 def _state(app) -> tuple:
     from dsdtool.data.base import DATASETS
-    from dsdtool.detectors.registry import DETECTORS
+    from dsdtool.detectors.registry import DETECTORS, get_detector
 
-    return (id(app), tuple((k, id(c), id(getattr(c, "cli_flags", None))) for k, c in DETECTORS.items()),
-            tuple((k, id(c)) for k, c in DATASETS.items()))
+    # each detector by the class its "module:Class" line resolves to now, and that class's flags
+    detectors = tuple((k, id(cls := get_detector(k)), id(cls.cli_flags)) for k in DETECTORS)
+    return id(app), detectors, tuple((k, id(c)) for k, c in DATASETS.items())
 
 
 def built_command(app):
