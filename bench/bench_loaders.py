@@ -25,7 +25,6 @@ for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
 import json  # noqa: E402
 import sys  # noqa: E402
 import tempfile  # noqa: E402
-import time  # noqa: E402
 from collections import Counter  # noqa: E402
 from pathlib import Path  # noqa: E402
 
@@ -35,7 +34,7 @@ import numpy as np  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from dsdtool.benchmark.reference import interleaved  # noqa: E402
+from dsdtool.benchmark.reference import best_of, interleaved  # noqa: E402
 from dsdtool.data import open_dataset  # noqa: E402
 from dsdtool.data.kitti import project_velodyne  # noqa: E402
 
@@ -57,15 +56,6 @@ def sparse_u16(h: int, w: int, frac: float, lo: int, hi: int) -> np.ndarray:
     mask = RNG.random((h, w)) < frac
     m[mask] = RNG.integers(lo, hi, int(mask.sum()))
     return m
-
-
-def best_of(fn, repeat: int = 3) -> float:
-    times = []
-    for _ in range(repeat):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return min(times)
 
 
 # --- writers (the real layouts, minimal content) ---------------------------------------------

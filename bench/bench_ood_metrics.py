@@ -9,25 +9,15 @@ Each timing is the best of 9 (DSD_BENCH_QUICK=1: 3) runs, ours and the baseline 
 from __future__ import annotations
 
 import os
-import time
 
 import numpy as np
 from sklearn.metrics import roc_auc_score
 
-from dsdtool.benchmark.reference import interleaved
+from dsdtool.benchmark.reference import best_of, interleaved
 from dsdtool.metrics import ood_metrics, risk_coverage, risk_metrics
 
 QUICK = os.environ.get("DSD_BENCH_QUICK") == "1"
 REPEAT = 3 if QUICK else 9
-
-
-def best_of(fn, repeat: int = 3) -> float:
-    times = []
-    for _ in range(repeat):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return min(times)
 
 
 def main() -> None:

@@ -7,21 +7,12 @@ The two draw different resamples, so only the timing and the spread of the resul
 from __future__ import annotations
 
 import os
-import time
 
 import numpy as np
 
+from dsdtool.benchmark.reference import best_of
 from dsdtool.metrics import OOD_KEYS, ood_metrics
 from dsdtool.report.bootstrap import bootstrap_ood_metrics
-
-
-def best_of(fn, repeat: int = 3) -> float:
-    times = []
-    for _ in range(repeat):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return min(times)
 
 
 def loop(a, b, n_boot, seed):

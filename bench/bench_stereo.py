@@ -16,12 +16,13 @@ from __future__ import annotations
 
 import os
 import tempfile
-import time
+from functools import partial
 from pathlib import Path
 
 import cv2
 import numpy as np
 
+from dsdtool.benchmark.reference import best_of as _best_of
 from dsdtool.metrics import stereo_metrics
 from dsdtool.stereo import (
     calib_from_intrinsics,
@@ -37,16 +38,8 @@ from dsdtool.stereo.scene import render_pair
 
 QUICK = os.environ.get("DSD_BENCH_QUICK") == "1"
 REPEAT = 3 if QUICK else 5
+best_of = partial(_best_of, repeat=REPEAT)
 SEED_POINTS = 465_745  # the stereo thesis' KITTI cloud (Figure 16)
-
-
-def best_of(fn, repeat: int = REPEAT) -> float:
-    times = []
-    for _ in range(repeat):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return min(times)
 
 
 def seed_ascii_writer(path: Path, points: np.ndarray, colors: np.ndarray) -> None:

@@ -25,6 +25,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from dsdtool.benchmark.reference import best_of  # noqa: E402
 from dsdtool.uav.geometry import ScaleOptions, estimate_scale  # noqa: E402
 from dsdtool.uav.matching import FeatureMatcher  # noqa: E402
 from tests._helpers.uav import scene  # noqa: E402
@@ -74,15 +75,6 @@ def plain_pair(img0, img1, K, sift, bf):
     _, mask = cv2.findEssentialMat(p0, p1, K, method=cv2.RANSAC, prob=0.999, threshold=1.0)
     keep = mask.ravel().astype(bool)
     return p0[keep], p1[keep]
-
-
-def best_of(fn, repeat: int = 3, clock=time.perf_counter) -> float:
-    times = []
-    for _ in range(repeat):
-        t0 = clock()
-        fn()
-        times.append(clock() - t0)
-    return min(times)
 
 
 def cpu_single_thread(fn, repeat: int = 3) -> float:

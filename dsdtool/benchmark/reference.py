@@ -42,6 +42,20 @@ def reference_text(rate: float) -> str:
             f"({torch.get_num_threads()} torch threads, {cpu_model()})")
 
 
+def best_of(fn, repeat: int = 3, clock=None) -> float:
+    """The shortest of ``repeat`` timings (s) of ``fn`` by ``clock`` (default: wall time,
+    ``time.perf_counter``)."""
+    import time
+
+    clock = clock or time.perf_counter
+    times = []
+    for _ in range(repeat):
+        t0 = clock()
+        fn()
+        times.append(clock() - t0)
+    return min(times)
+
+
 def interleaved(base, ours, repeat: int = 5, *, warmup: bool = False, sync=None) -> tuple[float, float]:
     """Best-of wall times (s) of two functions run alternately, so that a change of the host's
     speed between minutes hits both alike (a ratio measured side by side); ``warmup`` runs each

@@ -132,3 +132,12 @@ def test_interleaved_alternates_the_two_and_keeps_the_faster_run_of_each(monkeyp
     assert calls == ["base", "ours", "base", "ours", "base", "ours"]
     assert (base, ours) == (2, 4)
     assert len(synced) == 6
+
+
+def test_best_of_keeps_the_shortest_run_by_the_given_clock():
+    import dsdtool.benchmark.reference as reference
+
+    ticks = iter([0, 5, 10, 12, 20, 27])  # runs of 5, 2 and 7
+    calls = []
+    assert reference.best_of(lambda: calls.append(1), 3, clock=lambda: next(ticks)) == 2
+    assert len(calls) == 3
