@@ -574,5 +574,5 @@ def size_notice(cfg: DemoConfig, done: dict) -> str:
                 "(three seeds; its run intervals hold both).")
     return (f"note: size {cfg.size} is a smoke run ({sizes}; detectors train a few dozen steps): its numbers "
             "check that every stage works and do not rank detectors. For rankings run "
-            "`dsdtool demo --size bench` (300 + 300 images per split, graded shifts; ~30-40 min per seed on 2 cores) "
+            "`dsdtool demo --size bench` (300 + 300 images per split, graded shifts; ~50 min per seed on 2 cores) "
             "or `make reproduction` (three seeds).")

@@ -31,7 +31,7 @@ MDEArch = choice("DemoMDEArch", MDE_ARCHS)
 def demo(
     out: Annotated[Path | None, opt(DemoConfig, "out", "--out", help="Output folder (everything lands here).")] = None,
     world: Annotated[World | None, opt(DemoConfig, "world", "--world", help="driving (KITTI-format data) or drone (Mid-Air format).")] = None,
-    size: Annotated[Size | None, opt(DemoConfig, "size", "--size", help="small (the quick look: a smoke run, 6-8 min on 2 cores), bench (ranks detectors: 300 + 300 images per split, graded shifts, ~30-40 min per seed on 2 cores), paper (640x192, seed epochs, GPU) or tiny.")] = None,
+    size: Annotated[Size | None, opt(DemoConfig, "size", "--size", help="small (the quick look: a smoke run, 6-8 min on 2 cores), bench (ranks detectors: 300 + 300 images per split, graded shifts, ~50 min per seed on 2 cores), paper (640x192, seed epochs, GPU) or tiny.")] = None,
     detectors: Annotated[str | None, opt(DemoConfig, "detectors", "--detectors", help="Comma list of detectors (the paper's set); imgdec, post, drop, log may be added (minutes each on a CPU).")] = None,
     layer: Annotated[int | None, opt(DemoConfig, "table_layer", "--layer", help="I2I layer shown in the per-method table.")] = None,
     device: Annotated[str | None, opt(DemoConfig, "device", "--device", help=DEVICE_HELP)] = None,
