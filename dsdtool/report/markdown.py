@@ -114,8 +114,29 @@ def ood_markdown(table: pd.DataFrame, *, title: str, label_header: str, show_var
     elif boot:
         notes.append(f"[lo, hi]: {100 * table['ci'].iloc[0]:.0f} % percentile bootstrap interval, "
                      f"{int(table['n_boot'].iloc[0])} resamples of ID and OOD scores apart.")
+    inverted = inverted_note(table, boot, show_variant)
+    if inverted:
+        notes.append(inverted)
     tail = "".join(f"\n{line}\n" for line in unmet_notes(table, unmet))
     return f"### {title}\n\n{grid}\n\n" + " ".join(notes) + "\n" + tail
+
+
+def inverted_note(table: pd.DataFrame, boot: bool, show_variant: bool) -> str | None:
+    """The line naming rows whose AUROC is below 50 beyond its interval (the score is lower on the
+    OOD images than on the ID ones: inverted, not a tie), or below 50 where no interval was
+    computed; None when there are none."""
+    auroc = table["AUROC"].to_numpy(dtype=float)
+    below = table[ci_columns("AUROC")[1]].to_numpy(dtype=float) < 0.5 if boot else auroc < 0.5
+    if not below.any():
+        return None
+    names = [r.row + (f" ({r.variant})" if show_variant and r.variant not in r.row else "")
+             for r, b in zip(table.itertuples(index=False), below, strict=True) if b]
+    where = "with its whole interval below 50" if boot else "below 50 (no interval computed)"
+    return (f"AUROC {where}: {', '.join(names)}. Such a score is lower on the OOD images than on the "
+            "ID ones: the detector finds the shifted images more typical than the clear ones, an "
+            "inverted score rather than chance (for a score in the prediction's units, which falls "
+            "when the shift shrinks the predicted depth or disparity as a whole, see "
+            "docs/detectors.md, \"The unit trap\").")
 
 
 def fmt_plain(v) -> str:
