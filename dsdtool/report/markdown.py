@@ -125,8 +125,8 @@ def inverted_note(table: pd.DataFrame, boot: bool, show_variant: bool) -> str | 
     """The line naming rows whose AUROC is below 50 beyond its interval (the score is lower on the
     OOD images than on the ID ones: inverted, not a tie), or below 50 where no interval was
     computed; None when there are none."""
-    auroc = table["AUROC"].to_numpy(dtype=float)
-    below = table[ci_columns("AUROC")[1]].to_numpy(dtype=float) < 0.5 if boot else auroc < 0.5
+    # AUROC = P(s_ood > s_id) in every convention (docs/metrics.md): below 0.5 is inverted in all
+    below = (table[ci_columns("AUROC")[1]] if boot else table["AUROC"]).to_numpy(dtype=float) < 0.5
     if not below.any():
         return None
     names = [r.row + (f" ({r.variant})" if show_variant and r.variant not in r.row else "")
